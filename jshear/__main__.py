@@ -1,0 +1,5 @@
+import sys
+
+from jshear.cli import main
+
+sys.exit(main())

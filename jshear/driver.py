@@ -1,0 +1,391 @@
+"""`jshear.sweep`: run a model over parameter values x seeds, batched, chunked, resumable.
+
+The driver knows nothing of the physics. A model hands it a `Program`: a single-member
+`init_fn(key, param) -> state` and `record_fn(state, param) -> (state, records)` that
+advances one record interval. The driver
+
+* flattens parameter values x seeds into members and vmaps both functions over them,
+  compiling each once (ahead of time, so compile time is measured apart);
+* scans `record_fn` over a chunk of whole time blocks, then on the host checks every
+  member's status, accumulates block sums, writes the chunk and a checkpoint of the
+  state to the store (HDF5, or an in-memory HDF5 for `out=None`), and ticks the
+  progress bar;
+* resumes from the store's checkpoint: an interrupted sweep loses at most the chunk in
+  flight, and a resumed sweep equals an uninterrupted one (same keys, same order).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import math
+import time
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jshear import io as jio
+from jshear import status as jstatus
+from jshear._checks import check_int
+from jshear.result import Result
+
+
+@dataclasses.dataclass(frozen=True)
+class Program:
+    """What the sweep driver needs from a model (built by e.g. `jshear.meso.program`).
+
+    Attributes:
+      model: model name ("meso", "dem").
+      param_name: name of the sweep axis ("delta", "vw").
+      param_values: `[P]` values of the sweep axis.
+      seeds: the S seed numbers.
+      config: static configuration, JSON-serialisable; stored as HDF5 attributes.
+      init_fn: `(key, param) -> state` for one member (preparation included).
+      record_fn: `(state, param) -> (state, {name: array})`, one record interval.
+      steps_per_record: model steps per record interval (for the work count).
+      n_warmup_records: record intervals run before recording (burn-in).
+      n_records: record intervals recorded.
+      record_names: records kept as block sums; series_names: also as full series.
+      n_blocks: time blocks (for block-averaged errors; chunks are whole blocks).
+      chunk_blocks: blocks per chunk of work.
+      base_seed: member keys are fold_in(PRNGKey(base_seed), seed number).
+      time_per_record: model time units per record interval.
+      work_per_step: work per member per step (sites, grains).
+      work_unit: its name, e.g. "site_updates", "particle_steps".
+      phases: names of the (init, warm-up, run) phases in `Result.timing`.
+      status_fn: optional `state -> int32` status bit mask of one member.
+      time_fn: optional `state -> float` model time of one member (for error messages).
+      init_work: work done by `init_fn` per member, in `work_unit`s.
+    """
+
+    model: str
+    param_name: str
+    param_values: np.ndarray
+    seeds: tuple
+    config: dict
+    init_fn: Callable
+    record_fn: Callable
+    steps_per_record: int
+    n_warmup_records: int
+    n_records: int
+    record_names: tuple
+    series_names: tuple
+    n_blocks: int
+    chunk_blocks: int
+    base_seed: int
+    time_per_record: float
+    work_per_step: int
+    work_unit: str
+    phases: tuple = ("init", "warmup", "run")
+    status_fn: Callable | None = None
+    time_fn: Callable | None = None
+    init_work: int = 0
+
+    @property
+    def n_members(self) -> int:
+        return len(self.param_values) * len(self.seeds)
+
+    @property
+    def block_len(self) -> int:
+        return math.ceil(self.n_records / self.n_blocks)
+
+    @property
+    def chunk_len(self) -> int:
+        return self.block_len * self.chunk_blocks
+
+    @property
+    def n_chunks(self) -> int:
+        return math.ceil(self.n_blocks / self.chunk_blocks)
+
+    @property
+    def n_warmup_chunks(self) -> int:
+        return math.ceil(self.n_warmup_records / self.chunk_len)
+
+    def __post_init__(self):
+        check_int("n_blocks", self.n_blocks, minimum=1, maximum=self.n_records)
+        check_int("chunk_blocks", self.chunk_blocks, minimum=1, maximum=self.n_blocks)
+
+    def block_count(self) -> np.ndarray:
+        """Records in each block `[n_blocks]` (the last ones may be shorter)."""
+        start = np.arange(self.n_blocks) * self.block_len
+        return np.clip(self.n_records - start, 0, self.block_len)
+
+    def identity(self) -> dict:
+        """Everything that defines the results: a resumed sweep must match it."""
+        return dict(model=self.model, param_name=self.param_name,
+                    param_values=[float(v) for v in self.param_values],
+                    seeds=[int(s) for s in self.seeds], config=self.config)
+
+
+def check_seeds(seeds) -> tuple:
+    """`seeds` as a tuple of distinct non-negative ints: an int S means 0..S-1."""
+    if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, bool):
+        check_int("seeds", seeds, minimum=1)
+        return tuple(range(int(seeds)))
+    try:
+        seed_list = tuple(int(check_int("seeds[i]", s, minimum=0)) for s in seeds)
+    except TypeError:
+        raise ValueError(f"seeds must be an int >= 1 or a list of seed numbers, got {seeds!r}") from None
+    if not seed_list:
+        raise ValueError("seeds must be an int >= 1 or a non-empty list of seed numbers")
+    if len(set(seed_list)) != len(seed_list):
+        raise ValueError(f"seeds must be distinct, got {list(seed_list)}")
+    return seed_list
+
+
+def member_keys(program: Program) -> jax.Array:
+    """`[M, 2]` uint32 keys; member m = (parameter m // S, seed m % S).
+
+    The key depends on the seed number only, so the same seed gives the same initial
+    state at every parameter value (common random numbers across the sweep axis).
+    """
+    base = jax.random.PRNGKey(program.base_seed)
+    keys = jnp.stack([jax.random.fold_in(base, s) for s in program.seeds])
+    return jnp.tile(keys, (len(program.param_values), 1))
+
+
+def member_params(program: Program, dtype) -> jax.Array:
+    return jnp.asarray(np.repeat(program.param_values, len(program.seeds)), dtype=dtype)
+
+
+def _masked_scan(step_fn, state, param, n_active, length):
+    """Scan `step_fn` `length` times; steps at index >= n_active leave the state as is."""
+    def body(carry, i):
+        new, out = step_fn(carry, param)
+        active = i < n_active
+        carry = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, carry)
+        return carry, out
+    return jax.lax.scan(body, state, jnp.arange(length))
+
+
+class _Clock:
+    def __init__(self, timing: dict):
+        self.timing = timing
+
+    def add(self, key: str, seconds: float):
+        self.timing[key] = self.timing.get(key, 0.0) + seconds
+
+
+def run_program(program: Program, *, out=None, progress: bool = True, resume: bool = True,
+                overwrite: bool = False, max_chunks: int | None = None,
+                param_dtype=None) -> Result:
+    """Run a Program; see `sweep` for the arguments."""
+    if max_chunks is not None:
+        check_int("max_chunks", max_chunks, minimum=1)
+    dtype = param_dtype or jnp.dtype(program.config.get("dtype", "float32"))
+    specs = jax.eval_shape(
+        lambda k, p: program.record_fn(program.init_fn(k, p), p)[1],
+        member_keys(program)[0], member_params(program, dtype)[0])
+    record_specs = {name: (tuple(spec.shape), np.dtype(spec.dtype)) for name, spec in specs.items()}
+    with jio.SweepStore.open(out, program, record_specs, resume=resume,
+                             overwrite=overwrite) as store:
+        if not store.complete:
+            _drive(program, store, progress=progress, max_chunks=max_chunks, dtype=dtype)
+        return store.to_result()
+
+
+def _drive(program: Program, store, *, progress, max_chunks, dtype):
+    from tqdm.auto import tqdm
+
+    init_phase, warm_phase, run_phase = program.phases
+    unit = program.work_unit
+    clock = _Clock(store.timing)
+    params = member_params(program, dtype)
+    M = program.n_members
+    P, S = len(program.param_values), len(program.seeds)
+
+    t0 = time.perf_counter()
+    init_batched = jax.jit(jax.vmap(program.init_fn))
+    state_shape = jax.eval_shape(init_batched, member_keys(program), params)
+    chunk_len = program.chunk_len
+
+    def advance_one(state, param, n_active):
+        return _masked_scan(program.record_fn, state, param, n_active, chunk_len)
+
+    def warm_one(state, param, n_active):
+        drop = lambda s, p: (program.record_fn(s, p)[0], None)  # records unused: XLA drops them
+        return _masked_scan(drop, state, param, n_active, chunk_len)[0]
+
+    in_axes = (0, 0, None)
+    compiled = {}
+
+    def compiled_fn(name, fn, *args):
+        if name not in compiled:
+            tc = time.perf_counter()
+            compiled[name] = jax.jit(jax.vmap(fn, in_axes=in_axes)).lower(*args).compile()
+            clock.add("compile_s", time.perf_counter() - tc)
+        return compiled[name]
+
+    n_active_arg = jnp.int32(chunk_len)
+    if store.state is None:
+        keys = member_keys(program)
+        tc = time.perf_counter()
+        init_c = init_batched.lower(keys, params).compile()
+        clock.add("compile_s", time.perf_counter() - tc)
+        ti = time.perf_counter()
+        state = jax.block_until_ready(init_c(keys, params))
+        clock.add(f"{init_phase}_s", time.perf_counter() - ti)
+        clock.timing[f"{init_phase}_{unit}"] = clock.timing.get(f"{init_phase}_{unit}", 0) + program.init_work * M
+        _check_status(program, state, params, "after initialisation")
+    else:
+        state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(state_shape),
+                                             [jnp.asarray(x) for x in store.state])
+
+    total = program.n_warmup_chunks + program.n_chunks
+    done = store.warmup_chunks_done + store.chunks_done
+    bar = tqdm(total=total, initial=done, desc=f"{program.model} sweep ({P}x{S} members)",
+               disable=not progress, unit="chunk")
+    ran = 0
+    try:
+        while store.warmup_chunks_done < program.n_warmup_chunks:
+            if max_chunks is not None and ran >= max_chunks:
+                return
+            k = store.warmup_chunks_done
+            n_active = min(chunk_len, program.n_warmup_records - k * chunk_len)
+            fn = compiled_fn("warmup", warm_one, state, params, n_active_arg)
+            tr = time.perf_counter()
+            state = jax.block_until_ready(fn(state, params, jnp.int32(n_active)))
+            clock.add(f"{warm_phase}_s", time.perf_counter() - tr)
+            clock.timing[f"{warm_phase}_{unit}"] = (clock.timing.get(f"{warm_phase}_{unit}", 0)
+                                                    + n_active * program.steps_per_record * program.work_per_step * M)
+            _check_status(program, state, params, f"in warm-up chunk {k}")
+            tw = time.perf_counter()
+            store.commit_warmup(k + 1, state)
+            clock.add("io_s", time.perf_counter() - tw)
+            ran += 1
+            bar.update(1)
+
+        while store.chunks_done < program.n_chunks:
+            if max_chunks is not None and ran >= max_chunks:
+                return
+            k = store.chunks_done
+            r0 = k * chunk_len
+            n_active = int(min(chunk_len, program.n_records - r0))
+            fn = compiled_fn("run", advance_one, state, params, n_active_arg)
+            tr = time.perf_counter()
+            state, records = fn(state, params, jnp.int32(n_active))
+            state = jax.block_until_ready(state)
+            records = jax.device_get(records)
+            clock.add(f"{run_phase}_s", time.perf_counter() - tr)
+            clock.timing[f"{run_phase}_{unit}"] = (clock.timing.get(f"{run_phase}_{unit}", 0)
+                                                   + n_active * program.steps_per_record * program.work_per_step * M)
+            _check_status(program, state, params, f"in chunk {k}")
+            _check_records(program, records, n_active, r0)
+
+            tw = time.perf_counter()
+            b0 = k * program.chunk_blocks
+            nb = min(program.chunk_blocks, program.n_blocks - b0)
+            block_sums, series = {}, {}
+            for name in program.record_names:
+                rec = np.asarray(records[name])  # [M, chunk_len, ...]
+                rec = rec.reshape((P, S) + rec.shape[1:])
+                valid = np.zeros(rec.shape[2], dtype=bool)
+                valid[:n_active] = True
+                masked = np.where(valid.reshape((1, 1, -1) + (1,) * (rec.ndim - 3)), rec, 0)
+                blocks = masked.reshape((P, S, program.chunk_blocks, program.block_len) + rec.shape[3:])
+                block_sums[name] = blocks.sum(axis=3, dtype=float)[:, :, :nb]
+                if name in program.series_names:
+                    series[name] = rec[:, :, :n_active]
+            store.write_chunk(k, b0, block_sums, r0, series)
+            store.commit_chunk(k + 1, state)
+            clock.add("io_s", time.perf_counter() - tw)
+            ran += 1
+            bar.update(1)
+        store.finish()
+    finally:
+        bar.close()
+        clock.add("total_s", time.perf_counter() - t0)
+        store.save_timing()
+
+
+def _member(program: Program, m: int) -> dict:
+    S = len(program.seeds)
+    return {program.param_name: float(program.param_values[m // S]),
+            "seed": int(program.seeds[m % S])}
+
+
+def _check_status(program: Program, state, params, where: str):
+    if program.status_fn is None:
+        return
+    codes = np.asarray(jax.vmap(program.status_fn)(state))
+    bad = np.flatnonzero(codes)
+    if bad.size == 0:
+        return
+    m = int(bad[0])
+    member = _member(program, m)
+    t = None
+    if program.time_fn is not None:
+        t = float(np.asarray(jax.vmap(program.time_fn)(state))[m])
+    when = f" at t = {t:.6g}" if t is not None else ""
+    others = f" ({bad.size - 1} other members also failed)" if bad.size > 1 else ""
+    raise jstatus.SimulationError(
+        f"{program.model} member {member}{when} {where}: {jstatus.describe(codes[m])}{others}",
+        code=int(codes[m]), member=member, time=t)
+
+
+def _check_records(program: Program, records, n_active: int, r0: int):
+    for name, rec in records.items():
+        rec = np.asarray(rec)[:, :n_active]
+        if np.issubdtype(rec.dtype, np.floating) and not np.all(np.isfinite(rec)):
+            flat = ~np.isfinite(rec.reshape(rec.shape[0], rec.shape[1], -1)).all(axis=2)
+            m, i = map(int, np.argwhere(flat)[0])
+            t = (program.n_warmup_records + r0 + i) * program.time_per_record
+            raise jstatus.SimulationError(
+                f"{program.model} member {_member(program, m)} at t = {t:.6g}: "
+                f"record {name!r} is not finite", code=jstatus.NON_FINITE,
+                member=_member(program, m), time=t)
+
+
+_DRIVER_OPTIONS = ("out", "progress", "resume", "overwrite", "max_chunks")
+
+
+def sweep(model: str, *, out=None, progress: bool = True, resume: bool = True,
+          overwrite: bool = False, max_chunks: int | None = None, **params) -> Result:
+    """Run a model over a grid of parameter values x seeds.
+
+    Examples:
+      >>> res = jshear.sweep("meso", delta=[0.01, 0.1, 0.5], seeds=8, L=80,
+      ...                    steps=20000, burn_in=2000, out="meso.h5")
+      >>> res.mean("n_sb"), res.sem("n_sb")          # arrays [n_delta]
+
+    Args:
+      model: "meso" (parameters: `jshear.meso.program`) or "dem" (`jshear.dem.program`).
+      out: HDF5 path written as the sweep goes; None keeps the result in memory.
+      progress: show a tqdm progress bar over chunks.
+      resume: if `out` holds an unfinished sweep with the same parameters, go on from
+        its last finished chunk; a finished one is loaded, not rerun.
+      overwrite: replace an `out` file written by a different sweep (else an error).
+      max_chunks: run at most this many chunks in this call, then return the partial
+        result (`result.complete` is False); a later call resumes. For time-limited jobs.
+      **params: the model's parameters, e.g. delta=[...], seeds=8, L=80.
+
+    Returns:
+      Result: `.data`, `.mean(name)`, `.sem(name)`, `.params`, `.timing`.
+    """
+    programs = _programs()
+    if model not in programs:
+        raise ValueError(f"model must be one of {', '.join(map(repr, programs))}; got {model!r}")
+    builder = programs[model]
+    try:
+        inspect.signature(builder).bind(**params)
+    except TypeError as err:
+        allowed = [p for p in inspect.signature(builder).parameters]
+        raise ValueError(f"sweep({model!r}): {err}; its parameters are {', '.join(allowed)} "
+                         f"and the driver's {', '.join(_DRIVER_OPTIONS)}") from None
+    program = builder(**params)
+    return run_program(program, out=out, progress=progress, resume=resume,
+                       overwrite=overwrite, max_chunks=max_chunks)
+
+
+def _programs() -> dict:
+    from jshear import meso
+    progs = {"meso": meso.program}
+    try:
+        from jshear import dem
+    except ImportError:
+        return progs
+    if hasattr(dem, "program"):
+        progs["dem"] = dem.program
+    return progs

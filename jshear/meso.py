@@ -1,0 +1,237 @@
+"""The mesoscopic 1D lattice model of shear bands (paper section 3, SPEC "Mesoscopic model").
+
+A lattice of `size` sites along z; site i holds an effective friction coefficient mu_i,
+initially uniform in [0, 1). One step is one shear-band time tau0:
+
+1. sigma_onset = min_i mu_i (the homogeneous stress has loaded up to the weakest site);
+2. during the band the stress rises by Delta: every site with mu_i < sigma_onset + Delta
+   fails, and the weakest always does;
+3. each failed site and its `radius` neighbours on each side get fresh uniform mu
+   (`open` boundary: walls, the end sites have fewer neighbours; or `periodic`);
+4. the step records the stress (`mean` = onset + Delta/2, `onset`, or `peak` =
+   onset + Delta), the number of failed sites and n_sb, the number of clusters of
+   adjacent failed sites (runs closer than `merge_gap` intact sites merged), where one
+   cluster spanning the lattice counts 0.
+
+Usage, one lattice:
+
+    model = meso.lattice_model(80)
+    state = model.init_fn(jax.random.key(0))
+    state, record = model.step_fn(state, 0.1)
+
+A whole study goes through `jshear.sweep("meso", delta=[...], seeds=8)`.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax_md import dataclasses
+
+from jshear import observables
+from jshear._checks import check_choice, check_int, check_dtype
+
+BOUNDARIES = ("open", "periodic")
+MEASURES = ("mean", "onset", "peak")
+RECORDS = ("stress", "n_failed", "n_sb")
+_MEASURE_FACTOR = {"mean": 0.5, "onset": 0.0, "peak": 1.0}
+
+
+@dataclasses.dataclass
+class MesoState:
+    """State of one lattice.
+
+    Attributes:
+      mu: `[size]` effective friction coefficients, in [0, 1).
+      key: PRNG key for the next step's fresh numbers.
+    """
+
+    mu: jax.Array
+    key: jax.Array
+
+
+@dataclasses.dataclass
+class MesoRecord:
+    """What one step records.
+
+    Attributes:
+      stress: macroscopic shear stress of the step (units of sigma_zz).
+      n_failed: number of failed sites (int32).
+      n_sb: number of shear bands, clusters of failed sites (int32).
+    """
+
+    stress: jax.Array
+    n_failed: jax.Array
+    n_sb: jax.Array
+
+
+class MesoModel(NamedTuple):
+    """The pure functions of one lattice.
+
+    Attributes:
+      init_fn: `key -> MesoState`, mu uniform in [0, 1).
+      step_fn: `(state, delta) -> (state, record)`: one step, fresh numbers from the key.
+      apply_fn: `(mu, delta, fresh) -> (mu, record)`: the deterministic rule, given the
+        `[size]` uniform numbers of the step (refreshed sites take theirs); for tests.
+    """
+
+    init_fn: Callable
+    step_fn: Callable
+    apply_fn: Callable
+
+
+def validate(size, radius=1, boundary="open", measure="mean", merge_gap=0):
+    """Refuse bad static configuration with a clear ValueError."""
+    check_int("L (lattice size)", size, minimum=3)
+    check_int("r (neighbour radius)", radius, minimum=0)
+    check_int("merge_gap", merge_gap, minimum=0, maximum=size - 1)
+    check_choice("boundary", boundary, BOUNDARIES)
+    check_choice("measure", measure, MEASURES)
+
+
+def check_delta(delta) -> np.ndarray:
+    """Delta values as a float array; each must be finite and >= 0."""
+    arr = np.atleast_1d(np.asarray(delta, dtype=float))
+    if arr.ndim != 1 or arr.size == 0:
+        raise ValueError(f"delta must be a number or a 1D list of numbers, got {delta!r}")
+    bad = ~np.isfinite(arr) | (arr < 0)
+    if np.any(bad):
+        raise ValueError(f"delta must be finite and >= 0 (allowed range [0, inf)), "
+                         f"got {arr[bad].tolist()}")
+    return arr
+
+
+def lattice_model(size: int, *, radius: int = 1, boundary: str = "open",
+                  measure: str = "mean", merge_gap: int = 0,
+                  dtype=jnp.float32) -> MesoModel:
+    """Build the pure functions of one lattice of the mesoscopic model.
+
+    Args:
+      size: number of sites L (>= 3).
+      radius: sites refreshed on each side of a failed site (r, paper: 1).
+      boundary: "open" (walls) or "periodic".
+      measure: recorded stress: "mean" (onset + Delta/2), "onset" or "peak".
+      merge_gap: failed sites separated by at most this many intact sites count as one
+        band (0: the paper's literal rule, adjacent sites only).
+      dtype: float dtype of mu and the stress.
+
+    Returns:
+      MesoModel(init_fn, step_fn, apply_fn).
+    """
+    validate(size, radius, boundary, measure, merge_gap)
+    dtype = check_dtype(dtype)
+    periodic = boundary == "periodic"
+    factor = _MEASURE_FACTOR[measure]
+    sites = jnp.arange(size)
+
+    def init_fn(key) -> MesoState:
+        key, sub = jax.random.split(key)
+        return MesoState(mu=jax.random.uniform(sub, (size,), dtype), key=key)
+
+    def apply_fn(mu, delta, fresh):
+        delta = jnp.asarray(delta, dtype)
+        onset = jnp.min(mu)
+        failed = (mu < onset + delta) | (sites == jnp.argmin(mu))
+        refresh = observables.dilate(failed, radius, periodic)
+        record = MesoRecord(
+            stress=onset + factor * delta,
+            n_failed=jnp.sum(failed, dtype=jnp.int32),
+            n_sb=observables.count_clusters(failed, periodic=periodic, merge_gap=merge_gap),
+        )
+        return jnp.where(refresh, fresh, mu), record
+
+    def step_fn(state: MesoState, delta):
+        key, sub = jax.random.split(state.key)
+        fresh = jax.random.uniform(sub, (size,), dtype)
+        mu, record = apply_fn(state.mu, delta, fresh)
+        return MesoState(mu=mu, key=key), record
+
+    return MesoModel(init_fn=init_fn, step_fn=step_fn, apply_fn=apply_fn)
+
+
+def simulate(key, delta, *, steps: int, burn_in: int = 0, size: int = 80, **model_kwargs):
+    """Run one lattice for `steps` steps and return the records after `burn_in`.
+
+    A convenience for exploring one system; sweeps use `jshear.sweep("meso", ...)`.
+
+    Returns:
+      MesoRecord of arrays `[steps - burn_in]`.
+    """
+    check_int("steps", steps, minimum=1)
+    check_int("burn_in", burn_in, minimum=0, maximum=steps - 1)
+    check_delta(delta)
+    model = lattice_model(size, **model_kwargs)
+
+    @jax.jit
+    def run(key, delta):
+        state = model.init_fn(key)
+        state, _ = jax.lax.scan(lambda s, _: (model.step_fn(s, delta)[0], None), state,
+                                length=burn_in) if burn_in else (state, None)
+        _, records = jax.lax.scan(lambda s, _: model.step_fn(s, delta), state,
+                                  length=steps - burn_in)
+        return records
+
+    return run(key, jnp.asarray(delta))
+
+
+def program(*, delta, seeds, L: int = 80, steps: int = 20000, burn_in: int = 2000,
+            r: int = 1, boundary: str = "open", measure: str = "mean", merge_gap: int = 0,
+            dtype: str = "float32", records=RECORDS, series=("stress",),
+            n_blocks: int = 20, chunk_blocks: int = 1, seed: int = 0):
+    """The mesoscopic model as a sweep program (see `jshear.sweep`).
+
+    Args:
+      delta: Delta values, the sweep axis (>= 0, finite).
+      seeds: number of seeds per Delta (>= 1) or a list of seed numbers.
+      L: lattice size (>= 3). steps: total steps per lattice, burn-in included.
+      burn_in: steps dropped before recording (0 <= burn_in < steps).
+      r, boundary, measure, merge_gap, dtype: see `lattice_model`.
+      records: which records to keep (block averages); a subset of
+        ("stress", "n_failed", "n_sb").
+      series: records whose full time series `[parameter, seed, step]` is stored too
+        (the stress series is needed for avalanche sizes). Memory: 4 bytes each.
+      n_blocks: time blocks for block averaging (and checkpoints: chunks are whole
+        blocks). chunk_blocks: blocks per chunk of work.
+      seed: base seed; member keys are fold_in(key(seed), seed number).
+    """
+    from jshear.driver import Program, check_seeds  # local: sweep imports the models
+
+    validate(L, r, boundary, measure, merge_gap)
+    deltas = check_delta(delta)
+    seed_list = check_seeds(seeds)
+    check_int("steps", steps, minimum=2)
+    check_int("burn_in", burn_in, minimum=0)
+    if steps <= burn_in:
+        raise ValueError(f"steps must be > burn_in, got steps={steps}, burn_in={burn_in}")
+    records = tuple(records)
+    for name in records:
+        check_choice("records", name, RECORDS)
+    series = tuple(series)
+    for name in series:
+        if name not in records:
+            raise ValueError(f"series {name!r} must also be in records {records}")
+    model = lattice_model(L, radius=r, boundary=boundary, measure=measure,
+                          merge_gap=merge_gap, dtype=dtype)
+
+    def init_fn(key, delta):
+        del delta
+        return model.init_fn(key)
+
+    def record_fn(state, delta):
+        state, rec = model.step_fn(state, delta)
+        return state, {name: getattr(rec, name) for name in records}
+
+    config = dict(L=L, steps=steps, burn_in=burn_in, r=r, boundary=boundary,
+                  measure=measure, merge_gap=merge_gap, dtype=str(np.dtype(dtype)),
+                  n_blocks=n_blocks, chunk_blocks=chunk_blocks, seed=seed)
+    return Program(
+        model="meso", param_name="delta", param_values=deltas, seeds=seed_list,
+        config=config, init_fn=init_fn, record_fn=record_fn,
+        steps_per_record=1, n_warmup_records=burn_in, n_records=steps - burn_in,
+        record_names=records, series_names=series, n_blocks=n_blocks,
+        chunk_blocks=chunk_blocks, base_seed=seed, time_per_record=1.0,
+        work_per_step=L, work_unit="site_updates", phases=("init", "burn_in", "run"),
+    )

@@ -1,0 +1,165 @@
+"""The result of a sweep: labelled arrays, means with errors, timing."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from jshear import observables
+
+
+class Result:
+    """What `jshear.sweep` and `jshear.load` return.
+
+    Attributes:
+      model: "meso" or "dem".
+      param_name: the sweep axis ("delta", "vw"); `param_values` its `[P]` values, also
+        reachable as `result.<param_name>` (e.g. `result.delta`).
+      seeds: `[S]` seed numbers.
+      params: dict of every parameter of the sweep.
+      data: dict name -> array: full series `[P, S, T, ...]` for the names stored as
+        series, and "time" `[T]` (model time at the end of each record interval).
+      blocks: dict name -> `[P, S, B, ...]` block sums; `block_count` `[B]`,
+        `block_start` `[B]` (time at each block's start).
+      timing: dict of wall seconds by phase ("compile_s", "<phase>_s", "io_s",
+        "total_s") and the work done ("<phase>_<unit>").
+      complete: False for a sweep stopped early (see `max_chunks`).
+    """
+
+    def __init__(self, *, model, param_name, param_values, seeds, params, data, blocks,
+                 block_count, block_start, timing, complete, chunks_done, time_per_record,
+                 n_recorded):
+        self.model = model
+        self.param_name = param_name
+        self.param_values = np.asarray(param_values)
+        self.seeds = np.asarray(seeds)
+        self.params = params
+        self.data = data
+        self.blocks = blocks
+        self.block_count = np.asarray(block_count)
+        self.block_start = np.asarray(block_start)
+        self.timing = timing
+        self.complete = complete
+        self.chunks_done = chunks_done
+        self.time_per_record = time_per_record
+        self.n_recorded = n_recorded
+
+    @classmethod
+    def from_h5(cls, f) -> "Result":
+        attrs = dict(f.attrs)
+        identity = json.loads(str(attrs["identity"]))
+        param_name = str(attrs["param_name"])
+        params = dict(identity["config"])
+        params[param_name] = identity["param_values"]
+        params["seeds"] = identity["seeds"]
+        data = {"time": f["time"][()]}
+        if "series" in f:
+            for name in f["series"]:
+                data[name] = f[f"series/{name}"][()]
+        blocks = {name: f[f"blocks/{name}"][()] for name in f["blocks"]
+                  if name not in ("count", "start_time")}
+        count = f["blocks/count"][()]
+        done_blocks = int(attrs["chunks_done"]) * int(params.get("chunk_blocks", 1))
+        n_recorded = int(count[:done_blocks].sum())
+        if not bool(attrs["complete"]):
+            count = count.copy()
+            count[done_blocks:] = 0
+        return cls(model=str(attrs["model"]), param_name=param_name,
+                   param_values=f[param_name][()], seeds=f["seeds"][()], params=params,
+                   data=data, blocks=blocks, block_count=count,
+                   block_start=f["blocks/start_time"][()],
+                   timing={k: (v.item() if isinstance(v, np.generic) else v)
+                           for k, v in f["timing"].attrs.items()},
+                   complete=bool(attrs["complete"]), chunks_done=int(attrs["chunks_done"]),
+                   time_per_record=float(attrs["time_per_record"]), n_recorded=n_recorded)
+
+    def __getattr__(self, name):
+        if name != "param_name" and name == self.__dict__.get("param_name"):
+            return self.param_values
+        raise AttributeError(name)
+
+    def __repr__(self):
+        names = sorted(self.blocks)
+        state = "complete" if self.complete else f"partial ({self.chunks_done} chunks)"
+        return (f"Result(model={self.model!r}, {self.param_name}={self.param_values.tolist()}, "
+                f"seeds={len(self.seeds)}, records={names}, {state})")
+
+    # -- statistics ------------------------------------------------------------------
+    def _check_name(self, name):
+        if name not in self.blocks:
+            raise ValueError(f"no record {name!r} in this result; it has {sorted(self.blocks)}")
+
+    def stats(self, name: str, discard: float = 0.0) -> dict:
+        """Mean and errors of a record over seeds and time (see
+        `observables.ensemble_mean_sem`), after discarding times <= `discard`.
+
+        Returns:
+          dict of arrays `[P, ...]`: "mean", "sem", "sem_ensemble", "sem_time".
+        """
+        self._check_name(name)
+        discard = float(discard)
+        if not np.isfinite(discard) or discard < 0:
+            raise ValueError(f"discard must be a finite time >= 0, got {discard}")
+        if discard <= self.block_start[0]:
+            return observables.ensemble_mean_sem(self.blocks[name], self.block_count)
+        if name in self.data:
+            keep = (self.data["time"] > discard) & (np.arange(len(self.data["time"])) < self.n_recorded)
+            series = self.data[name][:, :, keep]
+            if series.shape[2] == 0:
+                raise ValueError(f"discard={discard} leaves no recorded time "
+                                 f"(records end at t = {self.data['time'][self.n_recorded - 1]:.6g})")
+            n_blocks = min(len(self.block_count), series.shape[2])
+            edges = (np.arange(n_blocks + 1) * series.shape[2]) // n_blocks
+            sums = np.add.reduceat(series.astype(float), edges[:-1], axis=2)
+            return observables.ensemble_mean_sem(sums, np.diff(edges))
+        keep = self.block_start >= discard
+        if not np.any(keep & (self.block_count > 0)):
+            raise ValueError(f"discard={discard} leaves no whole time block of {name!r}; "
+                             f"block starts: {self.block_start.tolist()}")
+        return observables.ensemble_mean_sem(self.blocks[name][:, :, keep], self.block_count[keep])
+
+    def mean(self, name: str, discard: float = 0.0) -> np.ndarray:
+        """Mean of a record over seeds and time, `[P, ...]`."""
+        return self.stats(name, discard)["mean"]
+
+    def sem(self, name: str, discard: float = 0.0, kind: str = "combined") -> np.ndarray:
+        """Standard error of `mean(name)`, `[P, ...]`.
+
+        kind: "combined" (the larger of the two below), "ensemble" (seed scatter) or
+        "time" (block averaging within seeds).
+        """
+        keys = {"combined": "sem", "ensemble": "sem_ensemble", "time": "sem_time"}
+        if kind not in keys:
+            raise ValueError(f"kind must be one of {list(keys)}, got {kind!r}")
+        return self.stats(name, discard)[keys[kind]]
+
+    # -- avalanches ------------------------------------------------------------------
+    def avalanche_sizes(self, *, name: str = "stress", level=None, kind: str = "below",
+                        discard: float = 0.0) -> list:
+        """Avalanche sizes for each parameter value, pooled over seeds.
+
+        Args:
+          name: the series (must be stored as a series).
+          level: the level; None takes each member's own time-mean.
+          kind: "below", "above" or "both" (see `observables.avalanche_sizes`).
+          discard: drop times <= discard first.
+
+        Returns:
+          list of `P` float arrays of sizes in time units.
+        """
+        if name not in self.data:
+            raise ValueError(f"avalanche sizes need the full series of {name!r}; run the sweep "
+                             f"with series=[{name!r}, ...] (stored series: "
+                             f"{sorted(k for k in self.data if k != 'time')})")
+        keep = (self.data["time"] > discard) & (np.arange(len(self.data["time"])) < self.n_recorded)
+        out = []
+        for p in range(len(self.param_values)):
+            sizes = []
+            for s in range(len(self.seeds)):
+                series = np.asarray(self.data[name][p, s, keep], dtype=float)
+                lvl = series.mean() if level is None else float(level)
+                sizes.append(observables.avalanche_sizes(series, lvl, kind=kind,
+                                                         dt=self.time_per_record))
+            out.append(np.concatenate(sizes))
+        return out

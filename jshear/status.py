@@ -1,0 +1,44 @@
+"""Status codes carried in simulation state, and the error raised from them on the host.
+
+Inside jit a simulation cannot raise, so it ORs bits into an int32 `status` leaf of its
+state; after each chunk the sweep driver reads the statuses of all members and raises a
+`SimulationError` naming the member, the time and the cause.
+"""
+
+from __future__ import annotations
+
+OK = 0
+NON_FINITE = 1 << 0          # a position, velocity or force became NaN/inf
+EXCESS_OVERLAP = 1 << 1      # an overlap above the allowed fraction of a radius
+ESCAPED = 1 << 2             # a grain left the space between the walls
+NEIGHBOR_OVERFLOW = 1 << 3   # the neighbour list ran out of capacity
+CONTACT_OVERFLOW = 1 << 4    # the per-grain contact-history slots ran out
+
+_CAUSES = {
+    NON_FINITE: "non-finite value (NaN or inf) in the state",
+    EXCESS_OVERLAP: "overlap above the allowed threshold (time step too large or stiffness too low?)",
+    ESCAPED: "a grain escaped the walls",
+    NEIGHBOR_OVERFLOW: "neighbour-list overflow",
+    CONTACT_OVERFLOW: "contact-history capacity overflow",
+}
+
+
+def describe(code: int) -> str:
+    """Human-readable causes of a status bit mask."""
+    code = int(code)
+    causes = [text for bit, text in _CAUSES.items() if code & bit]
+    unknown = code & ~sum(_CAUSES)
+    if unknown:
+        causes.append(f"unknown status bits {unknown:#x}")
+    return "; ".join(causes) if causes else "ok"
+
+
+class SimulationError(RuntimeError):
+    """A simulation member hit numerical trouble; the message names member, time, cause."""
+
+    def __init__(self, message: str, *, code: int = 0, member: dict | None = None,
+                 time: float | None = None):
+        super().__init__(message)
+        self.code = code
+        self.member = member or {}
+        self.time = time
