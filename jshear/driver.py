@@ -187,7 +187,7 @@ def run_program(program: Program, *, out=None, progress: bool = True, resume: bo
 
 
 def _drive(program: Program, store, *, progress, max_chunks, dtype):
-    from tqdm.auto import tqdm
+    from tqdm import tqdm
 
     init_phase, warm_phase, run_phase = program.phases
     unit = program.work_unit

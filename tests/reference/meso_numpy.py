@@ -47,9 +47,7 @@ def step(mu, delta, fresh, *, r=1, periodic=False, merge_gap=0, measure="mean"):
     """One step for all members. mu, fresh: [M, L]; delta: [M]."""
     delta = np.asarray(delta, dtype=mu.dtype)
     onset = mu.min(axis=1)
-    weakest = np.zeros_like(mu, dtype=bool)
-    weakest[np.arange(mu.shape[0]), mu.argmin(axis=1)] = True
-    failed = (mu < (onset + delta)[:, None]) | weakest
+    failed = (mu < (onset + delta)[:, None]) | (mu == onset[:, None])  # ties at the minimum all fail
     refresh = refresh_mask(failed, r, periodic)
     stress = onset + mu.dtype.type(FACTOR[measure]) * delta
     return (np.where(refresh, fresh, mu), stress, failed.sum(axis=1),
