@@ -36,14 +36,19 @@ from jshear.result import Result
 class Program:
     """What the sweep driver needs from a model (built by e.g. `jshear.meso.program`).
 
+    The functions work on the whole batch of M members (member m = parameter m // S,
+    seed m % S); a model written for one system gets them from `batched_fns`.
+
     Attributes:
       model: model name ("meso", "dem").
       param_name: name of the sweep axis ("delta", "vw").
       param_values: `[P]` values of the sweep axis.
       seeds: the S seed numbers.
       config: static configuration, JSON-serialisable; stored as HDF5 attributes.
-      init_fn: `(key, param) -> state` for one member (preparation included).
-      record_fn: `(state, param) -> (state, {name: array})`, one record interval.
+      init_fn: `(keys [M, 2], params [M], timing: dict) -> carry`; may compile and
+        time itself (adding to timing["compile_s"] and timing["<init phase>_s"]).
+      record_fn: `(carry, params) -> (carry, {name: [M, ...]})`, one record interval;
+        traceable (the driver scans and compiles it).
       steps_per_record: model steps per record interval (for the work count).
       n_warmup_records: record intervals run before recording (burn-in).
       n_records: record intervals recorded.
@@ -55,8 +60,12 @@ class Program:
       work_per_step: work per member per step (sites, grains).
       work_unit: its name, e.g. "site_updates", "particle_steps".
       phases: names of the (init, warm-up, run) phases in `Result.timing`.
-      status_fn: optional `state -> int32` status bit mask of one member.
-      time_fn: optional `state -> float` model time of one member (for error messages).
+      status_fn: optional `carry -> [M] int32` status bit masks (traceable).
+      time_fn: optional `carry -> [M]` model time (for error messages).
+      save_fn: `carry -> pytree of arrays` to checkpoint (default: the carry).
+      load_fn: `list of arrays -> carry`, the inverse of save_fn's leaves.
+      grow_fn: optional `carry -> carry` with more neighbour capacity; the driver calls
+        it on a NEIGHBOR_OVERFLOW status and reruns the chunk.
       init_work: work done by `init_fn` per member, in `work_unit`s.
     """
 
@@ -81,7 +90,11 @@ class Program:
     phases: tuple = ("init", "warmup", "run")
     status_fn: Callable | None = None
     time_fn: Callable | None = None
+    save_fn: Callable | None = None
+    load_fn: Callable | None = None
+    grow_fn: Callable | None = None
     init_work: int = 0
+    config_record_specs: dict = dataclasses.field(default_factory=dict)
 
     @property
     def n_members(self) -> int:
@@ -112,11 +125,42 @@ class Program:
         start = np.arange(self.n_blocks) * self.block_len
         return np.clip(self.n_records - start, 0, self.block_len)
 
+    def record_specs(self, dtype) -> dict:
+        """{name: (per-member shape, dtype)} of the records."""
+        return {name: (tuple(shape), np.dtype(dt))
+                for name, (shape, dt) in self.config_record_specs.items()}
+
     def identity(self) -> dict:
         """Everything that defines the results: a resumed sweep must match it."""
         return dict(model=self.model, param_name=self.param_name,
                     param_values=[float(v) for v in self.param_values],
                     seeds=[int(s) for s in self.seeds], config=self.config)
+
+
+def batched_fns(init_one, record_one, status_one=None, time_one=None):
+    """Batched Program functions from single-member ones, by jax.vmap.
+
+    Returns:
+      dict with init_fn, record_fn, status_fn, time_fn, load_fn for `Program(**...)`.
+    """
+    init_v = jax.jit(jax.vmap(init_one))
+
+    def init_fn(keys, params, timing):
+        tc = time.perf_counter()
+        compiled = init_v.lower(keys, params).compile()
+        timing["compile_s"] = timing.get("compile_s", 0.0) + time.perf_counter() - tc
+        return compiled(keys, params)
+
+    shapes = {}
+
+    def load_fn(leaves, keys, params):
+        if "tree" not in shapes:
+            shapes["tree"] = jax.tree_util.tree_structure(jax.eval_shape(init_v, keys, params))
+        return jax.tree_util.tree_unflatten(shapes["tree"], [jnp.asarray(x) for x in leaves])
+
+    return dict(init_fn=init_fn, record_fn=jax.vmap(record_one),
+                status_fn=None if status_one is None else jax.vmap(status_one),
+                time_fn=None if time_one is None else jax.vmap(time_one), load_fn=load_fn)
 
 
 def check_seeds(seeds) -> tuple:
@@ -175,10 +219,7 @@ def run_program(program: Program, *, out=None, progress: bool = True, resume: bo
     if max_chunks is not None:
         check_int("max_chunks", max_chunks, minimum=1)
     dtype = param_dtype or jnp.dtype(program.config.get("dtype", "float32"))
-    specs = jax.eval_shape(
-        lambda k, p: program.record_fn(program.init_fn(k, p), p)[1],
-        member_keys(program)[0], member_params(program, dtype)[0])
-    record_specs = {name: (tuple(spec.shape), np.dtype(spec.dtype)) for name, spec in specs.items()}
+    record_specs = program.record_specs(dtype)
     with jio.SweepStore.open(out, program, record_specs, resume=resume,
                              overwrite=overwrite) as store:
         if not store.complete:
@@ -192,46 +233,60 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
     init_phase, warm_phase, run_phase = program.phases
     unit = program.work_unit
     clock = _Clock(store.timing)
+    keys = member_keys(program)
     params = member_params(program, dtype)
     M = program.n_members
     P, S = len(program.param_values), len(program.seeds)
-
-    t0 = time.perf_counter()
-    init_batched = jax.jit(jax.vmap(program.init_fn))
-    state_shape = jax.eval_shape(init_batched, member_keys(program), params)
     chunk_len = program.chunk_len
+    work_per_record = program.steps_per_record * program.work_per_step * M
+    t0 = time.perf_counter()
 
-    def advance_one(state, param, n_active):
-        return _masked_scan(program.record_fn, state, param, n_active, chunk_len)
+    def advance(carry, params, n_active):
+        carry, records = _masked_scan(program.record_fn, carry, params, n_active, chunk_len)
+        return carry, records
 
-    def warm_one(state, param, n_active):
-        drop = lambda s, p: (program.record_fn(s, p)[0], None)  # records unused: XLA drops them
-        return _masked_scan(drop, state, param, n_active, chunk_len)[0]
+    def warm(carry, params, n_active):
+        drop = lambda c, p: (program.record_fn(c, p)[0], None)  # records unused: XLA drops them
+        return _masked_scan(drop, carry, params, n_active, chunk_len)[0]
 
-    in_axes = (0, 0, None)
     compiled = {}
 
     def compiled_fn(name, fn, *args):
         if name not in compiled:
             tc = time.perf_counter()
-            compiled[name] = jax.jit(jax.vmap(fn, in_axes=in_axes)).lower(*args).compile()
+            compiled[name] = jax.jit(fn).lower(*args).compile()
             clock.add("compile_s", time.perf_counter() - tc)
         return compiled[name]
 
-    n_active_arg = jnp.int32(chunk_len)
+    def run_chunk(name, fn, carry, n_active, where):
+        """Run one chunk; on neighbour overflow grow the capacity and rerun it."""
+        for _ in range(8):
+            out = compiled_fn(name, fn, carry, params, jnp.int32(chunk_len))(
+                carry, params, jnp.int32(n_active))
+            out = jax.block_until_ready(out)
+            new_carry = out[0] if isinstance(out, tuple) else out
+            if program.grow_fn is None or program.status_fn is None:
+                return out
+            codes = np.asarray(program.status_fn(new_carry))
+            if not np.any(codes & jstatus.NEIGHBOR_OVERFLOW):
+                return out
+            carry = program.grow_fn(carry)
+            compiled.clear()  # shapes changed: recompile
+        return out
+
     if store.state is None:
-        keys = member_keys(program)
-        tc = time.perf_counter()
-        init_c = init_batched.lower(keys, params).compile()
-        clock.add("compile_s", time.perf_counter() - tc)
-        ti = time.perf_counter()
-        state = jax.block_until_ready(init_c(keys, params))
-        clock.add(f"{init_phase}_s", time.perf_counter() - ti)
-        clock.timing[f"{init_phase}_{unit}"] = clock.timing.get(f"{init_phase}_{unit}", 0) + program.init_work * M
-        _check_status(program, state, params, "after initialisation")
+        ti, compile_before = time.perf_counter(), clock.timing.get("compile_s", 0.0)
+        carry = jax.block_until_ready(program.init_fn(keys, params, clock.timing))
+        compile_during = clock.timing.get("compile_s", 0.0) - compile_before
+        clock.add(f"{init_phase}_s", time.perf_counter() - ti - compile_during)
+        clock.timing[f"{init_phase}_{unit}"] = (clock.timing.get(f"{init_phase}_{unit}", 0)
+                                                + program.init_work * M)
+        _check_status(program, carry, "after initialisation")
+        tw = time.perf_counter()
+        store.commit_init(_saved(program, carry))
+        clock.add("io_s", time.perf_counter() - tw)
     else:
-        state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(state_shape),
-                                             [jnp.asarray(x) for x in store.state])
+        carry = program.load_fn(store.state, keys, params)
 
     total = program.n_warmup_chunks + program.n_chunks
     done = store.warmup_chunks_done + store.chunks_done
@@ -244,15 +299,14 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
                 return
             k = store.warmup_chunks_done
             n_active = min(chunk_len, program.n_warmup_records - k * chunk_len)
-            fn = compiled_fn("warmup", warm_one, state, params, n_active_arg)
             tr = time.perf_counter()
-            state = jax.block_until_ready(fn(state, params, jnp.int32(n_active)))
+            carry = run_chunk("warmup", warm, carry, n_active, k)
             clock.add(f"{warm_phase}_s", time.perf_counter() - tr)
             clock.timing[f"{warm_phase}_{unit}"] = (clock.timing.get(f"{warm_phase}_{unit}", 0)
-                                                    + n_active * program.steps_per_record * program.work_per_step * M)
-            _check_status(program, state, params, f"in warm-up chunk {k}")
+                                                    + n_active * work_per_record)
+            _check_status(program, carry, f"in warm-up chunk {k}")
             tw = time.perf_counter()
-            store.commit_warmup(k + 1, state)
+            store.commit_warmup(k + 1, _saved(program, carry))
             clock.add("io_s", time.perf_counter() - tw)
             ran += 1
             bar.update(1)
@@ -263,15 +317,14 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
             k = store.chunks_done
             r0 = k * chunk_len
             n_active = int(min(chunk_len, program.n_records - r0))
-            fn = compiled_fn("run", advance_one, state, params, n_active_arg)
             tr = time.perf_counter()
-            state, records = fn(state, params, jnp.int32(n_active))
-            state = jax.block_until_ready(state)
-            records = jax.device_get(records)
+            carry, records = run_chunk("run", advance, carry, n_active, k)
+            records = {name: np.moveaxis(np.asarray(rec), 0, 1)  # [M, chunk_len, ...]
+                       for name, rec in jax.device_get(records).items()}
             clock.add(f"{run_phase}_s", time.perf_counter() - tr)
             clock.timing[f"{run_phase}_{unit}"] = (clock.timing.get(f"{run_phase}_{unit}", 0)
-                                                   + n_active * program.steps_per_record * program.work_per_step * M)
-            _check_status(program, state, params, f"in chunk {k}")
+                                                   + n_active * work_per_record)
+            _check_status(program, carry, f"in chunk {k}")
             _check_records(program, records, n_active, r0)
 
             tw = time.perf_counter()
@@ -279,17 +332,15 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
             nb = min(program.chunk_blocks, program.n_blocks - b0)
             block_sums, series = {}, {}
             for name in program.record_names:
-                rec = np.asarray(records[name])  # [M, chunk_len, ...]
-                rec = rec.reshape((P, S) + rec.shape[1:])
-                valid = np.zeros(rec.shape[2], dtype=bool)
-                valid[:n_active] = True
+                rec = records[name].reshape((P, S) + records[name].shape[1:])
+                valid = np.arange(rec.shape[2]) < n_active
                 masked = np.where(valid.reshape((1, 1, -1) + (1,) * (rec.ndim - 3)), rec, 0)
                 blocks = masked.reshape((P, S, program.chunk_blocks, program.block_len) + rec.shape[3:])
                 block_sums[name] = blocks.sum(axis=3, dtype=float)[:, :, :nb]
                 if name in program.series_names:
                     series[name] = rec[:, :, :n_active]
             store.write_chunk(k, b0, block_sums, r0, series)
-            store.commit_chunk(k + 1, state)
+            store.commit_chunk(k + 1, _saved(program, carry))
             clock.add("io_s", time.perf_counter() - tw)
             ran += 1
             bar.update(1)
@@ -300,16 +351,20 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
         store.save_timing()
 
 
+def _saved(program: Program, carry):
+    return carry if program.save_fn is None else program.save_fn(carry)
+
+
 def _member(program: Program, m: int) -> dict:
     S = len(program.seeds)
     return {program.param_name: float(program.param_values[m // S]),
             "seed": int(program.seeds[m % S])}
 
 
-def _check_status(program: Program, state, params, where: str):
+def _check_status(program: Program, carry, where: str):
     if program.status_fn is None:
         return
-    codes = np.asarray(jax.vmap(program.status_fn)(state))
+    codes = np.asarray(program.status_fn(carry))
     bad = np.flatnonzero(codes)
     if bad.size == 0:
         return
@@ -317,7 +372,7 @@ def _check_status(program: Program, state, params, where: str):
     member = _member(program, m)
     t = None
     if program.time_fn is not None:
-        t = float(np.asarray(jax.vmap(program.time_fn)(state))[m])
+        t = float(np.asarray(program.time_fn(carry))[m])
     when = f" at t = {t:.6g}" if t is not None else ""
     others = f" ({bad.size - 1} other members also failed)" if bad.size > 1 else ""
     raise jstatus.SimulationError(

@@ -164,6 +164,11 @@ class SweepStore:
             del self.f["checkpoint"]
         self.f.move("checkpoint_new", "checkpoint")
 
+    def commit_init(self, state):
+        """Checkpoint the initial (prepared) state, before any chunk."""
+        self._write_checkpoint(state)
+        self.save_timing()
+
     def commit_warmup(self, done: int, state):
         self._write_checkpoint(state)
         self.f.attrs["warmup_chunks_done"] = done

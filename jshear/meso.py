@@ -210,7 +210,7 @@ def program(*, delta, seeds, L: int = 80, steps: int = 20000, burn_in: int = 200
         blocks). chunk_blocks: blocks per chunk of work.
       seed: base seed; member keys are fold_in(key(seed), seed number).
     """
-    from jshear.driver import Program, check_seeds  # local: sweep imports the models
+    from jshear.driver import Program, batched_fns, check_seeds  # local: sweep imports the models
 
     validate(L, r, boundary, measure, merge_gap)
     deltas = check_delta(delta)
@@ -229,11 +229,11 @@ def program(*, delta, seeds, L: int = 80, steps: int = 20000, burn_in: int = 200
     model = lattice_model(L, radius=r, boundary=boundary, measure=measure,
                           merge_gap=merge_gap, dtype=dtype, rng=rng)
 
-    def init_fn(key, delta):
+    def init_one(key, delta):
         del delta
         return model.init_fn(key)
 
-    def record_fn(state, delta):
+    def record_one(state, delta):
         state, rec = model.step_fn(state, delta)
         return state, {name: getattr(rec, name) for name in records}
 
@@ -242,9 +242,11 @@ def program(*, delta, seeds, L: int = 80, steps: int = 20000, burn_in: int = 200
                   n_blocks=n_blocks, chunk_blocks=chunk_blocks, seed=seed)
     return Program(
         model="meso", param_name="delta", param_values=deltas, seeds=seed_list,
-        config=config, init_fn=init_fn, record_fn=record_fn,
+        config=config, **batched_fns(init_one, record_one),
         steps_per_record=1, n_warmup_records=burn_in, n_records=steps - burn_in,
         record_names=records, series_names=series, n_blocks=n_blocks,
         chunk_blocks=chunk_blocks, base_seed=seed, time_per_record=1.0,
         work_per_step=L, work_unit="site_updates", phases=("init", "burn_in", "run"),
+        config_record_specs={name: ((), np.dtype(dtype) if name == "stress" else np.int32)
+                             for name in records},
     )

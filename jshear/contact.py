@@ -1,0 +1,177 @@
+"""Hookean contact with Cundall-Strack friction and history, as LAMMPS `gran/hooke/history`.
+
+For one pair of discs i, j (2D, plane x-z, angular velocities as scalars about the
+normal of the plane), with r_ij = x_i - x_j, r = |r_ij|, n = r_ij / r, overlap
+delta = R_i + R_j - r > 0, relative velocity v_r = v_i - v_j, and
+m_eff = m_i m_j / (m_i + m_j) (m_i alone when j is a wall grain):
+
+    normal:      F_n = (k_n delta - m_eff gamma_n (v_r . n)) n,
+                 clipped to 0 where it would attract (`limit_damping`)
+    sliding:     v_t = v_r - (v_r . n) n - (R_i omega_i + R_j omega_j) perp(n),
+                 perp(n) = (-n_z, n_x)
+    history:     xi <- xi + v_t dt, then its normal component removed
+    tangential:  F_t = -(k_t xi + m_eff gamma_t v_t)
+    Coulomb:     if |F_t| > mu |F_n|:  xi <- (mu|F_n|/|F_t|)(xi + m_eff gamma_t v_t / k_t)
+                                              - m_eff gamma_t v_t / k_t,
+                                       F_t <- F_t mu|F_n|/|F_t|
+    torque:      tau_i = -R_i (n x F_t),   n x F = n_x F_z - n_z F_x
+
+The history xi is stored per contact and reset to 0 when the pair separates (delta <= 0).
+This is the order of operations of LAMMPS's pair_gran_hooke_history, so that a jshear run
+and a LAMMPS run with `pair_style gran/hooke/history kn kt gamma_n gamma_t mu 1
+limit_damping` agree to rounding.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+
+class ContactLaw(NamedTuple):
+    """Contact parameters (units: k force/length, gamma 1/time, like LAMMPS).
+
+    Attributes:
+      kn: normal stiffness k_n.
+      kt: tangential stiffness k_t.
+      gamma_n: normal damping gamma_n (the dashpot force is m_eff gamma_n v_n).
+      gamma_t: tangential damping gamma_t.
+      mu: Coulomb friction coefficient.
+      limit_damping: clip an attractive normal force to 0.
+    """
+
+    kn: float
+    kt: float
+    gamma_n: float
+    gamma_t: float
+    mu: float
+    limit_damping: bool = True
+
+
+def _clamped_collision(gamma: float, omega0: float):
+    """Restitution and duration of a head-on collision with the force clipped at 0.
+
+    The overlap follows the damped oscillator x'' + gamma x' + omega0^2 x = 0 until the
+    force k x + m gamma x' reaches 0 at t*; then the grains fly apart at constant speed
+    until the overlap closes.
+    """
+    wd = math.sqrt(omega0**2 - gamma**2 / 4)
+    phase = math.pi - math.atan2(gamma * wd, omega0**2 - gamma**2 / 2)
+    t_star = phase / wd
+    decay = math.exp(-gamma * t_star / 2)
+    x = decay * math.sin(wd * t_star) / wd                       # per unit impact speed
+    v = decay * (math.cos(wd * t_star) - gamma / (2 * wd) * math.sin(wd * t_star))
+    return -v, t_star + x / -v
+
+
+def collision(kn: float, meff: float, restitution: float, limit_damping: bool = True):
+    """The normal damping gamma_n that gives `restitution` for a pair of effective mass
+    `meff`, and the duration of that collision t_c.
+
+    Without limit_damping: e = exp(-gamma_n t_c / 2), t_c = pi / omega_d,
+    omega_d = sqrt(kn/meff - gamma_n^2/4). With it, the attractive end of the contact is
+    cut and gamma_n is found by bisection on the exact clipped solution.
+
+    Returns:
+      (gamma_n, t_c)
+    """
+    omega0 = math.sqrt(kn / meff)
+    if restitution == 1.0:
+        return 0.0, math.pi / omega0
+    log_e = math.log(restitution)
+    if not limit_damping:
+        gamma = -2 * log_e * omega0 / math.sqrt(math.pi**2 + log_e**2)
+        return gamma, math.pi / math.sqrt(omega0**2 - gamma**2 / 4)
+    lo, hi = 0.0, math.sqrt(2.0) * omega0 * (1 - 1e-12)
+    if _clamped_collision(hi, omega0)[0] > restitution:
+        e_min = _clamped_collision(hi, omega0)[0]
+        raise ValueError(f"restitution must be in [{e_min:.3g}, 1] with limit_damping "
+                         f"(a Hookean dashpot can't dissipate more), got {restitution}")
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if _clamped_collision(mid, omega0)[0] > restitution:
+            lo = mid
+        else:
+            hi = mid
+    gamma = 0.5 * (lo + hi)
+    return gamma, _clamped_collision(gamma, omega0)[1]
+
+
+def _cross(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def pair_force(law: ContactLaw, dr, dv, omega_i, omega_j, radius_i, radius_j, meff, xi,
+               dt, touching_mask=None):
+    """Contact force on i from j, new history and torque on i, for arrays of pairs.
+
+    Args:
+      law: ContactLaw.
+      dr: `[..., 2]` x_i - x_j (minimum image).
+      dv: `[..., 2]` v_i - v_j.
+      omega_i, omega_j, radius_i, radius_j, meff: `[...]`.
+      xi: `[..., 2]` stored tangential displacement of the pair (from i's side).
+      dt: time step.
+      touching_mask: optional `[...]` bool, pairs that may interact (padding slots False).
+
+    Returns:
+      (force `[..., 2]` on i, xi `[..., 2]` updated, torque `[...]` on i, overlap `[...]`,
+       normal force magnitude `[...]`). Non-touching pairs give exactly zero force and
+      a reset history.
+    """
+    rsq = jnp.sum(dr * dr, axis=-1)
+    radsum = radius_i + radius_j
+    touching = rsq < radsum * radsum
+    if touching_mask is not None:
+        touching = touching & touching_mask
+    rsq_safe = jnp.where(touching, rsq, 1.0)  # double-where: no NaN from far/padding pairs
+    r = jnp.sqrt(rsq_safe)
+    rinv = 1.0 / r
+    rsqinv = 1.0 / rsq_safe
+
+    vnnr = jnp.sum(dv * dr, axis=-1)
+    vn = dr * (vnnr * rsqinv)[..., None]
+    vt = dv - vn
+    wr = (radius_i * omega_i + radius_j * omega_j) * rinv
+    # LAMMPS: vtr = vt - (omega_hat x del) * wr, in 2D (x, z) -> (-del_z, del_x) * wr
+    vtr = vt - jnp.stack([-dr[..., 1] * wr, dr[..., 0] * wr], axis=-1)
+
+    damp = meff * law.gamma_n * vnnr * rsqinv
+    ccel = law.kn * (radsum - r) * rinv - damp
+    if law.limit_damping:
+        ccel = jnp.maximum(ccel, 0.0)
+
+    xi = xi + vtr * dt
+    shrmag = jnp.sqrt(jnp.sum(xi * xi, axis=-1))
+    rsht = jnp.sum(xi * dr, axis=-1) * rsqinv
+    xi = xi - rsht[..., None] * dr
+
+    damp_t = (meff * law.gamma_t)[..., None] * vtr
+    fs = -(law.kt * xi + damp_t)
+    fs_mag = jnp.sqrt(jnp.sum(fs * fs, axis=-1))
+    fn_cap = law.mu * jnp.abs(ccel * r)
+    slide = fs_mag > fn_cap
+    scale = jnp.where(slide, fn_cap / jnp.where(slide, fs_mag, 1.0), 1.0)
+    xi_slide = scale[..., None] * (xi + damp_t / law.kt) - damp_t / law.kt
+    can_rescale = slide & (shrmag != 0.0)
+    xi = jnp.where(can_rescale[..., None], xi_slide, xi)
+    fs = jnp.where(slide[..., None], jnp.where(can_rescale[..., None], fs * scale[..., None], 0.0), fs)
+
+    force = dr * ccel[..., None] + fs
+    torque = -radius_i * _cross(dr, fs) * rinv
+    zero = jnp.zeros_like(force)
+    force = jnp.where(touching[..., None], force, zero)
+    xi = jnp.where(touching[..., None], xi, zero)
+    torque = jnp.where(touching, torque, 0.0)
+    overlap = jnp.where(touching, radsum - r, 0.0)
+    fn = jnp.where(touching, ccel * r, 0.0)
+    return force, xi, torque, overlap, fn
+
+
+def mean_pair(polydispersity: float, density: float = 1.0, diameter: float = 1.0):
+    """Mass of the mean grain (a disc of the mean diameter) and m_eff of a mean pair."""
+    mass = density * np.pi * (diameter / 2) ** 2
+    return mass, mass / 2
