@@ -39,6 +39,8 @@ def _version() -> str:
 
 def _attr_value(value):
     if isinstance(value, (list, tuple)):
+        if all(isinstance(v, str) for v in value):
+            return np.asarray(value, dtype=h5py.string_dtype())
         return np.asarray(value)
     if value is None:
         return "None"

@@ -239,7 +239,8 @@ def program(*, delta, seeds, L: int = 80, steps: int = 20000, burn_in: int = 200
 
     config = dict(L=L, steps=steps, burn_in=burn_in, r=r, boundary=boundary,
                   measure=measure, merge_gap=merge_gap, dtype=str(np.dtype(dtype)), rng=rng,
-                  n_blocks=n_blocks, chunk_blocks=chunk_blocks, seed=seed)
+                  n_blocks=n_blocks, chunk_blocks=chunk_blocks, seed=seed,
+                  records=list(records), series=list(series))
     return Program(
         model="meso", param_name="delta", param_values=deltas, seeds=seed_list,
         config=config, **batched_fns(init_one, record_one),

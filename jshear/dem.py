@@ -1,0 +1,682 @@
+"""2D DEM plane shear between rough walls (paper section 2, SPEC "DEM scene").
+
+Bulk discs (diameters uniform in [1 - p, 1 + p], p = `polydispersity`) between two rough
+walls made of one row of glued grains of diameter `wall_grain_diameter` at random x,
+periodic in x (length `lx`). The bottom wall moves at +v_w in x and is fixed in z; the
+top wall moves at -v_w in x and is one rigid body in z under the grains' force and the
+external load -pressure * lx. Contacts (grain-grain and grain-wall grain) follow
+`jshear.contact` (LAMMPS gran/hooke/history with limit_damping). Velocity Verlet as
+LAMMPS's nve/sphere (discs: I = m r^2 / 2).
+
+Layers:
+* `system(config)` builds the pure functions of one system (`kick_drift`, `force_kick`,
+  `positions`, `status`) and the batch-level step `batched_step`, which takes the
+  neighbour-list rebuild decision once for the whole batch, outside vmap (under vmap
+  jax-md's per-member "rebuild if moved" would become "rebuild every step").
+* `scene(config)` places one seed's grains (random sequential deposition) and walls.
+* `program(...)` is the sweep program: preparation (deposition, compression by the top
+  wall at the pressure, relaxation), then shear, recorded every `sample_every`.
+
+Neighbour list: jax-md `partition.neighbor_list` (Dense, cell list) over bulk and wall
+grains with cutoff 2 r_max + skin. Each bulk grain's neighbour row is kept sorted by
+partner id, and the tangential history xi `[n, max_neighbors, 2]` is aligned with it;
+at a rebuild the history moves to the new slots by partner id. Sorted rows make the force
+sums independent of when rebuilds happen, so a run is the same whether the list is
+rebuilt every step or rarely, alone or batched.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax_md import dataclasses, partition, space
+
+from jshear import status as jstatus
+from jshear._checks import check_dtype, check_float, check_int
+from jshear.contact import ContactLaw, collision, pair_force
+
+_PEC = partition.PartitionErrorCode
+_NBR_OVERFLOW_BITS = int(_PEC.NEIGHBOR_LIST_OVERFLOW) | int(_PEC.CELL_LIST_OVERFLOW)
+
+RECORDS = ("stress", "stress_top", "stress_bottom", "normal_stress", "ekin", "ekin_rot",
+           "gap")
+
+
+@dataclasses.dataclass
+class DemState:
+    """State of one system. Bulk grains come first in every particle index; wall grains
+    (bottom, then top) follow, as `n + i` and `n + n_wall + i`.
+
+    Attributes:
+      pos: `[n, 2]` positions (x periodic in [0, lx), z).
+      vel: `[n, 2]` velocities.
+      omega: `[n]` angular velocities (about the normal of the x-z plane).
+      force: `[n, 2]` contact forces of the last step. torque: `[n]`.
+      radius, mass, inertia: `[n]`.
+      wall_x0: `[2, n_wall]` x of the bottom and top wall grains at zero wall offset.
+      wall_offset: `[2]` x displacement of the bottom and top walls.
+      top_z, top_vz: height and z velocity of the top wall's grain centre line.
+      wall_force: `[2, 2]` force of the grains on the bottom and top walls (last step).
+      partner: `[n, max_neighbors]` int32 neighbour ids, sorted (padding = n_total).
+      xi: `[n, max_neighbors, 2]` tangential history of each neighbour slot.
+      time: model time. status: int32 bit mask (`jshear.status`).
+    """
+
+    pos: jax.Array
+    vel: jax.Array
+    omega: jax.Array
+    force: jax.Array
+    torque: jax.Array
+    radius: jax.Array
+    mass: jax.Array
+    inertia: jax.Array
+    wall_x0: jax.Array
+    wall_offset: jax.Array
+    top_z: jax.Array
+    top_vz: jax.Array
+    wall_force: jax.Array
+    partner: jax.Array
+    xi: jax.Array
+    time: jax.Array
+    status: jax.Array
+
+
+class SystemConfig(NamedTuple):
+    """Static configuration of a system (everything that fixes shapes or the law).
+
+    Attributes:
+      n_grains: bulk grains n. n_wall: grains per wall (0: no walls, free grains).
+      lx: periodic length in x. box_z: height of the (z-periodic, never reached) box.
+      law: ContactLaw. dt: time step. pressure: load on the top wall (per length).
+      wall_mass: mass of the top wall. wall_radius: radius of the wall grains.
+      z_bottom: z of the bottom wall grains' centres.
+      skin: neighbour-list skin; rebuild when any particle moved more than skin/2.
+      max_neighbors: neighbour slots per grain. max_overlap: overlap (in d) flagged as
+      excessive. dtype: float dtype.
+    """
+
+    n_grains: int
+    n_wall: int
+    lx: float
+    box_z: float
+    law: ContactLaw
+    dt: float
+    pressure: float = 1.0
+    wall_mass: float = 1.0
+    wall_radius: float = 0.7
+    z_bottom: float = 3.0
+    skin: float = 0.3
+    max_neighbors: int = 16
+    max_overlap: float = 0.2
+    max_radius: float = 0.6
+    dtype: str = "float64"
+
+
+class System(NamedTuple):
+    """The functions of one system (see `system`)."""
+
+    kick_drift: callable
+    force_kick: callable
+    positions: callable
+    status: callable
+    batched_step: callable
+    allocate: callable
+    rebuild: callable
+    displacement: callable
+
+
+def _remap_history(old_partner, old_xi, new_partner, n_total):
+    """Move each slot's history to the slot of the same partner in the new row."""
+    match = (new_partner[:, :, None] == old_partner[:, None, :]) & (new_partner < n_total)[:, :, None]
+    return jnp.sum(jnp.where(match[..., None], old_xi[:, None, :, :], 0.0), axis=2)
+
+
+def system(cfg: SystemConfig) -> System:
+    """Build the functions of one DEM system (and its batch-level step).
+
+    Returns:
+      System with
+        kick_drift(state, vw, drag) -> state: half kick with the last forces, drift,
+          walls moved (bottom +vw, top -vw in x; top in z by its velocity);
+        force_kick(state, vw, drag) -> (state, obs): contact forces at the new positions
+          (velocities at the half step, as LAMMPS), second half kick, status;
+        positions(state) -> `[n_total, 2]` bulk and wall grain positions;
+        status(state) -> int32;
+        batched_step((states, nbrs), vw `[M]`, drag) -> ((states, nbrs), obs);
+        allocate(states) -> batched jax-md NeighborList (host side);
+        rebuild(states, nbrs) -> (states, nbrs), rows sorted and history remapped.
+    """
+    dtype = jnp.dtype(cfg.dtype)
+    n, nw = cfg.n_grains, cfg.n_wall
+    n_total = n + 2 * nw
+    dt, law = cfg.dt, cfg.law
+    box = np.array([cfg.lx, cfg.box_z], dtype=np.float64)
+    displacement, shift = space.periodic(box)
+    pair_disp = jax.vmap(jax.vmap(displacement, (None, 0)), (0, 0))
+    cutoff = float(2 * max(cfg.max_radius, cfg.wall_radius if nw else 0.0) + cfg.skin)
+    neighbor_fn = partition.neighbor_list(displacement, box, cutoff, dr_threshold=0.0,
+                                          capacity_multiplier=1.0,
+                                          format=partition.NeighborListFormat.Dense)
+
+    def wall_velocity(state, vw):
+        vb = jnp.stack([jnp.full((nw,), vw, dtype), jnp.zeros((nw,), dtype)], axis=-1)
+        vt = jnp.stack([jnp.full((nw,), -vw, dtype), jnp.full((nw,), state.top_vz, dtype)], axis=-1)
+        return jnp.concatenate([vb, vt])
+
+    def positions(state):
+        if nw == 0:
+            return state.pos
+        xb = jnp.mod(state.wall_x0[0] + state.wall_offset[0], cfg.lx)
+        xt = jnp.mod(state.wall_x0[1] + state.wall_offset[1], cfg.lx)
+        zb = jnp.full((nw,), cfg.z_bottom, dtype)
+        zt = jnp.full((nw,), state.top_z, dtype)
+        walls = jnp.concatenate([jnp.stack([xb, zb], -1), jnp.stack([xt, zt], -1)])
+        return jnp.concatenate([state.pos, walls])
+
+    def top_accel(state, drag):
+        f = state.wall_force[1, 1] - cfg.pressure * cfg.lx - cfg.wall_mass * drag * state.top_vz
+        return f / cfg.wall_mass
+
+    def kick_drift(state, vw, drag):
+        vel = state.vel + (0.5 * dt) * state.force / state.mass[:, None]
+        omega = state.omega + (0.5 * dt) * state.torque / state.inertia
+        pos = shift(state.pos, dt * vel)
+        top_vz = state.top_vz + 0.5 * dt * top_accel(state, drag) if nw else state.top_vz
+        top_z = state.top_z + dt * top_vz
+        offset = state.wall_offset + dt * jnp.stack([vw, -vw]).astype(dtype)
+        return dataclasses.replace(state, pos=pos, vel=vel, omega=omega, top_z=top_z,
+                                   top_vz=top_vz, wall_offset=offset)
+
+    def forces(state, vw, drag):
+        pos_all = positions(state)
+        partner = state.partner
+        valid = partner < n_total
+        j = jnp.where(valid, partner, 0)
+        if nw:
+            vel_all = jnp.concatenate([state.vel, wall_velocity(state, vw)])
+            zeros_w = jnp.zeros((2 * nw,), dtype)
+            omega_all = jnp.concatenate([state.omega, zeros_w])
+            radius_all = jnp.concatenate([state.radius, zeros_w + cfg.wall_radius])
+            inv_mass_all = jnp.concatenate([1.0 / state.mass, zeros_w])  # walls: infinitely heavy
+        else:
+            vel_all, omega_all, radius_all = state.vel, state.omega, state.radius
+            inv_mass_all = 1.0 / state.mass
+        dr = pair_disp(state.pos, pos_all[j])
+        dv = state.vel[:, None, :] - vel_all[j]
+        meff = 1.0 / (1.0 / state.mass[:, None] + inv_mass_all[j])
+        f, xi, tq, overlap, _ = pair_force(law, dr, dv, state.omega[:, None], omega_all[j],
+                                           state.radius[:, None], radius_all[j], meff,
+                                           state.xi, dt, valid)
+        force = jnp.sum(f, axis=1) - (state.mass * drag)[:, None] * state.vel
+        torque = jnp.sum(tq, axis=1)
+        if nw:
+            on_bottom = valid & (partner >= n) & (partner < n + nw)
+            on_top = valid & (partner >= n + nw)
+            wall_force = -jnp.stack([jnp.sum(jnp.where(on_bottom[..., None], f, 0.0), axis=(0, 1)),
+                                     jnp.sum(jnp.where(on_top[..., None], f, 0.0), axis=(0, 1))])
+        else:
+            wall_force = state.wall_force
+        return force, torque, wall_force, xi, jnp.max(overlap)
+
+    def status(state, max_overlap=None):
+        code = state.status
+        finite = (jnp.all(jnp.isfinite(state.pos)) & jnp.all(jnp.isfinite(state.vel))
+                  & jnp.all(jnp.isfinite(state.omega)) & jnp.isfinite(state.top_z))
+        code = code | jnp.where(finite, 0, jstatus.NON_FINITE)
+        if nw:
+            z = state.pos[:, 1]
+            escaped = jnp.any(z < cfg.z_bottom) | jnp.any(z > state.top_z)
+            code = code | jnp.where(escaped, jstatus.ESCAPED, 0)
+        if max_overlap is not None:
+            code = code | jnp.where(max_overlap > cfg.max_overlap, jstatus.EXCESS_OVERLAP, 0)
+        return code.astype(jnp.int32)
+
+    def force_kick(state, vw, drag):
+        force, torque, wall_force, xi, max_overlap = forces(state, vw, drag)
+        vel = state.vel + (0.5 * dt) * force / state.mass[:, None]
+        omega = state.omega + (0.5 * dt) * torque / state.inertia
+        state = dataclasses.replace(state, force=force, torque=torque, wall_force=wall_force,
+                                    xi=xi, vel=vel, omega=omega, time=state.time + dt)
+        if nw:
+            state = dataclasses.replace(state, top_vz=state.top_vz + 0.5 * dt * top_accel(state, drag))
+        state = dataclasses.replace(state, status=status(state, max_overlap))
+        scale = 1.0 / (cfg.lx * cfg.pressure)
+        obs = dict(
+            stress_top=wall_force[1, 0] * scale,
+            stress_bottom=-wall_force[0, 0] * scale,
+            normal_stress=0.5 * (wall_force[1, 1] - wall_force[0, 1]) / cfg.lx,
+            ekin=0.5 * jnp.sum(state.mass * jnp.sum(vel * vel, axis=-1)),
+            ekin_rot=0.5 * jnp.sum(state.inertia * omega * omega),
+            gap=state.top_z - cfg.z_bottom,
+        )
+        obs["stress"] = 0.5 * (obs["stress_top"] + obs["stress_bottom"])
+        return state, obs
+
+    def rebuild(states, nbrs):
+        pos_all = jax.vmap(positions)(states)
+        nbrs = jax.vmap(lambda p, nb: nb.update(p))(pos_all, nbrs)
+        partner = jnp.sort(nbrs.idx[:, :n], axis=-1).astype(jnp.int32)
+        xi = jax.vmap(_remap_history, (0, 0, 0, None))(states.partner, states.xi, partner, n_total)
+        overflow = (nbrs.error.code.astype(jnp.int32) & _NBR_OVERFLOW_BITS) != 0
+        code = states.status | jnp.where(overflow, jstatus.NEIGHBOR_OVERFLOW, 0).astype(jnp.int32)
+        return dataclasses.replace(states, partner=partner, xi=xi, status=code), nbrs
+
+    def allocate(states, max_neighbors: int):
+        """Host side: a batched neighbour list of width max_neighbors for `states`."""
+        pos0 = np.asarray(jax.vmap(positions)(states))[0]
+        probe = neighbor_fn.allocate(jnp.asarray(pos0))
+        occupancy = probe.idx.shape[1]
+        # The cell list gets the same extra capacity, for the denser packings to come.
+        extra = max(0, max_neighbors - occupancy)
+        template = neighbor_fn.allocate(jnp.asarray(pos0), extra_capacity=extra)
+        width = template.idx.shape[1]
+        m = states.pos.shape[0]
+        batched = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (m,) + x.shape), template)
+        if width != states.partner.shape[-1]:
+            states = dataclasses.replace(
+                states,
+                partner=jnp.full((m, n, width), n_total, jnp.int32),
+                xi=jnp.zeros((m, n, width, 2), dtype))
+        return states, batched
+
+    def batched_step(carry, vw, drag):
+        states, nbrs = carry
+        states = jax.vmap(kick_drift, (0, 0, None))(states, vw, drag)
+        pos_all = jax.vmap(positions)(states)
+        moved = jax.vmap(jax.vmap(displacement))(pos_all, nbrs.reference_position)
+        need = jnp.any(jnp.sum(moved * moved, axis=-1) > (cfg.skin / 2) ** 2)
+        states, nbrs = jax.lax.cond(need, rebuild, lambda s, nb: (s, nb), states, nbrs)
+        states, obs = jax.vmap(force_kick, (0, 0, None))(states, vw, drag)
+        return (states, nbrs), obs
+
+    return System(kick_drift, force_kick, positions, status, batched_step, allocate, rebuild,
+                  displacement)
+
+
+def regrow(sys_: System, states, nbrs, factor: float = 1.5):
+    """More neighbour capacity (host side): a new batched list, history carried over."""
+    width = states.partner.shape[-1]
+    old_partner, old_xi = states.partner, states.xi
+    new_width = int(math.ceil(width * factor))
+    grown, nbrs = sys_.allocate(dataclasses.replace(
+        states, partner=jnp.zeros(states.partner.shape[:2] + (new_width,), jnp.int32),
+        xi=jnp.zeros(states.xi.shape[:2] + (new_width, 2), states.xi.dtype)), new_width)
+    grown = dataclasses.replace(grown, partner=old_partner, xi=old_xi)
+    return _rebuild_fresh(sys_, grown, nbrs)
+
+
+def _rebuild_fresh(sys_: System, states, nbrs):
+    """Rebuild and clear the overflow bits that a too-small list left (host side)."""
+    states, nbrs = jax.jit(sys_.rebuild)(states, nbrs)
+    return states, nbrs
+
+
+# ----------------------------------------------------------------------------------
+# The shear scene
+
+
+class SceneConfig(NamedTuple):
+    """Static parameters of the scene and its preparation (see `program`)."""
+
+    n_grains: int
+    lx: float
+    polydispersity: float
+    wall_grain_diameter: float
+    pressure: float
+    density: float
+    packing_start: float
+    prep_drag: float
+    relax_ekin: float
+    relax_time_max: float
+    relax_check_every: int
+
+
+def _rsa_positions(key, radius, lx, z_lo, z_hi, max_tries=20000):
+    """Random sequential deposition: grains placed one by one at uniform random points
+    of the strip, retried until they overlap no earlier grain (x periodic).
+
+    Returns:
+      (pos `[n, 2]`, ok): ok is False if some grain found no place in max_tries.
+    """
+    n = radius.shape[0]
+    dtype = radius.dtype
+
+    def place(i, carry):
+        pos, key, ok = carry
+
+        def try_once(c):
+            key, _, _, tries = c
+            key, kx, kz = jax.random.split(key, 3)
+            lo, hi = z_lo + radius[i], z_hi - radius[i]
+            cand = jnp.stack([jax.random.uniform(kx, (), dtype, 0.0, lx),
+                              jax.random.uniform(kz, (), dtype, lo, hi)])
+            d = pos - cand
+            d = d.at[:, 0].set(d[:, 0] - lx * jnp.round(d[:, 0] / lx))
+            clear = jnp.sum(d * d, axis=-1) >= (radius + radius[i]) ** 2
+            fits = jnp.all(clear | (jnp.arange(n) >= i))
+            return key, cand, fits, tries + 1
+
+        init = (key, jnp.zeros(2, dtype), jnp.array(False), jnp.int32(0))
+        key, cand, fits, _ = jax.lax.while_loop(
+            lambda c: (~c[2]) & (c[3] < max_tries), try_once, init)
+        return pos.at[i].set(cand), key, ok & fits
+
+    pos = jnp.full((n, 2), -1e3, dtype)
+    pos, _, ok = jax.lax.fori_loop(0, n, place, (pos, key, jnp.array(True)))
+    return pos, ok
+
+
+def _wall_x(key, n_wall, lx, dtype):
+    """Random x of one wall's grains: spacings uniform in [0.7, 1.4] d, rescaled to fill
+    lx, and a random phase; the largest gap stays below the smallest bulk grain."""
+    k1, k2 = jax.random.split(key)
+    spacing = jax.random.uniform(k1, (n_wall,), dtype, 0.7, 1.4)
+    x = jnp.cumsum(spacing) * (lx / jnp.sum(spacing))
+    return jnp.mod(x + jax.random.uniform(k2, (), dtype, 0.0, lx), lx)
+
+
+def n_wall_grains(lx: float) -> int:
+    return max(3, int(round(lx / 1.05)))
+
+
+def scene_geometry(sc: SceneConfig):
+    """Heights of the deposition strip and the box for a scene."""
+    p = sc.polydispersity
+    area = sc.n_grains * math.pi / 4 * (1 + p * p / 3)  # E[d^2] for d ~ U[1-p, 1+p]
+    rw = sc.wall_grain_diameter / 2
+    h0 = area / (sc.lx * sc.packing_start) + 2 * rw
+    z_bottom = 2.0 + 2 * rw
+    box_z = z_bottom + h0 + 2.0 + 4 * rw
+    return h0, z_bottom, box_z
+
+
+def scene_fn(sc: SceneConfig, cfg: SystemConfig):
+    """`key -> DemState`: one seed's grains deposited at rest, the top wall above them."""
+    dtype = jnp.dtype(cfg.dtype)
+    h0, z_bottom, _ = scene_geometry(sc)
+    rw = cfg.wall_radius
+    n_total = cfg.n_grains + 2 * cfg.n_wall
+
+    def init(key):
+        k_r, k_b, k_t, k_pos = jax.random.split(key, 4)
+        p = sc.polydispersity
+        radius = 0.5 * jax.random.uniform(k_r, (cfg.n_grains,), dtype, 1 - p, 1 + p)
+        top_z = jnp.asarray(z_bottom + h0, dtype)
+        pos, ok = _rsa_positions(k_pos, radius, cfg.lx, z_bottom + rw, z_bottom + h0 - rw)
+        mass = sc.density * jnp.pi * radius**2
+        zeros2 = jnp.zeros((cfg.n_grains, 2), dtype)
+        return DemState(
+            pos=pos, vel=zeros2, omega=jnp.zeros_like(radius), force=zeros2,
+            torque=jnp.zeros_like(radius), radius=radius, mass=mass,
+            inertia=0.5 * mass * radius**2,
+            wall_x0=jnp.stack([_wall_x(k_b, cfg.n_wall, cfg.lx, dtype),
+                               _wall_x(k_t, cfg.n_wall, cfg.lx, dtype)]),
+            wall_offset=jnp.zeros(2, dtype), top_z=top_z, top_vz=jnp.zeros((), dtype),
+            wall_force=jnp.zeros((2, 2), dtype),
+            partner=jnp.full((cfg.n_grains, cfg.max_neighbors), n_total, jnp.int32),
+            xi=jnp.zeros((cfg.n_grains, cfg.max_neighbors, 2), dtype),
+            time=jnp.zeros((), dtype),
+            status=jnp.where(ok, 0, jstatus.ESCAPED).astype(jnp.int32))
+
+    return init
+
+
+def _freeze(done, new, old):
+    """Members with done=True keep their old state."""
+    def pick(a, b):
+        mask = done.reshape(done.shape + (1,) * (a.ndim - 1))
+        return jnp.where(mask, b, a)
+    return jax.tree_util.tree_map(pick, new, old)
+
+
+def relax_fn(sys_: System, sc: SceneConfig, cfg: SystemConfig):
+    """`(states, nbrs) -> (states, nbrs, steps)`: compress by the top wall at the pressure
+    and relax (with a viscous drag `prep_drag` on grains and wall) until each member's
+    kinetic energy per grain is below `relax_ekin` (checked every `relax_check_every`
+    steps; a relaxed member stops moving), or `relax_time_max` has passed."""
+    k = sc.relax_check_every
+    max_blocks = int(math.ceil(sc.relax_time_max / (k * cfg.dt)))
+
+    def relax(states, nbrs):
+        m = states.pos.shape[0]
+        zeros_vw = jnp.zeros((m,), states.pos.dtype)
+
+        def block(carry):
+            states, nbrs, done, i = carry
+            (new, nbrs), obs = jax.lax.scan(
+                lambda c, _: sys_.batched_step(c, zeros_vw, sc.prep_drag), (states, nbrs),
+                length=k)
+            new = _freeze(done, new, states)
+            ekin = jnp.where(done, 0.0, obs["ekin"][-1]) / cfg.n_grains
+            relaxed = (ekin < sc.relax_ekin) & (jnp.abs(new.top_vz) * jnp.sqrt(cfg.wall_mass)
+                                                < jnp.sqrt(2 * sc.relax_ekin))
+            failed = new.status != 0
+            return new, nbrs, done | relaxed | failed, i + 1
+
+        def more(carry):
+            _, _, done, i = carry
+            return jnp.any(~done) & (i < max_blocks)
+
+        states, nbrs, done, blocks = jax.lax.while_loop(
+            more, block, (states, nbrs, jnp.zeros((m,), bool), jnp.int32(0)))
+        return states, nbrs, done, blocks * k
+
+    return relax
+
+
+def _dem_records_fn(sys_: System, n_sub: int, names):
+    """A record interval: n_sub batched steps, observables averaged over them."""
+    def record_fn(carry, vw):
+        def body(c, _):
+            c, obs = sys_.batched_step(c, vw, 0.0)
+            return c, {k: obs[k] for k in names}
+        carry, obs = jax.lax.scan(body, carry, length=n_sub)
+        return carry, {k: jnp.mean(v, axis=0) for k, v in obs.items()}
+    return record_fn
+
+
+def _check_vw(vw) -> np.ndarray:
+    arr = np.atleast_1d(np.asarray(vw, dtype=float))
+    if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise ValueError(f"vw must be finite wall speeds >= 0 (allowed range [0, inf)), got {vw!r}")
+    return arr
+
+
+def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float = 200.0,
+            sample_every: float = 0.1, polydispersity: float = 0.2,
+            wall_grain_diameter: float = 1.4, pressure: float = 1.0, density: float = 1.0,
+            mu: float = 0.3, kn: float = 1e4, restitution: float = 0.5,
+            kt_ratio: float = 2.0 / 7.0, gamma_t_ratio: float = 0.5,
+            limit_damping: bool = True, wall_mass=None, dt=None, skin: float = 0.3,
+            max_neighbors: int = 16, dtype: str = "float64", records=RECORDS,
+            series=("stress", "ekin", "gap"), n_blocks: int = 20, chunk_blocks: int = 1,
+            packing_start: float = 0.35, prep_drag: float = 1.0, relax_ekin: float = 1e-8,
+            relax_time_max: float = 400.0, seed: int = 0):
+    """The DEM shear scene as a sweep program (see `jshear.sweep`).
+
+    Args:
+      vw: wall speeds (the sweep axis; >= 0): bottom wall +vw, top wall -vw in x.
+      seeds: number of seeds (>= 1) or a list; each seed is its own packing, prepared
+        once and sheared at every vw.
+      n_grains: bulk grains. lx: periodic length (>= 3 cutoffs).
+      duration: shear time recorded. sample_every: record interval (rounded to whole
+        steps); records are averages over the interval, as LAMMPS fix ave/time.
+      polydispersity: diameters uniform in [1 - p, 1 + p]. wall_grain_diameter: 1.4.
+      pressure: confining stress P on the top wall. density: rho (mass per area).
+      mu, kn: friction and normal stiffness. restitution: e_n of a mean pair.
+      kt_ratio: k_t / k_n (2/7). gamma_t_ratio: gamma_t / gamma_n (LAMMPS's 0.5).
+      limit_damping: no attractive normal force (as LAMMPS `limit_damping`).
+      wall_mass: mass of the top wall; None: the mass of its grains (rho pi r_w^2 each).
+      dt: time step; None: t_c / 50 (t_c the collision time of a mean pair). Must be
+        <= t_c / 5.
+      skin: neighbour-list skin. max_neighbors: neighbour slots per grain (grown on
+        overflow).
+      dtype: "float64" (default) or "float32".
+      records: which records to keep (block averages): stress (mean of both walls),
+        stress_top, stress_bottom (shear force / (lx P)), normal_stress (sigma_zz from
+        the walls), ekin, ekin_rot (bulk kinetic energies), gap (wall centre lines).
+      series: which records to keep as full series `[vw, seed, sample]`.
+      n_blocks, chunk_blocks: time blocks for errors; blocks per chunk of work.
+      packing_start: packing fraction of the deposition. prep_drag: viscous drag (1/time)
+        during preparation only. relax_ekin: kinetic energy per grain (P d^2) under which a
+        packing counts as relaxed. relax_time_max: give up relaxing after this time (a
+        warning names the members).
+      seed: base seed.
+    """
+    from jshear.driver import Program, check_seeds
+
+    vws = _check_vw(vw)
+    seed_list = check_seeds(seeds)
+    check_int("n_grains", n_grains, minimum=2)
+    lx = check_float("lx", lx, minimum=0, min_open=True)
+    pressure = check_float("pressure", pressure, minimum=0, min_open=True)
+    density = check_float("density", density, minimum=0, min_open=True)
+    mu = check_float("mu", mu, minimum=0)
+    kn = check_float("kn", kn, minimum=0, min_open=True)
+    restitution = check_float("restitution", restitution, minimum=0, maximum=1, min_open=True)
+    polydispersity = check_float("polydispersity", polydispersity, minimum=0, maximum=0.5,
+                                 max_open=True)
+    wall_grain_diameter = check_float("wall_grain_diameter", wall_grain_diameter,
+                                      minimum=0.5, maximum=3.0)
+    kt_ratio = check_float("kt_ratio", kt_ratio, minimum=0)
+    gamma_t_ratio = check_float("gamma_t_ratio", gamma_t_ratio, minimum=0)
+    skin = check_float("skin", skin, minimum=0, min_open=True, maximum=1.0)
+    check_int("max_neighbors", max_neighbors, minimum=4)
+    dtype = check_dtype(dtype).name
+    packing_start = check_float("packing_start", packing_start, minimum=0.05, maximum=0.5)
+    prep_drag = check_float("prep_drag", prep_drag, minimum=0)
+    relax_ekin = check_float("relax_ekin", relax_ekin, minimum=0, min_open=True)
+    relax_time_max = check_float("relax_time_max", relax_time_max, minimum=0, min_open=True)
+    records = tuple(records)
+    for name in records:
+        if name not in RECORDS:
+            raise ValueError(f"records must be among {', '.join(RECORDS)}; got {name!r}")
+    series = tuple(series)
+    for name in series:
+        if name not in records:
+            raise ValueError(f"series {name!r} must also be in records {records}")
+
+    mass_mean = density * math.pi / 4
+    gamma_n, t_c = collision(kn, mass_mean / 2, restitution, limit_damping)
+    if dt is None:
+        dt = t_c / 50
+    dt = check_float("dt", dt, minimum=0, min_open=True)
+    if dt > t_c / 5:
+        raise ValueError(f"dt must be in (0, t_c/5 = {t_c / 5:.4g}] for stable contacts "
+                         f"(t_c = {t_c:.4g} is the collision time of a mean pair), got {dt}")
+    rw = wall_grain_diameter / 2
+    r_max = 0.5 * (1 + polydispersity)
+    cutoff = 2 * max(r_max, rw) + skin
+    if lx < 3 * cutoff:
+        raise ValueError(f"lx must be >= 3 neighbour cutoffs = {3 * cutoff:.3g} "
+                         f"(cutoff = 2 r_max + skin), got {lx}")
+    layers = n_grains * math.pi / 4 * (1 + polydispersity**2 / 3) / (0.8 * lx)
+    if layers < 4:
+        raise ValueError(f"n_grains too small for lx = {lx}: the packing would be "
+                         f"{layers:.1f} diameters high; need n_grains >= "
+                         f"{int(math.ceil(4 * 0.8 * lx / (math.pi / 4 * (1 + polydispersity**2 / 3))))}")
+    n_wall = n_wall_grains(lx)
+    if wall_mass is None:
+        wall_mass = n_wall * density * math.pi * rw**2
+    wall_mass = check_float("wall_mass", wall_mass, minimum=0, min_open=True)
+    n_sub = max(1, int(round(check_float("sample_every", sample_every, minimum=0,
+                                         min_open=True) / dt)))
+    interval = n_sub * dt
+    duration = check_float("duration", duration, minimum=0, min_open=True)
+    n_records = int(round(duration / interval))
+    if n_records < n_blocks:
+        raise ValueError(f"duration must hold at least n_blocks = {n_blocks} samples of "
+                         f"{interval:.4g}; got duration = {duration}")
+
+    sc = SceneConfig(n_grains, lx, polydispersity, wall_grain_diameter, pressure, density,
+                     packing_start, prep_drag, relax_ekin, relax_time_max,
+                     relax_check_every=max(50, int(round(0.5 / dt))))
+    _, z_bottom, box_z = scene_geometry(sc)
+    law = ContactLaw(kn=kn, kt=kt_ratio * kn, gamma_n=gamma_n, gamma_t=gamma_t_ratio * gamma_n,
+                     mu=mu, limit_damping=bool(limit_damping))
+    cfg = SystemConfig(n_grains=n_grains, n_wall=n_wall, lx=lx, box_z=box_z, law=law, dt=dt,
+                       pressure=pressure, wall_mass=wall_mass, wall_radius=rw,
+                       z_bottom=z_bottom, skin=skin, max_neighbors=max_neighbors,
+                       max_radius=r_max, dtype=dtype)
+    sys_ = system(cfg)
+    init_scene = jax.jit(jax.vmap(scene_fn(sc, cfg)))
+    relax = relax_fn(sys_, sc, cfg)
+    record_fn = _dem_records_fn(sys_, n_sub, records)
+    S, P = len(seed_list), len(vws)
+
+    def tile(x):
+        return jnp.tile(x, (P,) + (1,) * (x.ndim - 1))
+
+    def init_fn(keys, params, timing):
+        # Member m = (vw m // S, seed m % S): prepare the S packings once, then tile.
+        states = init_scene(keys[:S])
+        width = max_neighbors
+        for _ in range(6):
+            states_w, nbrs = sys_.allocate(states, width)
+            states_w, nbrs = jax.jit(sys_.rebuild)(states_w, nbrs)
+            tc = time.perf_counter()
+            relax_c = jax.jit(relax).lower(states_w, nbrs).compile()
+            timing["compile_s"] = timing.get("compile_s", 0.0) + time.perf_counter() - tc
+            out_states, out_nbrs, done, steps = jax.block_until_ready(relax_c(states_w, nbrs))
+            timing["prepare_particle_steps"] = (timing.get("prepare_particle_steps", 0)
+                                                + int(steps) * n_grains * S)
+            codes = np.asarray(out_states.status)
+            if not np.any(codes & jstatus.NEIGHBOR_OVERFLOW):
+                break
+            width = int(math.ceil(width * 1.5))
+        if not np.all(np.asarray(done)):
+            bad = [seed_list[i] for i in np.flatnonzero(~np.asarray(done))]
+            warnings.warn(f"DEM preparation: seeds {bad} did not relax to E_kin/grain < "
+                          f"{relax_ekin:g} within relax_time_max = {relax_time_max:g}",
+                          RuntimeWarning, stacklevel=3)
+        # prepare_s covers the S packings once; they are shared by every vw.
+        timing["prepare_time_units"] = float(int(steps) * dt)
+        # The time at the start of shear is 0 for every member.
+        out_states = dataclasses.replace(out_states, time=jnp.zeros_like(out_states.time))
+        states = jax.tree_util.tree_map(tile, out_states)
+        nbrs = jax.tree_util.tree_map(tile, out_nbrs)
+        return states, nbrs
+
+    def save_fn(carry):
+        return carry[0]
+
+    def load_fn(leaves, keys, params):
+        shapes = jax.eval_shape(init_scene, keys)
+        states = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(shapes),
+                                              [jnp.asarray(x) for x in leaves])
+        width = states.partner.shape[-1]
+        partner, xi = states.partner, states.xi
+        states, nbrs = sys_.allocate(states, width)
+        states = dataclasses.replace(states, partner=partner, xi=xi)
+        return jax.jit(sys_.rebuild)(states, nbrs)
+
+    def grow_fn(carry):
+        return regrow(sys_, *carry)
+
+    config = dict(n_grains=n_grains, lx=lx, duration=duration, sample_every=interval,
+                  polydispersity=polydispersity, wall_grain_diameter=wall_grain_diameter,
+                  pressure=pressure, density=density, mu=mu, kn=kn, restitution=restitution,
+                  kt=law.kt, gamma_n=gamma_n, gamma_t=law.gamma_t,
+                  limit_damping=bool(limit_damping), wall_mass=wall_mass, dt=dt, t_c=t_c,
+                  skin=skin, max_neighbors=max_neighbors, dtype=dtype, n_wall=n_wall,
+                  z_bottom=z_bottom, n_blocks=n_blocks, chunk_blocks=chunk_blocks,
+                  packing_start=packing_start, prep_drag=prep_drag, relax_ekin=relax_ekin,
+                  relax_time_max=relax_time_max, seed=seed,
+                  records=list(records), series=list(series))
+    return Program(
+        model="dem", param_name="vw", param_values=vws, seeds=seed_list, config=config,
+        init_fn=init_fn, record_fn=record_fn, steps_per_record=n_sub, n_warmup_records=0,
+        n_records=n_records, record_names=records, series_names=series, n_blocks=n_blocks,
+        chunk_blocks=chunk_blocks, base_seed=seed, time_per_record=interval,
+        work_per_step=n_grains, work_unit="particle_steps",
+        phases=("prepare", "warmup", "shear"),
+        status_fn=lambda carry: carry[0].status, time_fn=lambda carry: carry[0].time,
+        save_fn=save_fn, load_fn=load_fn, grow_fn=grow_fn,
+        config_record_specs={name: ((), np.dtype(dtype)) for name in records},
+    )
