@@ -64,7 +64,8 @@ class DemState:
       top_z, top_vz: height and z velocity of the top wall's grain centre line.
       wall_force: `[2, 2]` force of the grains on the bottom and top walls (last step).
       partner: `[n, max_neighbors]` int32 neighbour ids, sorted (padding = n_total).
-      xi: `[n, max_neighbors, 2]` tangential history of each neighbour slot.
+      xi: `[2, n, max_neighbors]` tangential history (x and z components) of each
+        neighbour slot.
       time: model time. status: int32 bit mask (`jshear.status`).
     """
 
@@ -131,10 +132,25 @@ class System(NamedTuple):
     displacement: callable
 
 
+def _row_sum(a):
+    """Sum over the last (neighbour-slot) axis, left to right.
+
+    Empty slots hold exact zeros, so the result depends only on the order of the real
+    contacts, which sorted rows fix: the same whatever the slot positions, i.e. whenever
+    the list was rebuilt and whatever else is in the batch. (A tree reduction would round
+    differently when a rebuild shifts the slots, and granular packings amplify that.)
+    """
+    total = a[..., 0]
+    for s in range(1, a.shape[-1]):
+        total = total + a[..., s]
+    return total
+
+
 def _remap_history(old_partner, old_xi, new_partner, n_total):
-    """Move each slot's history to the slot of the same partner in the new row."""
+    """Move each slot's history `[2, n, W]` to the slot of the same partner in the new
+    row (exact: one match at most, the rest add zeros)."""
     match = (new_partner[:, :, None] == old_partner[:, None, :]) & (new_partner < n_total)[:, :, None]
-    return jnp.sum(jnp.where(match[..., None], old_xi[:, None, :, :], 0.0), axis=2)
+    return jnp.sum(jnp.where(match[None], old_xi[:, :, None, :], 0.0), axis=3)
 
 
 def system(cfg: SystemConfig) -> System:
@@ -156,9 +172,13 @@ def system(cfg: SystemConfig) -> System:
     n, nw = cfg.n_grains, cfg.n_wall
     n_total = n + 2 * nw
     dt, law = cfg.dt, cfg.law
-    box = np.array([cfg.lx, cfg.box_z], dtype=np.float64)
+    box = np.array([cfg.lx, cfg.box_z], dtype=dtype)
     displacement, shift = space.periodic(box)
-    pair_disp = jax.vmap(jax.vmap(displacement, (None, 0)), (0, 0))
+
+    def min_image(d, side):
+        # The minimum image of jax-md's space.periodic, per component; round rather than
+        # mod, which XLA's CPU backend does not vectorise (5x slower here).
+        return d - side * jnp.round(d / side)
     cutoff = float(2 * max(cfg.max_radius, cfg.wall_radius if nw else 0.0) + cfg.skin)
     neighbor_fn = partition.neighbor_list(displacement, box, cutoff, dr_threshold=0.0,
                                           capacity_multiplier=1.0,
@@ -207,19 +227,25 @@ def system(cfg: SystemConfig) -> System:
         else:
             vel_all, omega_all, radius_all = state.vel, state.omega, state.radius
             inv_mass_all = 1.0 / state.mass
-        dr = pair_disp(state.pos, pos_all[j])
-        dv = state.vel[:, None, :] - vel_all[j]
+        dx = min_image(state.pos[:, 0:1] - pos_all[:, 0][j], box[0])
+        dz = min_image(state.pos[:, 1:2] - pos_all[:, 1][j], box[1])
+        dvx = state.vel[:, 0:1] - vel_all[j, 0]
+        dvz = state.vel[:, 1:2] - vel_all[j, 1]
         meff = 1.0 / (1.0 / state.mass[:, None] + inv_mass_all[j])
-        f, xi, tq, overlap, _ = pair_force(law, dr, dv, state.omega[:, None], omega_all[j],
-                                           state.radius[:, None], radius_all[j], meff,
-                                           state.xi, dt, valid)
-        force = jnp.sum(f, axis=1) - (state.mass * drag)[:, None] * state.vel
-        torque = jnp.sum(tq, axis=1)
+        fx, fz, tq, xi_x, xi_z, overlap, _ = pair_force(
+            law, dx, dz, dvx, dvz, state.omega[:, None], omega_all[j], state.radius[:, None],
+            radius_all[j], meff, state.xi[0], state.xi[1], dt, valid)
+        xi = jnp.stack([xi_x, xi_z])
+        force = (jnp.stack([_row_sum(fx), _row_sum(fz)], axis=-1)
+                 - (state.mass * drag)[:, None] * state.vel)
+        torque = _row_sum(tq)
         if nw:
             on_bottom = valid & (partner >= n) & (partner < n + nw)
             on_top = valid & (partner >= n + nw)
-            wall_force = -jnp.stack([jnp.sum(jnp.where(on_bottom[..., None], f, 0.0), axis=(0, 1)),
-                                     jnp.sum(jnp.where(on_top[..., None], f, 0.0), axis=(0, 1))])
+            def total(on):
+                return jnp.stack([jnp.sum(_row_sum(jnp.where(on, fx, 0.0))),
+                                  jnp.sum(_row_sum(jnp.where(on, fz, 0.0)))])
+            wall_force = -jnp.stack([total(on_bottom), total(on_top)])
         else:
             wall_force = state.wall_force
         return force, torque, wall_force, xi, jnp.max(overlap)
@@ -282,15 +308,16 @@ def system(cfg: SystemConfig) -> System:
             states = dataclasses.replace(
                 states,
                 partner=jnp.full((m, n, width), n_total, jnp.int32),
-                xi=jnp.zeros((m, n, width, 2), dtype))
+                xi=jnp.zeros((m, 2, n, width), dtype))
         return states, batched
 
     def batched_step(carry, vw, drag):
         states, nbrs = carry
         states = jax.vmap(kick_drift, (0, 0, None))(states, vw, drag)
         pos_all = jax.vmap(positions)(states)
-        moved = jax.vmap(jax.vmap(displacement))(pos_all, nbrs.reference_position)
-        need = jnp.any(jnp.sum(moved * moved, axis=-1) > (cfg.skin / 2) ** 2)
+        moved = pos_all - nbrs.reference_position
+        moved_x, moved_z = min_image(moved[..., 0], box[0]), min_image(moved[..., 1], box[1])
+        need = jnp.any(moved_x * moved_x + moved_z * moved_z > (cfg.skin / 2) ** 2)
         states, nbrs = jax.lax.cond(need, rebuild, lambda s, nb: (s, nb), states, nbrs)
         states, obs = jax.vmap(force_kick, (0, 0, None))(states, vw, drag)
         return (states, nbrs), obs
@@ -306,7 +333,7 @@ def regrow(sys_: System, states, nbrs, factor: float = 1.5):
     new_width = int(math.ceil(width * factor))
     grown, nbrs = sys_.allocate(dataclasses.replace(
         states, partner=jnp.zeros(states.partner.shape[:2] + (new_width,), jnp.int32),
-        xi=jnp.zeros(states.xi.shape[:2] + (new_width, 2), states.xi.dtype)), new_width)
+        xi=jnp.zeros(states.xi.shape[:3] + (new_width,), states.xi.dtype)), new_width)
     grown = dataclasses.replace(grown, partner=old_partner, xi=old_xi)
     return _rebuild_fresh(sys_, grown, nbrs)
 
@@ -420,7 +447,7 @@ def scene_fn(sc: SceneConfig, cfg: SystemConfig):
             wall_offset=jnp.zeros(2, dtype), top_z=top_z, top_vz=jnp.zeros((), dtype),
             wall_force=jnp.zeros((2, 2), dtype),
             partner=jnp.full((cfg.n_grains, cfg.max_neighbors), n_total, jnp.int32),
-            xi=jnp.zeros((cfg.n_grains, cfg.max_neighbors, 2), dtype),
+            xi=jnp.zeros((2, cfg.n_grains, cfg.max_neighbors), dtype),
             time=jnp.zeros((), dtype),
             status=jnp.where(ok, 0, jstatus.ESCAPED).astype(jnp.int32))
 
@@ -449,10 +476,12 @@ def relax_fn(sys_: System, sc: SceneConfig, cfg: SystemConfig):
 
         def block(carry):
             states, nbrs, done, i = carry
-            (new, nbrs), obs = jax.lax.scan(
+            (new, new_nbrs), obs = jax.lax.scan(
                 lambda c, _: sys_.batched_step(c, zeros_vw, sc.prep_drag), (states, nbrs),
                 length=k)
-            new = _freeze(done, new, states)
+            # A relaxed member keeps its state and its neighbour list (whose reference
+            # positions must stay those its partner rows were built from).
+            new, nbrs = _freeze(done, (new, new_nbrs), (states, nbrs))
             ekin = jnp.where(done, 0.0, obs["ekin"][-1]) / cfg.n_grains
             relaxed = (ekin < sc.relax_ekin) & (jnp.abs(new.top_vz) * jnp.sqrt(cfg.wall_mass)
                                                 < jnp.sqrt(2 * sc.relax_ekin))
@@ -680,3 +709,65 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
         save_fn=save_fn, load_fn=load_fn, grow_fn=grow_fn,
         config_record_specs={name: ((), np.dtype(dtype)) for name in records},
     )
+
+
+# ----------------------------------------------------------------------------------
+# Free grains: the same engine without walls (for collision tests and LAMMPS checks)
+
+
+def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None,
+                density: float = 1.0, max_neighbors: int = 8, skin: float = 0.3,
+                dtype: str = "float64"):
+    """Discs in a periodic box with the DEM engine's contact law and integrator, no walls.
+
+    Args:
+      pos, vel: `[n, 2]`; radius: `[n]`; omega: `[n]` (default 0).
+      law: ContactLaw. dt: time step. box: (lx, lz) of the periodic box.
+
+    Returns:
+      (run_fn, carry): `run_fn(carry, steps) -> (carry, trajectory)`, trajectory a dict of
+      `[steps, n, ...]` arrays "pos", "vel", "omega", "force", "torque" after each step,
+      and "xi" `[steps, 2, n, max_neighbors]` with "partner" `[steps, n, max_neighbors]`.
+    """
+    dtype = check_dtype(dtype).name
+    pos = np.asarray(pos, dtype)
+    n = pos.shape[0]
+    radius = jnp.asarray(radius, dtype)
+    mass = density * jnp.pi * radius**2
+    cfg = SystemConfig(n_grains=n, n_wall=0, lx=float(box[0]), box_z=float(box[1]), law=law,
+                       dt=dt, skin=skin, max_neighbors=max_neighbors,
+                       max_radius=float(np.max(np.asarray(radius))), dtype=dtype,
+                       max_overlap=1.0)
+    sys_ = system(cfg)
+    state = DemState(
+        pos=jnp.asarray(pos), vel=jnp.asarray(vel, dtype),
+        omega=jnp.zeros(n, dtype) if omega is None else jnp.asarray(omega, dtype),
+        force=jnp.zeros((n, 2), dtype), torque=jnp.zeros(n, dtype), radius=radius, mass=mass,
+        inertia=0.5 * mass * radius**2, wall_x0=jnp.zeros((2, 0), dtype),
+        wall_offset=jnp.zeros(2, dtype), top_z=jnp.zeros((), dtype),
+        top_vz=jnp.zeros((), dtype), wall_force=jnp.zeros((2, 2), dtype),
+        partner=jnp.full((n, max_neighbors), n, jnp.int32),
+        xi=jnp.zeros((2, n, max_neighbors), dtype), time=jnp.zeros((), dtype),
+        status=jnp.zeros((), jnp.int32))
+    states = jax.tree_util.tree_map(lambda x: x[None], state)
+    states, nbrs = sys_.allocate(states, max_neighbors)
+    carry = jax.jit(sys_.rebuild)(states, nbrs)
+    # Forces of the initial positions, as LAMMPS's setup, before the first step.
+    zero = jnp.zeros((1,), dtype)
+    first, _ = jax.jit(jax.vmap(sys_.force_kick, (0, 0, None)))(carry[0], zero, 0.0)
+    carry = (dataclasses.replace(carry[0], force=first.force, torque=first.torque,
+                                 xi=carry[0].xi), carry[1])
+
+    @jax.jit
+    def _run(carry, length_marker):
+        def body(c, _):
+            c, _ = sys_.batched_step(c, zero, 0.0)
+            s = jax.tree_util.tree_map(lambda x: x[0], c[0])
+            return c, dict(pos=s.pos, vel=s.vel, omega=s.omega, force=s.force,
+                           torque=s.torque, xi=s.xi, partner=s.partner)
+        return jax.lax.scan(body, carry, length=length_marker.shape[0])
+
+    def run_fn(carry, steps: int):
+        return _run(carry, jnp.zeros((steps,)))
+
+    return run_fn, carry

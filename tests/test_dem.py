@@ -1,0 +1,256 @@
+"""DEM engine: contact law physics, history, conservation, batching, errors."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jshear
+from jshear import contact, dem
+
+MEAN_MASS = math.pi / 4
+
+
+def _law(restitution=0.5, mu=0.3, kn=1e4, limit_damping=True):
+    gamma_n, t_c = contact.collision(kn, MEAN_MASS / 2, restitution, limit_damping)
+    return contact.ContactLaw(kn, 2 / 7 * kn, gamma_n, 0.5 * gamma_n, mu, limit_damping), t_c
+
+
+@pytest.mark.parametrize("limit_damping", [True, False])
+@pytest.mark.parametrize("restitution", [0.5, 0.9])
+def test_head_on_restitution_and_duration(dtype, limit_damping, restitution):
+    law, t_c = _law(restitution, limit_damping=limit_damping)
+    dt = t_c / 1000  # resolve the contact time to 0.1 %
+    pos = np.array([[4.0, 5.0], [4.0 + 1.0 + 1e-3, 5.0]])
+    vel = np.array([[0.5, 0.0], [-0.5, 0.0]])
+    run, carry = dem.free_grains(pos, vel, [0.5, 0.5], law=law, dt=dt, box=(20.0, 20.0),
+                                 dtype=dtype.name)
+    _, traj = run(carry, int(1.6 * t_c / dt))
+    x = np.asarray(traj["pos"])[:, :, 0]
+    touching = (x[:, 1] - x[:, 0]) < 1.0
+    v = np.asarray(traj["vel"])[-1, :, 0]
+    e = -(v[1] - v[0]) / (-1.0)
+    assert e == pytest.approx(restitution, rel=0.01)
+    assert touching.sum() * dt == pytest.approx(t_c, rel=0.02)
+    assert np.asarray(traj["pos"]).dtype == dtype
+
+
+def _pressed_pair(load_fraction, mu=0.3, steps=20000, dtype=np.float64):
+    """Grain i pressed onto a fixed grain j (normal overlap held), pulled tangentially by
+    load_fraction * mu * F_n, no rotation; integrated with the jshear contact law."""
+    law, t_c = _law(0.5, mu=mu)
+    dt = t_c / 50
+    m = MEAN_MASS
+    overlap = 1e-3
+    fn = law.kn * overlap
+    load = load_fraction * mu * fn
+
+    def step(carry, _):
+        x, v, xi = carry
+        dx, dz = jnp.asarray(0.0, dtype), jnp.asarray(1.0 - overlap, dtype)
+        dxp = dx - 0.0  # i above j: r_ij = (x_i - x_j, z_i - z_j)
+        fx, fz, _, xi_x, xi_z, _, fn_out = contact.pair_force(
+            law, dxp + x, dz, v, jnp.zeros((), dtype), 0.0, 0.0, 0.5, 0.5, m / 2 * 2,
+            xi[0], xi[1], dt)
+        v = v + dt * (fx + load) / m
+        x = x + dt * v
+        return (x, v, jnp.stack([xi_x, xi_z])), (x, fx, fn_out)
+
+    init = (jnp.zeros((), dtype), jnp.zeros((), dtype), jnp.zeros(2, dtype))
+    _, (x, ft, fn_out) = jax.lax.scan(step, init, None, length=steps)
+    return np.asarray(x), np.asarray(ft), np.asarray(fn_out), load, law
+
+
+def test_below_coulomb_limit_sticks():
+    x, ft, fn, load, law = _pressed_pair(0.5)
+    # The spring takes the load: the displacement settles at load / kt, no creep.
+    late = x[len(x) // 2:]
+    assert np.ptp(late) < 1e-3 * load / law.kt
+    assert late.mean() == pytest.approx(load / law.kt, rel=0.05)
+    assert np.all(np.abs(ft) <= law.mu * np.abs(fn) * (1 + 1e-12))
+
+
+def test_above_coulomb_limit_slides_at_mu_fn():
+    x, ft, fn, load, law = _pressed_pair(1.5)
+    sliding = slice(len(x) // 4, None)
+    np.testing.assert_allclose(np.abs(ft[sliding]), law.mu * np.abs(fn[sliding]), rtol=1e-9)
+    # Constant acceleration (load - mu F_n) / m: x grows quadratically.
+    assert x[-1] > 10 * x[len(x) // 2] / 4
+
+
+def test_tangential_force_never_exceeds_coulomb(dtype):
+    rng = np.random.default_rng(0)
+    law, _ = _law(0.5)
+    n = 20000
+    a = lambda *s: jnp.asarray(rng.normal(size=s), dtype)
+    theta = rng.uniform(0, 2 * np.pi, n)
+    r = rng.uniform(0.9, 1.0, n)
+    dx, dz = jnp.asarray(r * np.cos(theta), dtype), jnp.asarray(r * np.sin(theta), dtype)
+    fx, fz, _, xi_x, xi_z, _, fn = contact.pair_force(
+        law, dx, dz, a(n), a(n), a(n), a(n), 0.5, 0.5, MEAN_MASS / 2, 0.01 * a(n), 0.01 * a(n), 4e-4)
+    # Tangential part: remove the normal component along (dx, dz).
+    nx, nz = np.asarray(dx) / r, np.asarray(dz) / r
+    f_par = np.asarray(fx) * nx + np.asarray(fz) * nz
+    f_t = np.hypot(np.asarray(fx) - f_par * nx, np.asarray(fz) - f_par * nz)
+    tol = {np.dtype(np.float32): 1e-5, np.dtype(np.float64): 1e-12}[dtype]
+    assert np.all(f_t <= law.mu * np.abs(np.asarray(fn)) * (1 + tol) + tol)
+    # The sample holds sliding contacts (at the cap), so the bound was really tested.
+    assert np.mean(f_t >= law.mu * np.abs(np.asarray(fn)) * (1 - 1e-3)) > 0.05
+
+
+def _gas(n_side=6, seed=0, mu=0.3, restitution=0.5, dtype="float64", max_neighbors=10, skin=0.3):
+    rng = np.random.default_rng(seed)
+    law, t_c = _law(restitution, mu=mu)
+    spacing = 1.02
+    g = np.stack(np.meshgrid(np.arange(n_side), np.arange(n_side)), -1).reshape(-1, 2) * spacing + 1.0
+    radius = rng.uniform(0.45, 0.5, len(g))
+    vel = rng.normal(0, 0.5, g.shape)
+    box = (n_side * spacing, n_side * spacing)
+    return dem.free_grains(g, vel, radius, law=law, dt=t_c / 50, box=box, dtype=dtype,
+                           max_neighbors=max_neighbors, skin=skin), law, radius
+
+
+def test_energy_conserved_without_damping_and_friction():
+    (run, carry), law, radius = _gas(mu=0.0, restitution=1.0)
+    _, traj = run(carry, 20000)
+    pos, vel = np.asarray(traj["pos"]), np.asarray(traj["vel"])
+    omega = np.asarray(traj["omega"])
+    mass = np.pi * radius**2
+    box = 6 * 1.02
+    d = pos[:, :, None, :] - pos[:, None, :, :]
+    d -= box * np.round(d / box)
+    r = np.sqrt((d**2).sum(-1)) + np.eye(len(radius))[None] * 10
+    overlap = np.clip(radius[:, None] + radius[None, :] - r, 0, None)
+    energy = (0.5 * (mass * (vel**2).sum(-1)).sum(-1) + 0.25 * law.kn * (overlap**2).sum((1, 2)))
+    assert np.all(np.abs(omega) < 1e-12)  # no friction: no torque
+    drift = np.abs(energy - energy[0]).max() / energy[0]
+    # Velocity Verlet at dt = t_c/50: the energy oscillates during contacts by O(dt^2)
+    # and does not drift; bound 1e-3 over 20000 steps with many collisions.
+    assert drift < 1e-3, drift
+    n_contacts = (overlap > 0).sum((1, 2)) / 2
+    assert n_contacts.max() >= 2  # the gas collides
+
+
+def test_history_same_whether_rebuilt_every_step_or_rarely():
+    (run_rare, carry_rare), _, _ = _gas(seed=1, skin=0.5)
+    (run_often, carry_often), _, _ = _gas(seed=1, skin=1e-6)  # moves > skin/2: rebuild every step
+    _, a = run_rare(carry_rare, 3000)
+    _, b = run_often(carry_often, 3000)
+    np.testing.assert_allclose(np.asarray(a["pos"]), np.asarray(b["pos"]), rtol=0, atol=1e-12)
+    # The history of each (grain, partner) pair is the same.
+    compared = 0
+    for t in range(0, 3000, 100):
+        ha = _history_by_pair(np.asarray(a["partner"][t]), np.asarray(a["xi"][t]))
+        hb = _history_by_pair(np.asarray(b["partner"][t]), np.asarray(b["xi"][t]))
+        assert ha.keys() == hb.keys()
+        for k in ha:
+            np.testing.assert_allclose(ha[k], hb[k], rtol=0, atol=1e-14)
+        compared += len(ha)
+    assert compared > 50  # many contacts with history were compared
+
+
+def _history_by_pair(partner, xi):
+    out = {}
+    for i in range(partner.shape[0]):
+        for s in range(partner.shape[1]):
+            if np.any(xi[:, i, s] != 0):
+                out[(i, int(partner[i, s]))] = xi[:, i, s]
+    return out
+
+
+def test_pair_history_antisymmetric():
+    (run, carry), _, _ = _gas(seed=2)
+    _, traj = run(carry, 1000)
+    h = _history_by_pair(np.asarray(traj["partner"][-1]), np.asarray(traj["xi"][-1]))
+    assert len(h) > 5
+    for (i, j), v in h.items():
+        np.testing.assert_allclose(h[(j, i)], -v, rtol=1e-12, atol=1e-15)
+
+
+# --- The shear scene ----------------------------------------------------------------
+
+SMALL = dict(n_grains=60, lx=8.0, duration=3.0, sample_every=0.1, n_blocks=3,
+             packing_start=0.45, relax_ekin=1e-6, progress=False)
+
+
+@pytest.fixture(scope="module")
+def small_sweep():
+    return jshear.sweep("dem", vw=[0.1, 1.0], seeds=2, **SMALL)
+
+
+def test_shear_sweep_records_and_physics(small_sweep):
+    res = small_sweep
+    assert res.model == "dem" and res.complete
+    assert res.data["stress"].shape == (2, 2, 30)
+    t = res.timing
+    for key in ("compile_s", "prepare_s", "shear_s", "shear_particle_steps", "io_s"):
+        assert key in t
+    assert t["shear_particle_steps"] == 4 * 60 * res.params["duration"] / res.params["dt"] * 1 \
+        or abs(t["shear_particle_steps"] / (4 * 60 * 3.0 / res.params["dt"]) - 1) < 0.01
+    # The walls carry the load: the normal stress is the pressure, and the shear stress
+    # is positive and below the Coulomb-like bound of a frictional packing.
+    assert res.mean("normal_stress", discard=1.0) == pytest.approx([1.0, 1.0], abs=0.25)
+    stress = res.mean("stress", discard=1.0)
+    assert np.all(stress > 0.05) and np.all(stress < 1.0)
+    # Faster walls, more kinetic energy.
+    ekin = res.mean("ekin", discard=1.0)
+    assert ekin[1] > 10 * ekin[0]
+    # Two seeds are two packings.
+    assert not np.allclose(res.data["gap"][0, 0], res.data["gap"][0, 1])
+
+
+def test_vmap_equals_loop_and_seed_reproducible(small_sweep):
+    single = jshear.sweep("dem", vw=[1.0], seeds=[1], **SMALL)
+    np.testing.assert_allclose(single.data["stress"][0, 0], small_sweep.data["stress"][1, 1],
+                               rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(single.data["gap"][0, 0], small_sweep.data["gap"][1, 1],
+                               rtol=1e-12)
+
+
+def test_dem_resume_equals_uninterrupted(tmp_path, small_sweep):
+    path = tmp_path / "dem.h5"
+    part = jshear.sweep("dem", vw=[0.1, 1.0], seeds=2, out=path, max_chunks=1, **SMALL)
+    assert not part.complete
+    full = jshear.sweep("dem", vw=[0.1, 1.0], seeds=2, out=path, **SMALL)
+    np.testing.assert_allclose(full.data["stress"], small_sweep.data["stress"], rtol=1e-9,
+                               atol=1e-12)
+
+
+def test_neighbour_overflow_grows_and_matches():
+    small_w = jshear.sweep("dem", vw=[1.0], seeds=[0], max_neighbors=4, **SMALL)
+    big_w = jshear.sweep("dem", vw=[1.0], seeds=[0], max_neighbors=24, **SMALL)
+    # Slot positions differ with the width, so XLA may round (FMA contraction) differently
+    # and the chaotic packing amplifies it (measured: 7.5e-6 relative in the gap after
+    # 40 time units); a contact lost to the overflow would move the gap by ~1e-2.
+    assert small_w.params["max_neighbors"] == 4
+    np.testing.assert_allclose(small_w.data["gap"], big_w.data["gap"], rtol=1e-4)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(dt=0.01), r"dt must be in \(0, t_c/5"),
+    (dict(kn=0.0), r"kn must be finite and in \(0"),
+    (dict(restitution=0.0), r"restitution must be finite and in \(0, 1\]"),
+    (dict(restitution=1.5), r"restitution must be finite and in \(0, 1\]"),
+    (dict(mu=-0.1), r"mu must be finite and in \[0"),
+    (dict(n_grains=20), r"n_grains too small for lx"),
+    (dict(lx=4.0), r"lx must be >= 3 neighbour cutoffs"),
+    (dict(vw=[-1.0]), r"vw must be finite wall speeds >= 0"),
+    (dict(vw=[float("nan")]), r"vw must be finite wall speeds >= 0"),
+    (dict(polydispersity=0.6), r"polydispersity must be finite and in \[0, 0.5\)"),
+    (dict(duration=0.1), r"duration must hold at least n_blocks"),
+    (dict(records=("stress", "gapp")), r"records must be among"),
+])
+def test_bad_parameters_refused(kwargs, match):
+    params = dict(SMALL, vw=[0.1], seeds=1)
+    params.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        jshear.sweep("dem", **params)
+
+
+def test_blow_up_is_a_clear_error():
+    # A soft contact under the load: overlaps of order the grain size are flagged.
+    with pytest.raises(jshear.SimulationError, match=r"overlap above the allowed threshold") as err:
+        jshear.sweep("dem", vw=[1.0], seeds=[3], **dict(SMALL, kn=3.0, relax_time_max=20.0))
+    assert err.value.member["seed"] == 3
