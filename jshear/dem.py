@@ -19,7 +19,7 @@ Layers:
 
 Neighbour list: jax-md `partition.neighbor_list` (Dense, cell list) over bulk and wall
 grains with cutoff 2 r_max + skin. Each bulk grain's neighbour row is kept sorted by
-partner id, and the tangential history xi `[n, max_neighbors, 2]` is aligned with it;
+partner id, and the tangential history xi `[2, max_neighbors, n]` is aligned with it;
 at a rebuild the history moves to the new slots by partner id. Sorted rows make the force
 sums independent of when rebuilds happen, so a run is the same whether the list is
 rebuilt every step or rarely, alone or batched.
@@ -63,8 +63,10 @@ class DemState:
       wall_offset: `[2]` x displacement of the bottom and top walls.
       top_z, top_vz: height and z velocity of the top wall's grain centre line.
       wall_force: `[2, 2]` force of the grains on the bottom and top walls (last step).
-      partner: `[n, max_neighbors]` int32 neighbour ids, sorted (padding = n_total).
-      xi: `[2, n, max_neighbors]` tangential history (x and z components) of each
+      partner: `[max_neighbors, n]` int32 neighbour ids: column i lists grain i's
+        neighbours, sorted (padding = n_total). Slot-major, so that each slot is a
+        contiguous `[n]` vector.
+      xi: `[2, max_neighbors, n]` tangential history (x and z components) of each
         neighbour slot.
       time: model time. status: int32 bit mask (`jshear.status`).
     """
@@ -140,17 +142,17 @@ def _row_sum(a):
     the list was rebuilt and whatever else is in the batch. (A tree reduction would round
     differently when a rebuild shifts the slots, and granular packings amplify that.)
     """
-    total = a[..., 0]
-    for s in range(1, a.shape[-1]):
-        total = total + a[..., s]
+    total = a[0]
+    for s in range(1, a.shape[0]):
+        total = total + a[s]
     return total
 
 
 def _remap_history(old_partner, old_xi, new_partner, n_total):
-    """Move each slot's history `[2, n, W]` to the slot of the same partner in the new
-    row (exact: one match at most, the rest add zeros)."""
-    match = (new_partner[:, :, None] == old_partner[:, None, :]) & (new_partner < n_total)[:, :, None]
-    return jnp.sum(jnp.where(match[None], old_xi[:, :, None, :], 0.0), axis=3)
+    """Move each slot's history `[2, W, n]` to the slot of the same partner in the new
+    list `[W', n]` (exact: one match at most, the rest add zeros)."""
+    match = (new_partner[:, None, :] == old_partner[None, :, :]) & (new_partner < n_total)[:, None, :]
+    return jnp.sum(jnp.where(match[None], old_xi[:, None, :, :], 0.0), axis=2)
 
 
 def system(cfg: SystemConfig) -> System:
@@ -227,14 +229,15 @@ def system(cfg: SystemConfig) -> System:
         else:
             vel_all, omega_all, radius_all = state.vel, state.omega, state.radius
             inv_mass_all = 1.0 / state.mass
-        dx = min_image(state.pos[:, 0:1] - pos_all[:, 0][j], box[0])
-        dz = min_image(state.pos[:, 1:2] - pos_all[:, 1][j], box[1])
-        dvx = state.vel[:, 0:1] - vel_all[j, 0]
-        dvz = state.vel[:, 1:2] - vel_all[j, 1]
-        meff = 1.0 / (1.0 / state.mass[:, None] + inv_mass_all[j])
+        dx = min_image(state.pos[None, :, 0] - pos_all[:, 0][j], box[0])
+        dz = min_image(state.pos[None, :, 1] - pos_all[:, 1][j], box[1])
+        dvx = state.vel[None, :, 0] - vel_all[:, 0][j]
+        dvz = state.vel[None, :, 1] - vel_all[:, 1][j]
+        meff = 1.0 / (1.0 / state.mass[None, :] + inv_mass_all[j])
+        omega_j, radius_j = omega_all[j], radius_all[j]
         fx, fz, tq, xi_x, xi_z, overlap, _ = pair_force(
-            law, dx, dz, dvx, dvz, state.omega[:, None], omega_all[j], state.radius[:, None],
-            radius_all[j], meff, state.xi[0], state.xi[1], dt, valid)
+            law, dx, dz, dvx, dvz, state.omega[None, :], omega_j, state.radius[None, :],
+            radius_j, meff, state.xi[0], state.xi[1], dt, valid)
         xi = jnp.stack([xi_x, xi_z])
         force = (jnp.stack([_row_sum(fx), _row_sum(fz)], axis=-1)
                  - (state.mass * drag)[:, None] * state.vel)
@@ -287,7 +290,7 @@ def system(cfg: SystemConfig) -> System:
     def rebuild(states, nbrs):
         pos_all = jax.vmap(positions)(states)
         nbrs = jax.vmap(lambda p, nb: nb.update(p))(pos_all, nbrs)
-        partner = jnp.sort(nbrs.idx[:, :n], axis=-1).astype(jnp.int32)
+        partner = jnp.swapaxes(jnp.sort(nbrs.idx[:, :n], axis=-1), -1, -2).astype(jnp.int32)
         xi = jax.vmap(_remap_history, (0, 0, 0, None))(states.partner, states.xi, partner, n_total)
         overflow = (nbrs.error.code.astype(jnp.int32) & _NBR_OVERFLOW_BITS) != 0
         code = states.status | jnp.where(overflow, jstatus.NEIGHBOR_OVERFLOW, 0).astype(jnp.int32)
@@ -304,11 +307,11 @@ def system(cfg: SystemConfig) -> System:
         width = template.idx.shape[1]
         m = states.pos.shape[0]
         batched = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (m,) + x.shape), template)
-        if width != states.partner.shape[-1]:
+        if width != states.partner.shape[-2]:
             states = dataclasses.replace(
                 states,
-                partner=jnp.full((m, n, width), n_total, jnp.int32),
-                xi=jnp.zeros((m, 2, n, width), dtype))
+                partner=jnp.full((m, width, n), n_total, jnp.int32),
+                xi=jnp.zeros((m, 2, width, n), dtype))
         return states, batched
 
     def batched_step(carry, vw, drag):
@@ -328,12 +331,12 @@ def system(cfg: SystemConfig) -> System:
 
 def regrow(sys_: System, states, nbrs, factor: float = 1.5):
     """More neighbour capacity (host side): a new batched list, history carried over."""
-    width = states.partner.shape[-1]
+    width = states.partner.shape[-2]
     old_partner, old_xi = states.partner, states.xi
     new_width = int(math.ceil(width * factor))
     grown, nbrs = sys_.allocate(dataclasses.replace(
-        states, partner=jnp.zeros(states.partner.shape[:2] + (new_width,), jnp.int32),
-        xi=jnp.zeros(states.xi.shape[:3] + (new_width,), states.xi.dtype)), new_width)
+        states, partner=jnp.zeros((states.partner.shape[0], new_width, states.partner.shape[2]), jnp.int32),
+        xi=jnp.zeros(states.xi.shape[:2] + (new_width, states.xi.shape[3]), states.xi.dtype)), new_width)
     grown = dataclasses.replace(grown, partner=old_partner, xi=old_xi)
     return _rebuild_fresh(sys_, grown, nbrs)
 
@@ -446,8 +449,8 @@ def scene_fn(sc: SceneConfig, cfg: SystemConfig):
                                _wall_x(k_t, cfg.n_wall, cfg.lx, dtype)]),
             wall_offset=jnp.zeros(2, dtype), top_z=top_z, top_vz=jnp.zeros((), dtype),
             wall_force=jnp.zeros((2, 2), dtype),
-            partner=jnp.full((cfg.n_grains, cfg.max_neighbors), n_total, jnp.int32),
-            xi=jnp.zeros((2, cfg.n_grains, cfg.max_neighbors), dtype),
+            partner=jnp.full((cfg.max_neighbors, cfg.n_grains), n_total, jnp.int32),
+            xi=jnp.zeros((2, cfg.max_neighbors, cfg.n_grains), dtype),
             time=jnp.zeros((), dtype),
             status=jnp.where(ok, 0, jstatus.ESCAPED).astype(jnp.int32))
 
@@ -659,6 +662,7 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
             if not np.any(codes & jstatus.NEIGHBOR_OVERFLOW):
                 break
             width = int(math.ceil(width * 1.5))
+            timing["neighbor_regrowths"] = timing.get("neighbor_regrowths", 0) + 1
         if not np.all(np.asarray(done)):
             bad = [seed_list[i] for i in np.flatnonzero(~np.asarray(done))]
             warnings.warn(f"DEM preparation: seeds {bad} did not relax to E_kin/grain < "
@@ -679,7 +683,7 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
         shapes = jax.eval_shape(init_scene, keys)
         states = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(shapes),
                                               [jnp.asarray(x) for x in leaves])
-        width = states.partner.shape[-1]
+        width = states.partner.shape[-2]
         partner, xi = states.partner, states.xi
         states, nbrs = sys_.allocate(states, width)
         states = dataclasses.replace(states, partner=partner, xi=xi)
@@ -727,7 +731,7 @@ def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None
     Returns:
       (run_fn, carry): `run_fn(carry, steps) -> (carry, trajectory)`, trajectory a dict of
       `[steps, n, ...]` arrays "pos", "vel", "omega", "force", "torque" after each step,
-      and "xi" `[steps, 2, n, max_neighbors]` with "partner" `[steps, n, max_neighbors]`.
+      and "xi" `[steps, 2, max_neighbors, n]` with "partner" `[steps, max_neighbors, n]`.
     """
     dtype = check_dtype(dtype).name
     pos = np.asarray(pos, dtype)
@@ -746,8 +750,8 @@ def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None
         inertia=0.5 * mass * radius**2, wall_x0=jnp.zeros((2, 0), dtype),
         wall_offset=jnp.zeros(2, dtype), top_z=jnp.zeros((), dtype),
         top_vz=jnp.zeros((), dtype), wall_force=jnp.zeros((2, 2), dtype),
-        partner=jnp.full((n, max_neighbors), n, jnp.int32),
-        xi=jnp.zeros((2, n, max_neighbors), dtype), time=jnp.zeros((), dtype),
+        partner=jnp.full((max_neighbors, n), n, jnp.int32),
+        xi=jnp.zeros((2, max_neighbors, n), dtype), time=jnp.zeros((), dtype),
         status=jnp.zeros((), jnp.int32))
     states = jax.tree_util.tree_map(lambda x: x[None], state)
     states, nbrs = sys_.allocate(states, max_neighbors)

@@ -271,6 +271,7 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
             if not np.any(codes & jstatus.NEIGHBOR_OVERFLOW):
                 return out
             carry = program.grow_fn(carry)
+            clock.timing["neighbor_regrowths"] = clock.timing.get("neighbor_regrowths", 0) + 1
             compiled.clear()  # shapes changed: recompile
         return out
 

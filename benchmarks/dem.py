@@ -1,0 +1,216 @@
+"""Benchmark of the DEM engine: particle-steps per second in the shear scene, with LAMMPS.
+
+For each scene (800 grains, lx = 20; 3200 grains, lx = 40) one packing is prepared
+(short relaxation: the throughput does not depend on it), then sheared at v_w = 1:
+  * jshear, one member and a batch of 8 (the same packing 8 times), on one core and on
+    both, float64 (default) and float32; compile time excluded;
+  * LAMMPS (`lammps[mpi]`, gran/hooke/history limit_damping, fix nve/sphere disc) on the
+    same packing, same dt, one core: wall grains as two groups moved at -+v_w with fix
+    move (the top wall at fixed height: pressure control costs nothing measurable); its
+    own "Performance:" line is quoted.
+Each jshear configuration runs in its own process (XLA's thread count is fixed at start).
+Writes a section of benchmarks/RESULTS.md and prints it.
+
+    python benchmarks/dem.py [--steps 2000] [--quick]
+"""
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+sys.path.insert(0, HERE)
+
+SCENES = [(800, 20.0), (3200, 40.0)]
+ONE_CORE_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+def prepare(n_grains, lx, dtype):
+    """One packing (cached in the temp folder across the benchmark's processes)."""
+    import warnings
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jshear import dem
+    from jshear.driver import member_keys, member_params
+    prog = dem.program(vw=[1.0], seeds=1, n_grains=n_grains, lx=lx, duration=1.0, n_blocks=1,
+                       relax_time_max=15.0, packing_start=0.45, dtype=dtype)
+    keys, params = member_keys(prog), member_params(prog, jnp.dtype(dtype))
+    cache = os.path.join(tempfile.gettempdir(), f"jshear-bench-{n_grains}-{lx:g}-{dtype}.npz")
+    if os.path.exists(cache):
+        with np.load(cache) as f:
+            leaves = [f[f"arr_{i}"] for i in range(len(f.files))]
+        return prog, prog.load_fn(leaves, keys, params), {}
+    timing = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a short relaxation is enough for timing
+        carry = prog.init_fn(keys, params, timing)
+    np.savez(cache, *[np.asarray(x) for x in jax.tree_util.tree_leaves(prog.save_fn(carry))])
+    return prog, carry, timing
+
+
+def worker(n_grains, lx, members, steps, dtype):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    prog, carry, _ = prepare(n_grains, lx, dtype)
+    carry = jax.tree_util.tree_map(lambda x: jnp.repeat(x, members, axis=0), carry)
+    vw = jnp.ones((members,), jnp.dtype(dtype))
+
+    def run(c):
+        return jax.lax.scan(lambda c, _: prog.record_fn(c, vw), c, length=max(1, steps // prog.steps_per_record))
+
+    f = jax.jit(run).lower(carry).compile()
+    carry, _ = jax.block_until_ready(f(carry))
+    best = np.inf
+    for _ in range(2):
+        t = time.perf_counter()
+        carry, _ = jax.block_until_ready(f(carry))
+        best = min(best, time.perf_counter() - t)
+    n_steps = max(1, steps // prog.steps_per_record) * prog.steps_per_record
+    codes = np.asarray(carry[0].status)
+    return dict(rate=n_grains * members * n_steps / best, status=int(codes.max()),
+                steps=n_steps, width=int(carry[0].partner.shape[-2]))
+
+
+def lammps_run(n_grains, lx, steps):
+    import jax
+    import numpy as np
+
+    from reference.lammps_ref import law_commands, open_lammps
+    prog, carry, _ = prepare(n_grains, lx, "float64")
+    state = jax.tree_util.tree_map(lambda x: np.asarray(x[0]), carry[0])
+    cfg = prog.config
+    n_wall = cfg["n_wall"]
+    walls = []
+    for w, z in ((0, cfg["z_bottom"]), (1, float(state.top_z))):
+        x = np.mod(state.wall_x0[w] + state.wall_offset[w], lx)
+        walls += [(xi, z) for xi in x]
+    log = tempfile.NamedTemporaryFile(suffix=".log", delete=False).name
+    lmp = open_lammps(log)
+    if lmp is None:
+        return None
+    box_z = cfg["z_bottom"] + float(state.top_z) + 10
+    cmds = ["units lj", "dimension 2", "atom_style sphere", "boundary p p p",
+            f"region box block 0 {lx!r} 0 {box_z!r} -0.5 0.5", "create_box 3 box",
+            "neighbor 0.3 bin", "neigh_modify delay 0 every 1 check yes"]
+    for cmd in cmds:
+        lmp.command(cmd)
+    for i in range(n_grains):
+        lmp.command(f"create_atoms 1 single {float(state.pos[i, 0])!r} {float(state.pos[i, 1])!r} 0")
+    for k, (x, z) in enumerate(walls):
+        lmp.command(f"create_atoms {2 if k < n_wall else 3} single {float(x)!r} {float(z)!r} 0")
+    for i in range(n_grains):
+        lmp.command(f"set atom {i + 1} diameter {float(2 * state.radius[i])!r}")
+        lmp.command(f"set atom {i + 1} mass {float(state.mass[i])!r}")
+    lmp.command(f"set type 2*3 diameter {cfg['wall_grain_diameter']!r}")
+    law = prog_law(prog)
+    for cmd in law_commands(law, cfg["dt"]):
+        lmp.command(cmd)
+    for cmd in ["group bulk type 1", "group bottom type 2", "group top type 3",
+                "fix 1 bulk nve/sphere disc", "fix 2 all enforce2d",
+                "fix 3 bottom move linear 1.0 0.0 0.0", "fix 4 top move linear -1.0 0.0 0.0",
+                "thermo 1000000", "run 0"]:
+        lmp.command(cmd)
+    t = time.perf_counter()
+    lmp.command(f"run {steps}")
+    wall = time.perf_counter() - t
+    lmp.close()
+    text = open(log).read()
+    perf = re.findall(r"^Performance:.*$", text, re.M)
+    return dict(rate=n_grains * steps / wall, performance=perf[-1] if perf else "")
+
+
+def prog_law(prog):
+    from jshear.contact import ContactLaw
+    c = prog.config
+    return ContactLaw(c["kn"], c["kt"], c["gamma_n"], c["gamma_t"], c["mu"], c["limit_damping"])
+
+
+def spawn(args, one_core):
+    env = dict(os.environ)
+    cmd = [sys.executable, os.path.abspath(__file__)] + args
+    if one_core:
+        env["XLA_FLAGS"] = ONE_CORE_XLA
+        cmd = ["taskset", "-c", "0"] + cmd
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if out.returncode != 0:
+        raise RuntimeError(out.stderr[-3000:])
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def machine():
+    from meso import machine as m
+    return m()
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--quick", action="store_true", help="800 grains only")
+    ap.add_argument("--worker", nargs=4, metavar=("N", "LX", "MEMBERS", "DTYPE"))
+    ap.add_argument("--lammps", nargs=2, metavar=("N", "LX"))
+    args = ap.parse_args()
+    if args.worker:
+        n, lx, m, dtype = args.worker
+        print(json.dumps(worker(int(n), float(lx), int(m), args.steps, dtype)))
+        return
+    if args.lammps:
+        n, lx = args.lammps
+        print(json.dumps(lammps_run(int(n), float(lx), args.steps)))
+        return
+
+    scenes = SCENES[:1] if args.quick else SCENES
+    rows, lammps_rows = [], []
+    for n, lx in scenes:
+        for dtype in ("float64", "float32"):
+            for members in (1, 8):
+                for one_core in (True, False):
+                    r = spawn(["--steps", str(args.steps), "--worker", str(n), str(lx),
+                               str(members), dtype], one_core)
+                    rows.append((n, lx, dtype, members, "1" if one_core else "2", r))
+                    print(rows[-1], flush=True)
+        try:
+            lr = spawn(["--steps", str(args.steps), "--lammps", str(n), str(lx)], True)
+        except RuntimeError as err:
+            lr = None
+            print("LAMMPS failed:", err, flush=True)
+        lammps_rows.append((n, lx, lr))
+        print(lammps_rows[-1], flush=True)
+
+    lines = ["<!-- dem:start -->", "## DEM shear scene (`python benchmarks/dem.py`)", "",
+             f"Machine: {machine()}. Shear at v_w = 1 after a short preparation, "
+             f"dt = t_c/50, {args.steps} steps, compile excluded. Rates are bulk "
+             "particle-steps per second; ratio = jshear / LAMMPS on one core, same scene.", "",
+             "| grains | lx | dtype | members | cores | jshear particle-steps/s | ratio to LAMMPS (1 core) |",
+             "|---|---|---|---|---|---|---|"]
+    lammps_rate = {(n, lx): (lr or {}).get("rate") for n, lx, lr in lammps_rows}
+    for n, lx, dtype, m, cores, r in rows:
+        ref = lammps_rate.get((n, lx))
+        ratio = f"{r['rate'] / ref:.2f}" if ref else "n/a"
+        flag = "" if r["status"] == 0 else f" (status {r['status']})"
+        lines.append(f"| {n} | {lx:g} | {dtype} | {m} | {cores} | {r['rate']:.3g}{flag} | {ratio} |")
+    lines += ["", "| grains | LAMMPS particle-steps/s (1 core) | LAMMPS's own Performance line |",
+              "|---|---|---|"]
+    for n, lx, lr in lammps_rows:
+        if lr:
+            lines.append(f"| {n} | {lr['rate']:.3g} | `{lr['performance']}` |")
+        else:
+            lines.append(f"| {n} | not run (lammps extra absent) | |")
+    lines += ["", "<!-- dem:end -->"]
+    text = "\n".join(lines)
+    print(text)
+    from meso import write_section
+    write_section(os.path.join(HERE, "RESULTS.md"), "dem", text)
+
+
+if __name__ == "__main__":
+    main()
