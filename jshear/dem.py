@@ -330,21 +330,17 @@ def system(cfg: SystemConfig) -> System:
 
 
 def regrow(sys_: System, states, nbrs, factor: float = 1.5):
-    """More neighbour capacity (host side): a new batched list, history carried over."""
+    """More neighbour capacity (host side): a new batched list, history carried over
+    by partner id."""
     width = states.partner.shape[-2]
     old_partner, old_xi = states.partner, states.xi
     new_width = int(math.ceil(width * factor))
     grown, nbrs = sys_.allocate(dataclasses.replace(
         states, partner=jnp.zeros((states.partner.shape[0], new_width, states.partner.shape[2]), jnp.int32),
         xi=jnp.zeros(states.xi.shape[:2] + (new_width, states.xi.shape[3]), states.xi.dtype)), new_width)
+    # The driver reruns the chunk from the state before it, whose status is clean.
     grown = dataclasses.replace(grown, partner=old_partner, xi=old_xi)
-    return _rebuild_fresh(sys_, grown, nbrs)
-
-
-def _rebuild_fresh(sys_: System, states, nbrs):
-    """Rebuild and clear the overflow bits that a too-small list left (host side)."""
-    states, nbrs = jax.jit(sys_.rebuild)(states, nbrs)
-    return states, nbrs
+    return jax.jit(sys_.rebuild)(grown, nbrs)
 
 
 # ----------------------------------------------------------------------------------

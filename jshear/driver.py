@@ -20,7 +20,7 @@ import dataclasses
 import inspect
 import math
 import time
-from typing import Any, Callable, Sequence
+from typing import Callable
 
 import jax
 import jax.numpy as jnp

@@ -188,8 +188,8 @@ def test_shear_sweep_records_and_physics(small_sweep):
     t = res.timing
     for key in ("compile_s", "prepare_s", "shear_s", "shear_particle_steps", "io_s"):
         assert key in t
-    assert t["shear_particle_steps"] == 4 * 60 * res.params["duration"] / res.params["dt"] * 1 \
-        or abs(t["shear_particle_steps"] / (4 * 60 * 3.0 / res.params["dt"]) - 1) < 0.01
+    steps_per_sample = round(res.params["sample_every"] / res.params["dt"])
+    assert t["shear_particle_steps"] == 4 * 60 * 30 * steps_per_sample
     # The walls carry the load: in slow shear (the top wall barely accelerates) the
     # normal stress is the pressure; the shear stress is positive and below the
     # Coulomb-like bound of a frictional packing. (At v_w = 1 a 60-grain packing dilates
