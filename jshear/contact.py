@@ -28,7 +28,6 @@ import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
-import numpy as np
 
 
 class ContactLaw(NamedTuple):
@@ -172,9 +171,3 @@ def pair_force(law: ContactLaw, dx, dz, dvx, dvz, omega_i, omega_j, radius_i, ra
     overlap = jnp.where(touching, radsum - r, 0.0)
     fn = jnp.where(touching, ccel * r, 0.0)
     return fx, fz, torque, xi_x, xi_z, overlap, fn
-
-
-def mean_pair(polydispersity: float, density: float = 1.0, diameter: float = 1.0):
-    """Mass of the mean grain (a disc of the mean diameter) and m_eff of a mean pair."""
-    mass = density * np.pi * (diameter / 2) ** 2
-    return mass, mass / 2

@@ -707,7 +707,7 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
         phases=("prepare", "warmup", "shear"),
         status_fn=lambda carry: carry[0].status, time_fn=lambda carry: carry[0].time,
         save_fn=save_fn, load_fn=load_fn, grow_fn=grow_fn,
-        config_record_specs={name: ((), np.dtype(dtype)) for name in records},
+        record_specs={name: ((), np.dtype(dtype)) for name in records},
     )
 
 

@@ -67,6 +67,7 @@ class Program:
       grow_fn: optional `carry -> carry` with more neighbour capacity; the driver calls
         it on a NEIGHBOR_OVERFLOW status and reruns the chunk.
       init_work: work done by `init_fn` per member, in `work_unit`s.
+      record_specs: {name: (per-member shape, numpy dtype)} of the records.
     """
 
     model: str
@@ -94,7 +95,7 @@ class Program:
     load_fn: Callable | None = None
     grow_fn: Callable | None = None
     init_work: int = 0
-    config_record_specs: dict = dataclasses.field(default_factory=dict)
+    record_specs: dict = dataclasses.field(default_factory=dict)
 
     @property
     def n_members(self) -> int:
@@ -124,11 +125,6 @@ class Program:
         """Records in each block `[n_blocks]` (the last ones may be shorter)."""
         start = np.arange(self.n_blocks) * self.block_len
         return np.clip(self.n_records - start, 0, self.block_len)
-
-    def record_specs(self, dtype) -> dict:
-        """{name: (per-member shape, dtype)} of the records."""
-        return {name: (tuple(shape), np.dtype(dt))
-                for name, (shape, dt) in self.config_record_specs.items()}
 
     def identity(self) -> dict:
         """Everything that defines the results: a resumed sweep must match it."""
@@ -213,14 +209,12 @@ class _Clock:
 
 
 def run_program(program: Program, *, out=None, progress: bool = True, resume: bool = True,
-                overwrite: bool = False, max_chunks: int | None = None,
-                param_dtype=None) -> Result:
+                overwrite: bool = False, max_chunks: int | None = None) -> Result:
     """Run a Program; see `sweep` for the arguments."""
     if max_chunks is not None:
         check_int("max_chunks", max_chunks, minimum=1)
-    dtype = param_dtype or jnp.dtype(program.config.get("dtype", "float32"))
-    record_specs = program.record_specs(dtype)
-    with jio.SweepStore.open(out, program, record_specs, resume=resume,
+    dtype = jnp.dtype(program.config.get("dtype", "float32"))  # of the sweep axis values
+    with jio.SweepStore.open(out, program, resume=resume,
                              overwrite=overwrite) as store:
         if not store.complete:
             _drive(program, store, progress=progress, max_chunks=max_chunks, dtype=dtype)
@@ -242,8 +236,7 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
     t0 = time.perf_counter()
 
     def advance(carry, params, n_active):
-        carry, records = _masked_scan(program.record_fn, carry, params, n_active, chunk_len)
-        return carry, records
+        return _masked_scan(program.record_fn, carry, params, n_active, chunk_len)
 
     def warm(carry, params, n_active):
         drop = lambda c, p: (program.record_fn(c, p)[0], None)  # records unused: XLA drops them
@@ -258,7 +251,7 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
             clock.add("compile_s", time.perf_counter() - tc)
         return compiled[name]
 
-    def run_chunk(name, fn, carry, n_active, where):
+    def run_chunk(name, fn, carry, n_active):
         """Run one chunk; on neighbour overflow grow the capacity and rerun it."""
         for _ in range(8):
             out = compiled_fn(name, fn, carry, params, jnp.int32(chunk_len))(
@@ -301,7 +294,7 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
             k = store.warmup_chunks_done
             n_active = min(chunk_len, program.n_warmup_records - k * chunk_len)
             tr = time.perf_counter()
-            carry = run_chunk("warmup", warm, carry, n_active, k)
+            carry = run_chunk("warmup", warm, carry, n_active)
             clock.add(f"{warm_phase}_s", time.perf_counter() - tr)
             clock.timing[f"{warm_phase}_{unit}"] = (clock.timing.get(f"{warm_phase}_{unit}", 0)
                                                     + n_active * work_per_record)
@@ -319,7 +312,7 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
             r0 = k * chunk_len
             n_active = int(min(chunk_len, program.n_records - r0))
             tr = time.perf_counter()
-            carry, records = run_chunk("run", advance, carry, n_active, k)
+            carry, records = run_chunk("run", advance, carry, n_active)
             records = {name: np.moveaxis(np.asarray(rec), 0, 1)  # [M, chunk_len, ...]
                        for name, rec in jax.device_get(records).items()}
             clock.add(f"{run_phase}_s", time.perf_counter() - tr)

@@ -50,25 +50,24 @@ def _attr_value(value):
 class SweepStore:
     """A sweep's file (or an in-memory HDF5 file when path is None)."""
 
-    def __init__(self, f: h5py.File, program, record_specs: dict):
+    def __init__(self, f: h5py.File, program):
         self.f = f
         self.program = program
-        self.record_specs = record_specs
 
     # -- opening ---------------------------------------------------------------------
     @classmethod
-    def open(cls, path, program, record_specs: dict, *, resume=True, overwrite=False):
+    def open(cls, path, program, *, resume=True, overwrite=False):
         identity = json.dumps(program.identity(), sort_keys=True)
         if path is None:
             f = h5py.File(f"jshear-mem-{id(program)}", "w", driver="core", backing_store=False)
-            store = cls(f, program, record_specs)
+            store = cls(f, program)
             store._create(identity)
             return store
         path = os.fspath(path)
         if os.path.exists(path):
             existing = _read_identity(path)
             if existing == identity and resume:
-                return cls(h5py.File(path, "r+"), program, record_specs)
+                return cls(h5py.File(path, "r+"), program)
             if not overwrite:
                 if existing is None:
                     why = "is not a jshear sweep file"
@@ -79,7 +78,7 @@ class SweepStore:
                     why = "exists and resume=False"
                 raise ValueError(f"out={path!r} {why}; choose another path or pass overwrite=True")
         f = h5py.File(path, "w")
-        store = cls(f, program, record_specs)
+        store = cls(f, program)
         store._create(identity)
         return store
 
@@ -109,11 +108,11 @@ class SweepStore:
         f["blocks/count"] = count
         f["blocks/start_time"] = (prog.n_warmup_records + np.arange(B) * prog.block_len) * prog.time_per_record
         for name in prog.record_names:
-            shape, _ = self.record_specs[name]
+            shape, _ = prog.record_specs[name]
             f.create_dataset(f"blocks/{name}", shape=(P, S, B) + shape, dtype="f8",
                              fillvalue=np.nan)
         for name in prog.series_names:
-            shape, dtype = self.record_specs[name]
+            shape, dtype = prog.record_specs[name]
             chunk_t = max(1, min(T, prog.chunk_len))
             f.create_dataset(f"series/{name}", shape=(P, S, T) + shape, dtype=dtype,
                              chunks=(1, 1, chunk_t) + shape)

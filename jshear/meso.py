@@ -248,6 +248,6 @@ def program(*, delta, seeds, L: int = 80, steps: int = 20000, burn_in: int = 200
         record_names=records, series_names=series, n_blocks=n_blocks,
         chunk_blocks=chunk_blocks, base_seed=seed, time_per_record=1.0,
         work_per_step=L, work_unit="site_updates", phases=("init", "burn_in", "run"),
-        config_record_specs={name: ((), np.dtype(dtype) if name == "stress" else np.int32)
+        record_specs={name: ((), np.dtype(dtype) if name == "stress" else np.int32)
                              for name in records},
     )
