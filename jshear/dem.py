@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax_md import dataclasses, partition, space
 
+from jshear import observables
 from jshear import status as jstatus
 from jshear._checks import check_dtype, check_float, check_int
 from jshear.contact import ContactLaw, collision, pair_force
@@ -44,8 +45,12 @@ from jshear.contact import ContactLaw, collision, pair_force
 _PEC = partition.PartitionErrorCode
 _NBR_OVERFLOW_BITS = int(_PEC.NEIGHBOR_LIST_OVERFLOW) | int(_PEC.CELL_LIST_OVERFLOW)
 
-RECORDS = ("stress", "stress_top", "stress_bottom", "normal_stress", "ekin", "ekin_rot",
-           "gap")
+STEP_RECORDS = ("stress", "stress_top", "stress_bottom", "normal_stress", "ekin", "ekin_rot",
+                "gap")
+OBSERVABLES = STEP_RECORDS + ("inertial_number", "velocity_profile", "n_sb", "avalanche_sizes")
+# Packing fraction of a relaxed sheared packing (estimate, for the profile's bin count).
+PACKED_FRACTION = 0.82
+DEFAULT_SERIES = ("stress", "ekin", "gap", "velocity_profile", "n_sb", "plastic_events")
 
 
 @dataclasses.dataclass
@@ -498,15 +503,81 @@ def relax_fn(sys_: System, sc: SceneConfig, cfg: SystemConfig):
     return relax
 
 
-def _dem_records_fn(sys_: System, n_sub: int, names):
-    """A record interval: n_sub batched steps, observables averaged over them."""
+class ProfileConfig(NamedTuple):
+    """Static configuration of the binned velocity profile and the shear-band count.
+
+    Attributes:
+      n_bins: z bins between the walls' inner surfaces (the bins follow the top wall).
+      span_bins: bins over which the local strain rate is taken (band_span / bin width).
+      cap: gamma_m is limited to cap * gamma_a. plastic_drop: a record window counts for
+        n_sb when its wall stress falls by more than this (`observables.window_drop`).
+    """
+
+    n_bins: int
+    span_bins: int
+    cap: float
+    plastic_drop: float
+
+
+def _dem_records_fn(sys_: System, cfg: SystemConfig, n_sub: int, names, prof: ProfileConfig,
+                    density: float):
+    """A record interval: n_sub batched steps, observables averaged over them.
+
+    The velocity profile is accumulated at every step, as binned sums (never the
+    positions): its window value is sum(v_x) / sum(count) per bin over the interval's
+    grain-steps (an empty bin reads 0). n_sb counts the bands of the window's profile
+    (`observables.shear_band_count`) when the window holds a plastic event, and 0
+    otherwise; `plastic_events` (1 or 0) records which, so that the mean of n_sb over
+    the windows with an event is sum(n_sb) / sum(plastic_events) (`Result.stats`).
+    """
+    dtype = jnp.dtype(cfg.dtype)
+    profile = "velocity_profile" in names or "n_sb" in names
+    step_names = [k for k in names if k in STEP_RECORDS]
+    for extra in (["gap"] if "inertial_number" in names else []) + (["stress"] if "n_sb" in names else []):
+        if extra not in step_names:
+            step_names.append(extra)
+    z_lo = cfg.z_bottom + cfg.wall_radius
+    bins = jax.vmap(observables.profile_sums, (0, 0, None, 0, None))
+    inertial_scale = 2.0 / math.sqrt(cfg.pressure / density)  # gamma_dot = 2 v_w / gap, d = 1
+
     def record_fn(carry, vw):
         def body(c, _):
             c, obs = sys_.batched_step(c, vw, 0.0)
-            return c, {k: obs[k] for k in names}
+            out = {k: obs[k] for k in step_names}
+            if profile:
+                st = c[0]
+                out["vx_sum"], out["count"] = bins(st.pos[..., 1], st.vel[..., 0], z_lo,
+                                                   st.top_z - cfg.wall_radius, prof.n_bins)
+            return c, out
         carry, obs = jax.lax.scan(body, carry, length=n_sub)
-        return carry, {k: jnp.mean(v, axis=0) for k, v in obs.items()}
+        rec = {k: jnp.mean(obs[k], axis=0) for k in names if k in STEP_RECORDS}
+        if "inertial_number" in names:
+            rec["inertial_number"] = jnp.mean(inertial_scale * vw / obs["gap"], axis=0)
+        if profile:
+            v_profile = obs["vx_sum"].sum(axis=0) / jnp.maximum(obs["count"].sum(axis=0), 1.0)
+            if "velocity_profile" in names:
+                rec["velocity_profile"] = v_profile
+            if "n_sb" in names:
+                bands = jax.vmap(observables.shear_band_count, (0, None, None))(
+                    v_profile, prof.span_bins, prof.cap)
+                event = observables.window_drop(obs["stress"]) > prof.plastic_drop
+                rec["n_sb"] = jnp.where(event, bands, 0).astype(dtype)
+                rec["plastic_events"] = event.astype(dtype)
+        return carry, rec
     return record_fn
+
+
+def _frame_fn(sys_: System, cfg: SystemConfig):
+    """Positions (bulk then wall grains), radii, bulk velocities and spins of a batch."""
+    def frame_fn(carry):
+        states = carry[0]
+        pos = jax.vmap(sys_.positions)(states)
+        n_wall_total = pos.shape[1] - states.radius.shape[1]
+        rw = jnp.full(states.radius.shape[:1] + (n_wall_total,), cfg.wall_radius,
+                      states.radius.dtype)
+        return dict(pos=pos, radius=jnp.concatenate([states.radius, rw], axis=1),
+                    vel=states.vel, omega=states.omega)
+    return frame_fn
 
 
 def _check_vw(vw) -> np.ndarray:
@@ -522,8 +593,10 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
             mu: float = 0.3, kn: float = 1e4, restitution: float = 0.5,
             kt_ratio: float = 2.0 / 7.0, gamma_t_ratio: float = 0.5,
             limit_damping: bool = True, wall_mass=None, dt=None, skin: float = 0.3,
-            max_neighbors: int = 16, dtype: str = "float64", records=RECORDS,
-            series=("stress", "ekin", "gap"), n_blocks: int = 20, chunk_blocks: int = 1,
+            max_neighbors: int = 16, dtype: str = "float64", observables=OBSERVABLES,
+            series=None, profile_bin: float = 1.0, band_span: float = 5.0,
+            band_cap: float = 3.0, plastic_drop: float = 0.0, frames: bool = False,
+            n_blocks: int = 20, chunk_blocks: int = 1,
             packing_start: float = 0.35, prep_drag: float = 1.0, relax_ekin: float = 1e-8,
             relax_time_max: float = 400.0, seed: int = 0):
     """The DEM shear scene as a sweep program (see `jshear.sweep`).
@@ -546,10 +619,30 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
       skin: neighbour-list skin. max_neighbors: neighbour slots per grain (grown on
         overflow).
       dtype: "float64" (default) or "float32".
-      records: which records to keep (block averages): stress (mean of both walls),
-        stress_top, stress_bottom (shear force / (lx P)), normal_stress (sigma_zz from
-        the walls), ekin, ekin_rot (bulk kinetic energies), gap (wall centre lines).
-      series: which records to keep as full series `[vw, seed, sample]`.
+      observables: what to compute and store (each as block sums, for means with
+        errors): stress (mean of both walls), stress_top, stress_bottom (shear force /
+        (lx P)), normal_stress (sigma_zz from the walls), ekin, ekin_rot (bulk kinetic
+        energies), gap (wall centre lines), inertial_number (2 v_w / gap * d /
+        sqrt(P / rho), d = 1), velocity_profile (mean v_x per z bin, `[n_bins]`), n_sb
+        (shear bands per window with a plastic event; stores n_sb and plastic_events),
+        avalanche_sizes (stores the stress series). Nothing else is computed.
+      series: records kept as full series `[vw, seed, sample, ...]`; None: those of
+        stress, ekin, gap, velocity_profile, n_sb, plastic_events that are computed.
+        (velocity_profile costs n_bins floats per sample: drop it at paper scale.)
+      profile_bin: nominal z bin width of the velocity profile (d). The bins divide the
+        space between the walls' inner surfaces (wall-grain centre lines +- r_wall) into
+        n_bins = round(estimated height / profile_bin) equal parts and follow the top
+        wall; `Result.profile_z()` gives their centres from the measured gap.
+      band_span: the z distance (d) of the velocity difference that defines the local
+        strain rate (5 d in the paper); band_cap: gamma_m is limited to band_cap gamma_a.
+      plastic_drop: a record window has a plastic event when its wall stress falls by
+        more than this (sigma_xz / P): the mean over the window's second half is below
+        the mean over its first half by more than plastic_drop (half-window means, so
+        that single collisions with the wall don't count). Only those windows count for
+        n_sb. 0 (default): any fall; -inf: every window.
+      frames: save a frame of every member (grain positions, radii, velocities, spins;
+        wall grains after the bulk) at the start of shear and after every chunk, for
+        `jshear.plots.snapshot` and `animation`; more frames: more n_blocks.
       n_blocks, chunk_blocks: time blocks for errors; blocks per chunk of work.
       packing_start: packing fraction of the deposition. prep_drag: viscous drag (1/time)
         during preparation only. relax_ekin: kinetic energy per grain (P d^2) under which a
@@ -557,7 +650,7 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
         warning names the members).
       seed: base seed.
     """
-    from jshear.driver import Program, check_seeds
+    from jshear.driver import Program, observable_names as _names, check_seeds, select_observables
 
     vws = _check_vw(vw)
     seed_list = check_seeds(seeds)
@@ -581,14 +674,15 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
     prep_drag = check_float("prep_drag", prep_drag, minimum=0)
     relax_ekin = check_float("relax_ekin", relax_ekin, minimum=0, min_open=True)
     relax_time_max = check_float("relax_time_max", relax_time_max, minimum=0, min_open=True)
-    records = tuple(records)
-    for name in records:
-        if name not in RECORDS:
-            raise ValueError(f"records must be among {', '.join(RECORDS)}; got {name!r}")
-    series = tuple(series)
-    for name in series:
-        if name not in records:
-            raise ValueError(f"series {name!r} must also be in records {records}")
+    records, series = select_observables(
+        observables, series, available=OBSERVABLES,
+        needs={"n_sb": ("n_sb", "plastic_events"), "avalanche_sizes": ("stress",)},
+        needs_series={"avalanche_sizes": ("stress",)}, default_series=DEFAULT_SERIES)
+    profile_bin = check_float("profile_bin", profile_bin, minimum=0, min_open=True)
+    band_span = check_float("band_span", band_span, minimum=profile_bin)
+    band_cap = check_float("band_cap", band_cap, minimum=1.0)
+    plastic_drop = check_float("plastic_drop", plastic_drop, minimum=-math.inf)
+    frames = bool(frames)
 
     mass_mean = density * math.pi / 4
     gamma_n, t_c = collision(kn, mass_mean / 2, restitution, limit_damping)
@@ -616,6 +710,9 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
     n_sub = max(1, int(round(check_float("sample_every", sample_every, minimum=0,
                                          min_open=True) / dt)))
     interval = n_sub * dt
+    if "n_sb" in records and n_sub < 2:
+        raise ValueError(f"sample_every must be >= 2 dt = {2 * dt:.4g} for n_sb (its plastic-"
+                         f"event test compares the two halves of a window), got {sample_every}")
     duration = check_float("duration", duration, minimum=0, min_open=True)
     n_records = int(round(duration / interval))
     if n_records < n_blocks:
@@ -635,7 +732,16 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
     sys_ = system(cfg)
     init_scene = jax.jit(jax.vmap(scene_fn(sc, cfg)))
     relax = relax_fn(sys_, sc, cfg)
-    record_fn = _dem_records_fn(sys_, n_sub, records)
+    height = (n_grains * math.pi / 4 * (1 + polydispersity**2 / 3)) / (lx * PACKED_FRACTION)
+    n_bins = int(round(height / profile_bin))
+    span_bins = max(1, int(round(band_span / profile_bin)))
+    if n_bins < span_bins + 2:
+        raise ValueError(f"profile_bin = {profile_bin} and band_span = {band_span} leave "
+                         f"too few bins in the estimated height {height:.3g}: need "
+                         f"profile_bin <= {height / 3:.3g} and band_span <= "
+                         f"{(n_bins - 2) * profile_bin:.3g}")
+    prof = ProfileConfig(n_bins, span_bins, band_cap, plastic_drop)
+    record_fn = _dem_records_fn(sys_, cfg, n_sub, records, prof, density)
     S, P = len(seed_list), len(vws)
 
     def tile(x):
@@ -697,7 +803,11 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
                   z_bottom=z_bottom, n_blocks=n_blocks, chunk_blocks=chunk_blocks,
                   packing_start=packing_start, prep_drag=prep_drag, relax_ekin=relax_ekin,
                   relax_time_max=relax_time_max, seed=seed,
-                  records=list(records), series=list(series))
+                  observables=_names(observables), records=list(records),
+                  series=list(series), profile_bin=profile_bin,
+                  n_profile_bins=n_bins, band_span=band_span, span_bins=span_bins,
+                  band_cap=band_cap, plastic_drop=plastic_drop, frames=frames,
+                  weights={"n_sb": "plastic_events"} if "n_sb" in records else {})
     return Program(
         model="dem", param_name="vw", param_values=vws, seeds=seed_list, config=config,
         init_fn=init_fn, record_fn=record_fn, steps_per_record=n_sub, n_warmup_records=0,
@@ -707,7 +817,9 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
         phases=("prepare", "warmup", "shear"),
         status_fn=lambda carry: carry[0].status, time_fn=lambda carry: carry[0].time,
         save_fn=save_fn, load_fn=load_fn, grow_fn=grow_fn,
-        record_specs={name: ((), np.dtype(dtype)) for name in records},
+        record_specs={name: ((n_bins,) if name == "velocity_profile" else (), np.dtype(dtype))
+                      for name in records},
+        frame_fn=_frame_fn(sys_, cfg) if frames else None,
     )
 
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from jshear import io as jio
 from jshear import status as jstatus
-from jshear._checks import check_int
+from jshear._checks import check_choice, check_int
 from jshear.result import Result
 
 
@@ -68,6 +68,8 @@ class Program:
         it on a NEIGHBOR_OVERFLOW status and reruns the chunk.
       init_work: work done by `init_fn` per member, in `work_unit`s.
       record_specs: {name: (per-member shape, numpy dtype)} of the records.
+      frame_fn: optional `carry -> {name: [M, ...]}`, a snapshot of every member, saved
+        after initialisation and after every chunk (`Result.frames`).
     """
 
     model: str
@@ -96,6 +98,7 @@ class Program:
     grow_fn: Callable | None = None
     init_work: int = 0
     record_specs: dict = dataclasses.field(default_factory=dict)
+    frame_fn: Callable | None = None
 
     @property
     def n_members(self) -> int:
@@ -173,6 +176,53 @@ def check_seeds(seeds) -> tuple:
     if len(set(seed_list)) != len(seed_list):
         raise ValueError(f"seeds must be distinct, got {list(seed_list)}")
     return seed_list
+
+
+def observable_names(observables) -> list:
+    """The observables asked for, as a list of names."""
+    return [observables] if isinstance(observables, str) else [str(n) for n in observables]
+
+
+def select_observables(observables, series, *, available, needs=None, needs_series=None,
+                       default_series=()):
+    """The records and series a model computes and stores for the requested observables.
+
+    Args:
+      observables: names asked for (each among `available`).
+      series: names to store as full series; None: `default_series` among the records.
+      needs: {observable: records it is made of} (default: the record of its own name).
+      needs_series: {observable: records it needs as full series} (e.g. avalanche sizes
+        need the stress series).
+
+    Returns:
+      (records, series): tuples of record names.
+    """
+    needs, needs_series = needs or {}, needs_series or {}
+    if isinstance(observables, str):
+        observables = (observables,)
+    names = tuple(observables)
+    if not names:
+        raise ValueError(f"observables must name at least one of {', '.join(available)}")
+    records = []
+    for name in names:
+        check_choice("observables", name, available)
+        for rec in needs.get(name, (name,)):
+            if rec not in records:
+                records.append(rec)
+    if series is None:
+        series = [s for s in default_series if s in records]
+    elif isinstance(series, str):
+        series = [series]
+    series = list(series)
+    for name in names:
+        for rec in needs_series.get(name, ()):
+            if rec not in series:
+                series.append(rec)
+    for name in series:
+        if name not in records:
+            raise ValueError(f"series {name!r} must be among the records of the observables "
+                             f"asked for: {', '.join(records)}")
+    return tuple(records), tuple(series)
 
 
 def member_keys(program: Program) -> jax.Array:
@@ -277,6 +327,7 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
                                                 + program.init_work * M)
         _check_status(program, carry, "after initialisation")
         tw = time.perf_counter()
+        _write_frame(program, store, 0, carry)
         store.commit_init(_saved(program, carry))
         clock.add("io_s", time.perf_counter() - tw)
     else:
@@ -334,6 +385,7 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
                 if name in program.series_names:
                     series[name] = rec[:, :, :n_active]
             store.write_chunk(k, b0, block_sums, r0, series)
+            _write_frame(program, store, k + 1, carry)
             store.commit_chunk(k + 1, _saved(program, carry))
             clock.add("io_s", time.perf_counter() - tw)
             ran += 1
@@ -343,6 +395,14 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
         bar.close()
         clock.add("total_s", time.perf_counter() - t0)
         store.save_timing()
+
+
+def _write_frame(program: Program, store, index: int, carry):
+    if program.frame_fn is None:
+        return
+    records = min(index * program.chunk_len, program.n_records)
+    t = (program.n_warmup_records + records) * program.time_per_record
+    store.write_frame(index, t, jax.device_get(program.frame_fn(carry)))
 
 
 def _saved(program: Program, carry):

@@ -13,6 +13,8 @@ Layout of a sweep file (all arrays indexed [parameter, seed, ...]):
     /blocks/<name>         [P, S, B, ...]  sum of each record over each time block
     /blocks/count          [B]   records per block
     /blocks/start_time     [B]   time at the start of each block
+    /frames/<name>         [P, S, F, ...]  snapshots (frames=True): after initialisation
+                           and after each chunk; /frames/time [F], attr frames_done
     /checkpoint/<i>        leaves of the batched state after the last finished chunk
     /timing                attrs: wall seconds by phase and the work done
 
@@ -38,6 +40,8 @@ def _version() -> str:
 
 
 def _attr_value(value):
+    if isinstance(value, dict):
+        return json.dumps(value, sort_keys=True)
     if isinstance(value, (list, tuple)):
         if all(isinstance(v, str) for v in value):
             return np.asarray(value, dtype=h5py.string_dtype())
@@ -180,6 +184,26 @@ class SweepStore:
             self.f[f"blocks/{name}"][:, :, b0:b0 + sums.shape[2]] = sums
         for name, values in series.items():
             self.f[f"series/{name}"][:, :, r0:r0 + values.shape[2]] = values
+
+    def write_frame(self, index: int, time: float, frame: dict):
+        """Frame `index` (0: after initialisation, k + 1: after chunk k) of every
+        member, `{name: [M, ...]}`, at a fixed position."""
+        prog = self.program
+        P, S = len(prog.param_values), len(prog.seeds)
+        n_frames = prog.n_chunks + 1
+        group = self.f.require_group("frames")
+        if "time" not in group:
+            group.create_dataset("time", shape=(n_frames,), dtype="f8", fillvalue=np.nan)
+        for name, values in frame.items():
+            values = np.asarray(values)
+            values = values.reshape((P, S) + values.shape[1:])
+            if name not in group:
+                group.create_dataset(name, shape=(P, S, n_frames) + values.shape[2:],
+                                     dtype=values.dtype,
+                                     chunks=(1, 1, 1) + values.shape[2:])
+            group[name][:, :, index] = values
+        group["time"][index] = time
+        group.attrs["frames_done"] = max(index + 1, int(group.attrs.get("frames_done", 0)))
 
     def commit_chunk(self, done: int, state):
         self._write_checkpoint(state)

@@ -38,6 +38,7 @@ from jshear._checks import check_choice, check_int, check_dtype
 BOUNDARIES = ("open", "periodic")
 MEASURES = ("mean", "onset", "peak")
 RECORDS = ("stress", "n_failed", "n_sb")
+OBSERVABLES = RECORDS + ("avalanche_sizes",)
 RNGS = ("philox", "threefry")
 _MEASURE_FACTOR = {"mean": 0.5, "onset": 0.0, "peak": 1.0}
 
@@ -192,7 +193,7 @@ def simulate(key, delta, *, steps: int, burn_in: int = 0, size: int = 80, **mode
 
 def program(*, delta, seeds, L: int = 80, steps: int = 20000, burn_in: int = 2000,
             r: int = 1, boundary: str = "open", measure: str = "mean", merge_gap: int = 0,
-            dtype: str = "float32", rng: str = "philox", records=RECORDS, series=("stress",),
+            dtype: str = "float32", rng: str = "philox", observables=OBSERVABLES, series=None,
             n_blocks: int = 20, chunk_blocks: int = 1, seed: int = 0):
     """The mesoscopic model as a sweep program (see `jshear.sweep`).
 
@@ -202,15 +203,15 @@ def program(*, delta, seeds, L: int = 80, steps: int = 20000, burn_in: int = 200
       L: lattice size (>= 3). steps: total steps per lattice, burn-in included.
       burn_in: steps dropped before recording (0 <= burn_in < steps).
       r, boundary, measure, merge_gap, dtype, rng: see `lattice_model`.
-      records: which records to keep (block averages); a subset of
-        ("stress", "n_failed", "n_sb").
-      series: records whose full time series `[parameter, seed, step]` is stored too
-        (the stress series is needed for avalanche sizes). Memory: 4 bytes each.
+      observables: what to compute and store (block averages), among "stress",
+        "n_failed", "n_sb" and "avalanche_sizes" (which stores the stress series).
+      series: records whose full time series `[parameter, seed, step]` is stored too;
+        None: the stress series where stress is computed. Memory: 4 bytes each.
       n_blocks: time blocks for block averaging (and checkpoints: chunks are whole
         blocks). chunk_blocks: blocks per chunk of work.
       seed: base seed; member keys are fold_in(key(seed), seed number).
     """
-    from jshear.driver import Program, batched_fns, check_seeds  # local: sweep imports the models
+    from jshear.driver import Program, observable_names as _names, batched_fns, check_seeds, select_observables  # local: sweep imports the models
 
     validate(L, r, boundary, measure, merge_gap)
     deltas = check_delta(delta)
@@ -219,13 +220,9 @@ def program(*, delta, seeds, L: int = 80, steps: int = 20000, burn_in: int = 200
     check_int("burn_in", burn_in, minimum=0)
     if steps <= burn_in:
         raise ValueError(f"steps must be > burn_in, got steps={steps}, burn_in={burn_in}")
-    records = tuple(records)
-    for name in records:
-        check_choice("records", name, RECORDS)
-    series = tuple(series)
-    for name in series:
-        if name not in records:
-            raise ValueError(f"series {name!r} must also be in records {records}")
+    records, series = select_observables(
+        observables, series, available=OBSERVABLES, needs={"avalanche_sizes": ("stress",)},
+        needs_series={"avalanche_sizes": ("stress",)}, default_series=("stress",))
     model = lattice_model(L, radius=r, boundary=boundary, measure=measure,
                           merge_gap=merge_gap, dtype=dtype, rng=rng)
 
@@ -240,7 +237,7 @@ def program(*, delta, seeds, L: int = 80, steps: int = 20000, burn_in: int = 200
     config = dict(L=L, steps=steps, burn_in=burn_in, r=r, boundary=boundary,
                   measure=measure, merge_gap=merge_gap, dtype=str(np.dtype(dtype)), rng=rng,
                   n_blocks=n_blocks, chunk_blocks=chunk_blocks, seed=seed,
-                  records=list(records), series=list(series))
+                  observables=_names(observables), records=list(records), series=list(series))
     return Program(
         model="meso", param_name="delta", param_values=deltas, seeds=seed_list,
         config=config, **batched_fns(init_one, record_one),

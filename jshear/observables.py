@@ -78,6 +78,70 @@ def count_clusters(mask, *, periodic: bool = False, merge_gap: int = 0,
     return count
 
 
+def profile_sums(z, vx, z_lo, z_hi, n_bins: int):
+    """Binned sums of v_x over `n_bins` equal bins of [z_lo, z_hi) (jax, jit/vmap-able).
+
+    Grains below z_lo or above z_hi go to the end bins (the bins span the space between
+    the walls, where bulk grains live).
+
+    Args:
+      z, vx: `[n]` heights and x velocities.
+      z_lo, z_hi: scalars, the binned range.
+      n_bins: static int >= 1.
+
+    Returns:
+      (vx_sum, count): `[n_bins]` each, in the dtype of vx.
+    """
+    rel = (z - z_lo) / (z_hi - z_lo)
+    idx = jnp.clip(jnp.floor(rel * n_bins).astype(jnp.int32), 0, n_bins - 1)
+    vx_sum = jnp.zeros((n_bins,), vx.dtype).at[idx].add(vx)
+    count = jnp.zeros((n_bins,), vx.dtype).at[idx].add(1.0)
+    return vx_sum, count
+
+
+def local_strain_rate(profile, span_bins: int):
+    """|v(z + span) - v(z)| / span over the sliding z-intervals of a binned profile, in
+    units of 1 / bin (divide by the bin width for physical units)."""
+    return jnp.abs(profile[span_bins:] - profile[:-span_bins]) / span_bins
+
+
+def shear_band_count(profile, span_bins: int, cap: float = 3.0):
+    """Number of shear bands in one velocity profile, as the paper (section 3.2).
+
+    The local strain rate is the velocity difference over `span_bins` bins (5 d in the
+    paper), on every sliding interval. gamma_a is its mean, gamma_m its maximum capped
+    at `cap` gamma_a, and the threshold gamma_t = (gamma_m + gamma_a) / 2. The count is
+    the number of runs of consecutive intervals whose rate exceeds gamma_t (strictly):
+    a band narrower than the span lifts `span_bins` consecutive intervals, which are
+    one band. A perfectly linear profile has rate = gamma_a = gamma_t everywhere and
+    counts 0; noise on a linear profile gives noise crossings, as in the paper's fast
+    shear, where "there is a shear band everywhere".
+
+    Args:
+      profile: `[n_bins]` mean v_x per z bin (jax).
+      span_bins: static int >= 1, < n_bins.
+      cap: gamma_m is limited to cap * gamma_a.
+
+    Returns:
+      int32 scalar.
+    """
+    rate = local_strain_rate(profile, span_bins)
+    gamma_a = jnp.mean(rate)
+    gamma_m = jnp.minimum(jnp.max(rate), cap * gamma_a)
+    gamma_t = 0.5 * (gamma_m + gamma_a)
+    return count_clusters(rate > gamma_t, whole_is_zero=False)
+
+
+def window_drop(series):
+    """How much a windowed series falls (jax): the mean of the first half of axis 0
+    minus the mean of the second half (the middle sample of an odd window is left
+    out). The DEM's plastic-event test: the wall stress fell within the window."""
+    half = series.shape[0] // 2
+    if half == 0:
+        raise ValueError("window_drop needs a window of at least 2 samples")
+    return jnp.mean(series[:half], axis=0) - jnp.mean(series[-half:], axis=0)
+
+
 def crossing_indices(series, level: float) -> np.ndarray:
     """Indices i where the series passes through `level` between samples i-1 and i."""
     above = np.asarray(series) >= level
@@ -186,32 +250,47 @@ def ensemble_mean_sem(block_sum, block_count):
     Args:
       block_sum: array `[P, S, B, *extra]`: the sum of a record over each time block,
         for P parameter values and S seeds.
-      block_count: array `[B]`: samples per block; blocks with 0 are left out.
+      block_count: array `[B]`: samples per block; or `[P, S, B]`: the weight of each
+        member's block (e.g. the number of snapshots with a plastic event, for a mean
+        conditioned on them). Blocks (and seeds) with weight 0 are left out.
 
     Returns:
       dict of arrays `[P, *extra]`: "mean", "sem", "sem_ensemble", "sem_time". An error
-      that can't be estimated (one seed, one block) is NaN, never a made-up zero.
+      that can't be estimated (one seed, one block) is NaN, never a made-up zero; so is
+      a mean with no samples at all (for per-member weights).
     """
     block_sum = np.asarray(block_sum, dtype=float)
     count = np.asarray(block_count, dtype=float)
-    if block_sum.ndim < 3 or block_sum.shape[2] != count.shape[0]:
-        raise ValueError(f"block_sum must be [P, S, B, ...] with B = {count.shape[0]}, "
-                         f"got shape {block_sum.shape}")
-    use = count > 0
-    if not np.any(use):
-        raise ValueError("no samples in the selected time range")
-    sums = np.compress(use, block_sum, axis=2)
-    count = count[use].reshape((1, 1, -1) + (1,) * (block_sum.ndim - 3))
-    means_b = sums / count                                   # [P, S, B, ...]
-    seed_mean = sums.sum(axis=2) / count.sum(axis=2)         # [P, S, ...]
-    n_seeds, n_blocks = sums.shape[1], sums.shape[2]
-    mean = seed_mean.mean(axis=1)
-    nan = np.full(mean.shape, np.nan)
-    sem_ens = seed_mean.std(axis=1, ddof=1) / np.sqrt(n_seeds) if n_seeds > 1 else nan
-    if n_blocks > 1:
-        sem_s = means_b.std(axis=2, ddof=1) / np.sqrt(n_blocks)   # [P, S, ...]
-        sem_time = np.sqrt((sem_s ** 2).sum(axis=1)) / n_seeds
-    else:
-        sem_time = nan
+    extra = (1,) * (block_sum.ndim - 3)
+    if count.ndim == 1:
+        if block_sum.ndim < 3 or block_sum.shape[2] != count.shape[0]:
+            raise ValueError(f"block_sum must be [P, S, B, ...] with B = {count.shape[0]}, "
+                             f"got shape {block_sum.shape}")
+        if not np.any(count > 0):
+            raise ValueError("no samples in the selected time range")
+        count = np.broadcast_to(count.reshape((1, 1, -1)), block_sum.shape[:3])
+    elif count.shape != block_sum.shape[:3]:
+        raise ValueError(f"block_count must be [B] or [P, S, B] = {block_sum.shape[:3]}, "
+                         f"got shape {count.shape}")
+    count = count.reshape(count.shape + extra)
+    used = count > 0
+    sums = np.where(used, block_sum, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means_b = np.where(used, sums / np.where(used, count, 1.0), np.nan)   # [P, S, B, ...]
+        total = count.sum(axis=2)
+        seed_mean = np.where(total > 0, sums.sum(axis=2) / np.where(total > 0, total, 1.0),
+                             np.nan)                                          # [P, S, ...]
+        n_seeds = np.sum(np.isfinite(seed_mean), axis=1)                      # [P, ...]
+        n_blocks = used.sum(axis=2)                                           # [P, S, ...]
+        mean = np.nansum(seed_mean, axis=1) / n_seeds
+        dev = np.nansum((seed_mean - mean[:, None]) ** 2, axis=1)
+        sem_ens = np.where(n_seeds > 1, np.sqrt(dev / (n_seeds - 1) / n_seeds), np.nan)
+        block_dev = np.nansum((means_b - seed_mean[:, :, None]) ** 2, axis=2)
+        var_s = np.where(n_blocks > 1, block_dev / (n_blocks - 1) / n_blocks, np.nan)
+        has_var = np.isfinite(var_s)
+        sem_time = np.where(np.all(has_var | ~np.isfinite(seed_mean), axis=1) & (n_seeds > 0)
+                            & np.any(has_var, axis=1),
+                            np.sqrt(np.nansum(var_s, axis=1)) / n_seeds, np.nan)
+    mean = np.broadcast_to(mean, sem_ens.shape).copy()
     sem = np.fmax(sem_ens, sem_time)  # fmax: NaN only where both are NaN
     return {"mean": mean, "sem": sem, "sem_ensemble": sem_ens, "sem_time": sem_time}

@@ -88,22 +88,253 @@ def avalanche_distribution(source, *, ax=None, level=None, kind: str = "below",
     return ax
 
 
+def _param_index(res, value):
+    """Index of the sweep value nearest `value` (None: all)."""
+    return int(np.argmin(np.abs(res.param_values - float(value))))
+
+
+def _param_label(res, p):
+    return f"{_LABELS.get(res.param_name, res.param_name)} = {res.param_values[p]:g}"
+
+
+def transients(source, *, axes=None, names=("ekin", "stress"), against: str = "strain",
+               select=None):
+    """Seed-mean series from the start of shear for each v_w (paper Fig. 1: E_kin and
+    sigma_xz against the shear strain 2 v_w t / gap).
+
+    Args:
+      axes: one Axes per name (default: a new figure with a row of panels).
+      names: series to draw. against: "strain" or "time".
+      select: indices of the sweep values to draw (default all).
+    """
+    res = _result(source)
+    if against not in ("strain", "time"):
+        raise ValueError(f"against must be 'strain' or 'time', got {against!r}")
+    for name in names:
+        if name not in res.data:
+            raise ValueError(f"transients need the series of {name!r} (series=[{name!r}, ...])")
+    if axes is None:
+        import matplotlib.pyplot as plt
+        _, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 3.5),
+                               constrained_layout=True, squeeze=False)
+        axes = axes[0]
+    n = res.n_recorded
+    x_all = res.strain() if against == "strain" else np.broadcast_to(
+        res.data["time"], (len(res.param_values), len(res.data["time"])))
+    select = range(len(res.param_values)) if select is None else select
+    ylabels = {"ekin": r"$E_{kin}$", "stress": r"$\sigma_{xz}/\sigma_{zz}$"}
+    for ax, name in zip(axes, names):
+        for p in select:
+            y = np.mean(res.data[name][p, :, :n], axis=0)
+            ax.plot(x_all[p, :n], y, lw=1, label=_param_label(res, p))
+        ax.set_xlabel(r"shear strain $\gamma$" if against == "strain" else "t")
+        ax.set_ylabel(ylabels.get(name, name))
+        if name == "ekin":
+            ax.set_yscale("log")
+        ax.set_xscale("log")
+        ax.legend(fontsize="small")
+    axes[0].set_title("transients from the start of shear")
+    return axes
+
+
+def velocity_profiles(source, *, vw=None, ax=None, samples=3, seed: int = 0,
+                      discard: float = 0.0, mean: bool = True):
+    """Velocity profiles v_x(z) of one v_w (paper Fig. 3): `samples` instantaneous
+    (record-window) profiles of one seed, evenly spaced in time, and the time mean.
+
+    Args:
+      vw: the sweep value (nearest; default the smallest).
+      samples: how many instantaneous profiles (0: none; needs the velocity_profile
+        series). seed: index of the seed whose samples are drawn.
+      mean: also draw the seed- and time-mean profile with its error band.
+    """
+    res = _result(source)
+    ax = _axes(ax)
+    p = 0 if vw is None else _param_index(res, vw)
+    z = res.profile_z()
+    vwp = res.param_values[p]
+    scale = vwp if vwp > 0 else 1.0
+    if samples:
+        if "velocity_profile" not in res.data:
+            raise ValueError("instantaneous profiles need the velocity_profile series")
+        keep = np.flatnonzero((res.data["time"] > discard)
+                              & (np.arange(len(res.data["time"])) < res.n_recorded))
+        for k in keep[np.linspace(0, keep.size - 1, samples + 2).astype(int)[1:-1]]:
+            ax.plot(res.data["velocity_profile"][p, seed, k] / scale, z, lw=1,
+                    label=f"t = {res.data['time'][k]:.4g}")
+    if mean:
+        st = res.stats("velocity_profile", discard)
+        m, e = st["mean"][p] / scale, np.nan_to_num(st["sem"][p]) / scale
+        ax.plot(m, z, "k--", lw=1.5, label="time mean")
+        ax.fill_betweenx(z, m - e, m + e, color="k", alpha=0.2, lw=0)
+    ax.set_xlabel(r"$v_x / v_w$")
+    ax.set_ylabel("z (d)")
+    ax.set_title(_param_label(res, p))
+    ax.legend(fontsize="small")
+    return ax
+
+
+def ekin_scaling(source, *, ax=None, discard: float = 0.0, label=None):
+    """Steady-state E_kin / v_w^2 against v_w with errors (paper Fig. 6)."""
+    res = _result(source)
+    ax = _axes(ax)
+    st = res.stats("ekin", discard)
+    vw = res.param_values
+    ok = vw > 0
+    ax.errorbar(vw[ok], st["mean"][ok] / vw[ok] ** 2, yerr=np.nan_to_num(st["sem"][ok]) / vw[ok] ** 2,
+                marker="o", ms=4, capsize=2, label=label)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel(r"$v_w$")
+    ax.set_ylabel(r"$E_{kin} / v_w^2$")
+    ax.set_title("kinetic energy scaling")
+    return ax
+
+
+def _frame(res, vw, seed, frame):
+    if not res.frames:
+        raise ValueError("this result has no frames; run the sweep with frames=True")
+    p = 0 if vw is None else _param_index(res, vw)
+    n_frames = res.frames["time"].shape[0]
+    if not -n_frames <= frame < n_frames:
+        raise ValueError(f"frame must be in [-{n_frames}, {n_frames}), got {frame}")
+    return p, {k: v[p, seed, frame] if k != "time" else v[frame] for k, v in res.frames.items()}
+
+
+def _colour_values(fr, color_by):
+    if color_by == "vx":
+        return fr["vel"][:, 0], r"$v_x$"
+    if color_by == "omega":
+        return fr["omega"], r"$\omega$"
+    raise ValueError(f"color_by must be 'vx' or 'omega', got {color_by!r}")
+
+
+def snapshot(source, *, vw=None, seed: int = 0, frame: int = -1, color_by: str = "vx",
+             ax=None, cmap="coolwarm"):
+    """The grains and wall grains of one saved frame, discs to scale, bulk grains
+    coloured by v_x or by spin omega (needs frames=True in the sweep)."""
+    from matplotlib.collections import PatchCollection
+    from matplotlib.patches import Circle
+    res = _result(source)
+    p, fr = _frame(res, vw, seed, frame)
+    if ax is None:
+        import matplotlib.pyplot as plt
+        lx = float(res.params["lx"])
+        height = float(np.max(fr["pos"][:, 1]) + 1)
+        _, ax = plt.subplots(figsize=(min(12, 0.35 * lx + 1), min(10, 0.35 * height + 0.5)),
+                             constrained_layout=True)
+    values, label = _colour_values(fr, color_by)
+    n = values.shape[0]
+    lx = float(res.params["lx"])
+    circles, colours, walls = [], [], []
+    for i, ((x, z), r) in enumerate(zip(fr["pos"], fr["radius"])):
+        for shift in (-lx, 0.0, lx):  # periodic images near the edges
+            if -r <= x + shift <= lx + r:
+                (circles if i < n else walls).append(Circle((x + shift, z), r))
+                if i < n:
+                    colours.append(values[i])
+    lim = float(np.max(np.abs(values))) or 1.0
+    bulk = PatchCollection(circles, cmap=cmap, lw=0)
+    bulk.set_array(np.asarray(colours))
+    bulk.set_clim(-lim, lim)
+    ax.add_collection(bulk)
+    ax.add_collection(PatchCollection(walls, color="0.4", lw=0))
+    ax.set_xlim(0, lx)
+    zs = fr["pos"][:, 1]
+    ax.set_ylim(zs.min() - 1, zs.max() + 1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (d)")
+    ax.set_ylabel("z (d)")
+    ax.set_title(f"{_param_label(res, p)}, seed {res.seeds[seed]}, t = {fr['time']:.4g}")
+    ax.figure.colorbar(bulk, ax=ax, label=label, shrink=0.8)
+    return ax
+
+
+def animation(source, *, vw=None, seed: int = 0, color_by: str = "vx", path=None,
+              fps: int = 5):
+    """A matplotlib animation of one member's saved frames (needs frames=True).
+
+    Args:
+      path: save it there (a .gif is written with Pillow; other suffixes need the
+        matching matplotlib writer, e.g. ffmpeg for .mp4).
+
+    Returns:
+      matplotlib.animation.FuncAnimation.
+    """
+    import matplotlib.pyplot as plt
+    from matplotlib import animation as mpl_animation
+    res = _result(source)
+    _frame(res, vw, seed, 0)  # checks that there are frames
+    n_frames = res.frames["time"].shape[0]
+    fig = plt.figure(figsize=(6, 6))
+
+    def draw(k):
+        fig.clear()
+        snapshot(res, vw=vw, seed=seed, frame=k, color_by=color_by, ax=fig.add_subplot())
+        return []
+
+    anim = mpl_animation.FuncAnimation(fig, draw, frames=n_frames, interval=1000 / fps)
+    if path is not None:
+        path = os.fspath(path)
+        writer = mpl_animation.PillowWriter(fps=fps) if path.endswith(".gif") else None
+        anim.save(path, writer=writer)
+    return anim
+
+
+def compare(dem, meso, *, discard: float = 0.0, meso_discard: float = 0.0):
+    """Side-by-side panels of the DEM (left) and the mesoscopic model (right): n_sb
+    (Fig. 4a with 4b), stress (4c with 4d), P(s) (2 with 5).
+
+    Returns:
+      dict name -> Figure ("compare_fig4_nsb", "compare_fig4_stress",
+      "compare_avalanches").
+    """
+    import matplotlib.pyplot as plt
+    dem, meso = _result(dem), _result(meso)
+    figs = {}
+    for name, fn in (("compare_fig4_nsb", shear_bands), ("compare_fig4_stress", stress),
+                     ("compare_avalanches", avalanche_distribution)):
+        fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5), constrained_layout=True)
+        fn(dem, ax=a, discard=discard)
+        fn(meso, ax=b, discard=meso_discard)
+        a.set_title("DEM: " + a.get_title())
+        b.set_title("mesoscopic model: " + b.get_title())
+        figs[name] = fig
+    return figs
+
+
 _FIGURE_NAMES = {
     "meso": {"n_sb": "meso_fig4b_nsb", "stress": "meso_fig4d_stress",
              "avalanches": "meso_fig5_avalanches"},
     "dem": {"n_sb": "dem_fig4a_nsb", "stress": "dem_fig4c_stress",
-            "avalanches": "dem_fig2_avalanches"},
+            "avalanches": "dem_fig2_avalanches", "transients": "dem_fig1_transients",
+            "profiles": "dem_fig3_profiles", "ekin": "dem_fig6_ekin",
+            "snapshot": "dem_snapshot"},
 }
 
 
-def figures(source, outdir=None, fmt: str = "png", discard: float = 0.0):
-    """The paper's sweep figures that a result supports: n_sb and stress against the
-    sweep parameter (Fig. 4), and P(s) (Fig. 2 for the DEM, Fig. 5 for the model).
+def _dem_profiles_figure(res, discard):
+    """Fig. 3: three instantaneous profiles of the slowest v_w and the fastest's."""
+    import matplotlib.pyplot as plt
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 4), constrained_layout=True)
+    velocity_profiles(res, vw=res.param_values.min(), ax=a, discard=discard)
+    velocity_profiles(res, vw=res.param_values.max(), ax=b, samples=1, discard=discard)
+    return fig
+
+
+def figures(source, outdir=None, fmt: str = "png", discard: float = 0.0, meso=None,
+            meso_discard: float = 0.0):
+    """The paper's figures that a result supports. Meso: n_sb and stress against Delta
+    (Fig. 4b/4d), P(s) (Fig. 5). DEM: transients (Fig. 1), P(s) (Fig. 2), velocity
+    profiles (Fig. 3), n_sb and stress against v_w (Fig. 4a/4c), E_kin / v_w^2 (Fig. 6),
+    and a snapshot of the last frame where frames were saved.
 
     Args:
       source: a Result or a sweep file path.
       outdir: save each figure there as `<name>.<fmt>` when given.
       discard: transient (time units) left out of the averages.
+      meso: with a DEM source, a mesoscopic result (or file) for the side-by-side
+        panels (`compare`); meso_discard its transient.
 
     Returns:
       dict figure name -> matplotlib Figure.
@@ -118,11 +349,23 @@ def figures(source, outdir=None, fmt: str = "png", discard: float = 0.0):
         panels.append(("stress", stress))
     if "stress" in res.data:
         panels.append(("avalanches", avalanche_distribution))
+    if res.model == "dem" and "ekin" in res.blocks:
+        panels.append(("ekin", ekin_scaling))
     figs = {}
     for key, fn in panels:
         fig, ax = plt.subplots(figsize=(4.5, 3.5), constrained_layout=True)
         fn(res, ax=ax, discard=discard)
         figs[names[key]] = fig
+    if res.model == "dem":
+        series = [n for n in ("ekin", "stress") if n in res.data]
+        if series and "gap" in res.blocks:
+            figs[names["transients"]] = transients(res, names=series)[0].figure
+        if "velocity_profile" in res.data and "gap" in res.blocks:
+            figs[names["profiles"]] = _dem_profiles_figure(res, discard)
+        if res.frames:
+            figs[names["snapshot"]] = snapshot(res, vw=res.param_values.min()).figure
+        if meso is not None:
+            figs.update(compare(res, meso, discard=discard, meso_discard=meso_discard))
     if outdir is not None:
         os.makedirs(outdir, exist_ok=True)
         for name, fig in figs.items():

@@ -19,17 +19,21 @@ class Result:
       seeds: `[S]` seed numbers.
       params: dict of every parameter of the sweep.
       data: dict name -> array: full series `[P, S, T, ...]` for the names stored as
-        series, and "time" `[T]` (model time at the end of each record interval).
+        series, "time" `[T]` (model time at the end of each record interval), and, where
+        the observables include it, "avalanche_sizes": a list of `P` arrays of sizes
+        (time units) pooled over seeds (level: each member's mean stress).
       blocks: dict name -> `[P, S, B, ...]` block sums; `block_count` `[B]`,
         `block_start` `[B]` (time at each block's start).
       timing: dict of wall seconds by phase ("compile_s", "<phase>_s", "io_s",
         "total_s") and the work done ("<phase>_<unit>").
       complete: False for a sweep stopped early (see `max_chunks`).
+      frames: dict of snapshots (DEM with frames=True): "time" `[F]` and `[P, S, F, ...]`
+        arrays "pos" (bulk then wall grains), "radius", "vel", "omega" (bulk grains).
     """
 
     def __init__(self, *, model, param_name, param_values, seeds, params, data, blocks,
                  block_count, block_start, timing, complete, chunks_done, time_per_record,
-                 n_recorded):
+                 n_recorded, frames=None):
         self.model = model
         self.param_name = param_name
         self.param_values = np.asarray(param_values)
@@ -44,6 +48,10 @@ class Result:
         self.chunks_done = chunks_done
         self.time_per_record = time_per_record
         self.n_recorded = n_recorded
+        self.frames = frames or {}
+        if "avalanche_sizes" in params.get("observables", ()) and "stress" in data:
+            # Pooled over seeds, level = each member's mean (`avalanche_sizes` for others).
+            data["avalanche_sizes"] = self.avalanche_sizes()
 
     @classmethod
     def from_h5(cls, f) -> "Result":
@@ -54,6 +62,11 @@ class Result:
         params[param_name] = identity["param_values"]
         params["seeds"] = identity["seeds"]
         data = {"time": f["time"][()]}
+        frames = {}
+        if "frames" in f:
+            done = int(f["frames"].attrs.get("frames_done", 0))
+            frames = {name: f[f"frames/{name}"][:, :, :done] if name != "time"
+                      else f["frames/time"][:done] for name in f["frames"]}
         if "series" in f:
             for name in f["series"]:
                 data[name] = f[f"series/{name}"][()]
@@ -72,7 +85,8 @@ class Result:
                    timing={k: (v.item() if isinstance(v, np.generic) else v)
                            for k, v in f["timing"].attrs.items()},
                    complete=bool(attrs["complete"]), chunks_done=int(attrs["chunks_done"]),
-                   time_per_record=float(attrs["time_per_record"]), n_recorded=n_recorded)
+                   time_per_record=float(attrs["time_per_record"]), n_recorded=n_recorded,
+                   frames=frames)
 
     def __getattr__(self, name):
         if name != "param_name" and name == self.__dict__.get("param_name"):
@@ -90,19 +104,11 @@ class Result:
         if name not in self.blocks:
             raise ValueError(f"no record {name!r} in this result; it has {sorted(self.blocks)}")
 
-    def stats(self, name: str, discard: float = 0.0) -> dict:
-        """Mean and errors of a record over seeds and time (see
-        `observables.ensemble_mean_sem`), after discarding times <= `discard`.
-
-        Returns:
-          dict of arrays `[P, ...]`: "mean", "sem", "sem_ensemble", "sem_time".
-        """
-        self._check_name(name)
-        discard = float(discard)
-        if not np.isfinite(discard) or discard < 0:
-            raise ValueError(f"discard must be a finite time >= 0, got {discard}")
+    def _selected_sums(self, name: str, discard: float):
+        """Block sums `[P, S, B', ...]` and counts `[B']` of the times > discard: whole
+        blocks, or (for a stored series) the kept records re-blocked."""
         if discard <= self.block_start[0]:
-            return observables.ensemble_mean_sem(self.blocks[name], self.block_count)
+            return self.blocks[name], self.block_count
         if name in self.data:
             keep = (self.data["time"] > discard) & (np.arange(len(self.data["time"])) < self.n_recorded)
             series = self.data[name][:, :, keep]
@@ -111,13 +117,48 @@ class Result:
                                  f"(records end at t = {self.data['time'][self.n_recorded - 1]:.6g})")
             n_blocks = min(len(self.block_count), series.shape[2])
             edges = (np.arange(n_blocks + 1) * series.shape[2]) // n_blocks
-            sums = np.add.reduceat(series.astype(float), edges[:-1], axis=2)
-            return observables.ensemble_mean_sem(sums, np.diff(edges))
+            return np.add.reduceat(series.astype(float), edges[:-1], axis=2), np.diff(edges)
         keep = self.block_start >= discard
         if not np.any(keep & (self.block_count > 0)):
             raise ValueError(f"discard={discard} leaves no whole time block of {name!r}; "
                              f"block starts: {self.block_start.tolist()}")
-        return observables.ensemble_mean_sem(self.blocks[name][:, :, keep], self.block_count[keep])
+        return self.blocks[name][:, :, keep], self.block_count[keep]
+
+    def stats(self, name: str, discard: float = 0.0) -> dict:
+        """Mean and errors of a record over seeds and time (see
+        `observables.ensemble_mean_sem`), after discarding times <= `discard`.
+
+        A record with a weight (the DEM's n_sb, weighted by plastic_events) is the mean
+        over the weighted samples only: sum(record) / sum(weight), per block and seed.
+
+        Returns:
+          dict of arrays `[P, ...]`: "mean", "sem", "sem_ensemble", "sem_time", and
+          "wall_s", the wall seconds of the whole sweep that produced them.
+        """
+        discard = float(discard)
+        if not np.isfinite(discard) or discard < 0:
+            raise ValueError(f"discard must be a finite time >= 0, got {discard}")
+        if name == "avalanche_sizes" and name not in self.blocks:
+            return self._avalanche_stats(discard)
+        self._check_name(name)
+        sums, count = self._selected_sums(name, discard)
+        weight = self.params.get("weights", {}).get(name)
+        if weight is not None:
+            if (name in self.data) != (weight in self.data) and discard > self.block_start[0]:
+                # One stored as a series, one not: whole blocks for both.
+                keep = self.block_start >= discard
+                if not np.any(keep):
+                    raise ValueError(f"discard={discard} leaves no whole time block; block "
+                                     f"starts: {self.block_start.tolist()}")
+                sums = self.blocks[name][:, :, keep]
+                weight_sums = self.blocks[weight][:, :, keep]
+            else:
+                weight_sums, _ = self._selected_sums(weight, discard)
+            out = observables.ensemble_mean_sem(sums, weight_sums)
+        else:
+            out = observables.ensemble_mean_sem(sums, count)
+        out["wall_s"] = float(self.timing.get("total_s", np.nan))
+        return out
 
     def mean(self, name: str, discard: float = 0.0) -> np.ndarray:
         """Mean of a record over seeds and time, `[P, ...]`."""
@@ -135,8 +176,22 @@ class Result:
         return self.stats(name, discard)[keys[kind]]
 
     # -- avalanches ------------------------------------------------------------------
+    def _avalanche_stats(self, discard: float) -> dict:
+        """Mean avalanche size (time units): mean over seeds of each seed's mean size."""
+        per_member = self.avalanche_sizes(discard=discard, pooled=False)
+        seed_means = np.array([[m.mean() if m.size else np.nan for m in row]
+                               for row in per_member])                     # [P, S]
+        n = np.sum(np.isfinite(seed_means), axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = np.nansum(seed_means, axis=1) / n
+            dev = np.nansum((seed_means - mean[:, None]) ** 2, axis=1)
+            sem = np.where(n > 1, np.sqrt(dev / np.maximum(n - 1, 1) / n), np.nan)
+        return {"mean": mean, "sem": sem, "sem_ensemble": sem,
+                "sem_time": np.full_like(mean, np.nan),
+                "wall_s": float(self.timing.get("total_s", np.nan))}
+
     def avalanche_sizes(self, *, name: str = "stress", level=None, kind: str = "below",
-                        discard: float = 0.0) -> list:
+                        discard: float = 0.0, pooled: bool = True) -> list:
         """Avalanche sizes for each parameter value, pooled over seeds.
 
         Args:
@@ -144,9 +199,10 @@ class Result:
           level: the level; None takes each member's own time-mean.
           kind: "below", "above" or "both" (see `observables.avalanche_sizes`).
           discard: drop times <= discard first.
+          pooled: pool the seeds (else one array per seed).
 
         Returns:
-          list of `P` float arrays of sizes in time units.
+          list of `P` float arrays of sizes in time units (pooled), or `P` lists of `S`.
         """
         if name not in self.data:
             raise ValueError(f"avalanche sizes need the full series of {name!r}; run the sweep "
@@ -161,5 +217,27 @@ class Result:
                 lvl = series.mean() if level is None else float(level)
                 sizes.append(observables.avalanche_sizes(series, lvl, kind=kind,
                                                          dt=self.time_per_record))
-            out.append(np.concatenate(sizes))
+            out.append(np.concatenate(sizes) if pooled else sizes)
         return out
+
+    # -- DEM helpers -----------------------------------------------------------------
+    def profile_z(self) -> np.ndarray:
+        """Centres `[n_bins]` of the velocity-profile bins, in d above the bottom wall's
+        grain centre line, from the time- and seed-mean gap (the bins divide the space
+        between the walls' inner surfaces and follow the top wall)."""
+        if "n_profile_bins" not in self.params:
+            raise ValueError("this result has no velocity profile")
+        n_bins = int(self.params["n_profile_bins"])
+        rw = 0.5 * float(self.params["wall_grain_diameter"])
+        gap = float(np.nanmean(self.mean("gap"))) if "gap" in self.blocks else None
+        if gap is None:
+            raise ValueError("profile_z needs the gap record (observables=[..., 'gap'])")
+        return rw + (np.arange(n_bins) + 0.5) / n_bins * (gap - 2 * rw)
+
+    def strain(self) -> np.ndarray:
+        """Shear strain `[P, T]` at each record time: 2 v_w t / gap, with the time- and
+        seed-mean gap of each v_w."""
+        if self.param_name != "vw":
+            raise ValueError("strain is defined for DEM sweeps (parameter vw)")
+        gap = self.mean("gap")
+        return 2 * self.param_values[:, None] * self.data["time"][None, :] / gap[:, None]

@@ -247,7 +247,7 @@ def test_neighbour_overflow_grows_and_matches():
     (dict(vw=[float("nan")]), r"vw must be finite wall speeds >= 0"),
     (dict(polydispersity=0.6), r"polydispersity must be finite and in \[0, 0.5\)"),
     (dict(duration=0.1), r"duration must hold at least n_blocks"),
-    (dict(records=("stress", "gapp")), r"records must be among"),
+    (dict(observables=("stress", "gapp")), r"observables must be one of"),
 ])
 def test_bad_parameters_refused(kwargs, match):
     params = dict(SMALL, vw=[0.1], seeds=1)

@@ -136,7 +136,7 @@ def test_step_compiles_once():
     (dict(measure="median"), r"measure must be one of 'mean', 'onset', 'peak'"),
     (dict(seeds=0), r"seeds must be in \[1, inf\]"),
     (dict(dtype="float16"), r"dtype must be float32 or float64"),
-    (dict(series=("n_sb",), records=("stress",)), r"series 'n_sb' must also be in records"),
+    (dict(series=("n_sb",), observables=("stress",)), r"series 'n_sb' must be among the records"),
     (dict(n_blocks=0), r"n_blocks must be in \[1,"),
     (dict(merge_gap=-1), r"merge_gap must be in \[0,"),
     (dict(bogus=1), r"unexpected keyword argument 'bogus'"),
