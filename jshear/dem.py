@@ -28,6 +28,7 @@ rebuilt every step or rarely, alone or batched.
 from __future__ import annotations
 
 import math
+import os
 import time
 import warnings
 from typing import NamedTuple
@@ -37,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax_md import dataclasses, partition, space
 
+from jshear import io as jio
 from jshear import observables
 from jshear import status as jstatus
 from jshear._checks import check_dtype, check_float, check_int
@@ -580,6 +582,18 @@ def _frame_fn(sys_: System, cfg: SystemConfig):
     return frame_fn
 
 
+def _check_packing_meta(path, file_meta, meta, file_seeds, seeds):
+    diff = [f"{k}: file {file_meta.get(k)!r}, asked {v!r}" for k, v in meta.items()
+            if file_meta.get(k) != v]
+    if diff:
+        raise ValueError(f"packings={path!r} were prepared with other parameters: "
+                         + "; ".join(diff))
+    missing = [s for s in seeds if s not in file_seeds]
+    if missing:
+        raise ValueError(f"packings={path!r} has no packing for seeds {missing}; it holds "
+                         f"seeds {file_seeds}")
+
+
 def _check_vw(vw) -> np.ndarray:
     arr = np.atleast_1d(np.asarray(vw, dtype=float))
     if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr < 0):
@@ -598,7 +612,7 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
             band_cap: float = 3.0, plastic_drop: float = 0.0, frames: bool = False,
             n_blocks: int = 20, chunk_blocks: int = 1,
             packing_start: float = 0.35, prep_drag: float = 1.0, relax_ekin: float = 1e-8,
-            relax_time_max: float = 400.0, seed: int = 0):
+            relax_time_max: float = 400.0, packings=None, seed: int = 0):
     """The DEM shear scene as a sweep program (see `jshear.sweep`).
 
     Args:
@@ -648,6 +662,10 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
         during preparation only. relax_ekin: kinetic energy per grain (P d^2) under which a
         packing counts as relaxed. relax_time_max: give up relaxing after this time (a
         warning names the members).
+      packings: path of an earlier DEM sweep file whose prepared packings to shear
+        instead of preparing new ones (the file keeps them in /packings); its scene,
+        contact and preparation parameters and base seed must equal these, and it must
+        hold every seed asked for. Saves the preparation (most of a short sweep's time).
       seed: base seed.
     """
     from jshear.driver import Program, observable_names as _names, check_seeds, select_observables
@@ -747,8 +765,39 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
     def tile(x):
         return jnp.tile(x, (P,) + (1,) * (x.ndim - 1))
 
+    packing_meta = dict(
+        n_grains=n_grains, lx=lx, polydispersity=polydispersity,
+        wall_grain_diameter=wall_grain_diameter, pressure=pressure, density=density, mu=mu,
+        kn=kn, restitution=restitution, kt_ratio=kt_ratio, gamma_t_ratio=gamma_t_ratio,
+        limit_damping=bool(limit_damping), wall_mass=wall_mass, dt=dt, skin=skin,
+        dtype=dtype, packing_start=packing_start, prep_drag=prep_drag,
+        relax_ekin=relax_ekin, relax_time_max=relax_time_max, seed=seed)
+    if packings is not None:
+        packings = os.fspath(packings)
+        # Fail before anything runs: the file, its parameters and its seeds must fit.
+        _, file_seeds, file_meta = jio.read_packings(packings)
+        _check_packing_meta(packings, file_meta, packing_meta, file_seeds, seed_list)
+
+    def prepared(keys, timing):
+        """The S packings from `packings` (one per seed), with fresh neighbour lists."""
+        leaves, file_seeds, _ = jio.read_packings(packings)
+        rows = np.array([file_seeds.index(s) for s in seed_list])
+        tree = jax.tree_util.tree_structure(jax.eval_shape(init_scene, keys[:1]))
+        states = jax.tree_util.tree_unflatten(tree, [jnp.asarray(x[rows]) for x in leaves])
+        partner, xi = states.partner, states.xi
+        # A list of this sweep's width (at least the packing's occupancy); the history
+        # moves to it by partner id.
+        states, nbrs = sys_.allocate(states, max_neighbors)
+        states = dataclasses.replace(states, partner=partner, xi=xi)
+        timing["prepare_time_units"] = 0.0
+        return jax.jit(sys_.rebuild)(states, nbrs)
+
     def init_fn(keys, params, timing):
         # Member m = (vw m // S, seed m % S): prepare the S packings once, then tile.
+        if packings is not None:
+            out_states, out_nbrs = prepared(keys, timing)
+            return (jax.tree_util.tree_map(tile, out_states),
+                    jax.tree_util.tree_map(tile, out_nbrs))
         states = init_scene(keys[:S])
         width = max_neighbors
         for _ in range(6):
@@ -807,7 +856,8 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
                   series=list(series), profile_bin=profile_bin,
                   n_profile_bins=n_bins, band_span=band_span, span_bins=span_bins,
                   band_cap=band_cap, plastic_drop=plastic_drop, frames=frames,
-                  weights={"n_sb": "plastic_events"} if "n_sb" in records else {})
+                  weights={"n_sb": "plastic_events"} if "n_sb" in records else {},
+                  packings=packings)
     return Program(
         model="dem", param_name="vw", param_values=vws, seeds=seed_list, config=config,
         init_fn=init_fn, record_fn=record_fn, steps_per_record=n_sub, n_warmup_records=0,
@@ -820,6 +870,8 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
         record_specs={name: ((n_bins,) if name == "velocity_profile" else (), np.dtype(dtype))
                       for name in records},
         frame_fn=_frame_fn(sys_, cfg) if frames else None,
+        packing_fn=lambda carry: (jax.tree_util.tree_map(lambda x: x[:S], carry[0]),
+                                  packing_meta),
     )
 
 

@@ -70,6 +70,9 @@ class Program:
       record_specs: {name: (per-member shape, numpy dtype)} of the records.
       frame_fn: optional `carry -> {name: [M, ...]}`, a snapshot of every member, saved
         after initialisation and after every chunk (`Result.frames`).
+      packing_fn: optional `carry -> (pytree, meta)` after initialisation: the prepared
+        initial states per seed and a JSON-able dict of what made them, kept in the
+        file's /packings for reuse (`jshear.dem.program(packings=...)`).
     """
 
     model: str
@@ -99,6 +102,7 @@ class Program:
     init_work: int = 0
     record_specs: dict = dataclasses.field(default_factory=dict)
     frame_fn: Callable | None = None
+    packing_fn: Callable | None = None
 
     @property
     def n_members(self) -> int:
@@ -328,7 +332,8 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
         _check_status(program, carry, "after initialisation")
         tw = time.perf_counter()
         _write_frame(program, store, 0, carry)
-        store.commit_init(_saved(program, carry))
+        packings = None if program.packing_fn is None else program.packing_fn(carry)
+        store.commit_init(_saved(program, carry), packings=packings)
         clock.add("io_s", time.perf_counter() - tw)
     else:
         carry = program.load_fn(store.state, keys, params)

@@ -15,6 +15,8 @@ Layout of a sweep file (all arrays indexed [parameter, seed, ...]):
     /blocks/start_time     [B]   time at the start of each block
     /frames/<name>         [P, S, F, ...]  snapshots (frames=True): after initialisation
                            and after each chunk; /frames/time [F], attr frames_done
+    /packings/<i>          leaves of the prepared packings, one per seed (DEM); attrs
+                           seeds, meta (JSON of the parameters that made them)
     /checkpoint/<i>        leaves of the batched state after the last finished chunk
     /timing                attrs: wall seconds by phase and the work done
 
@@ -169,8 +171,21 @@ class SweepStore:
             del self.f["checkpoint"]
         self.f.move("checkpoint_new", "checkpoint")
 
-    def commit_init(self, state):
-        """Checkpoint the initial (prepared) state, before any chunk."""
+    def commit_init(self, state, packings=None):
+        """Checkpoint the initial (prepared) state, before any chunk; keep the model's
+        prepared packings `(tree, meta)` for reuse by other sweeps."""
+        if packings is not None:
+            import jax
+            tree, meta = packings
+            if "packings" in self.f:
+                del self.f["packings"]
+            group = self.f.create_group("packings")
+            leaves = jax.tree_util.tree_leaves(tree)
+            for i, leaf in enumerate(leaves):
+                group.create_dataset(str(i), data=np.asarray(leaf))
+            group.attrs["n_leaves"] = len(leaves)
+            group.attrs["seeds"] = np.asarray(self.program.seeds)
+            group.attrs["meta"] = json.dumps(meta, sort_keys=True)
         self._write_checkpoint(state)
         self.save_timing()
 
@@ -241,6 +256,20 @@ def _describe_difference(old: dict, new: dict) -> str:
         if flat_old.get(key) != flat_new.get(key):
             diffs.append(f"{key}: file {flat_old.get(key)!r}, asked {flat_new.get(key)!r}")
     return "; ".join(diffs[:5]) or "format"
+
+
+def read_packings(path):
+    """The packings a sweep file keeps: (leaves, seeds, meta), or an error saying why."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"packings: no such sweep file: {path!r}")
+    with h5py.File(path, "r") as f:
+        if f.attrs.get("format") != FORMAT or "packings" not in f:
+            raise ValueError(f"packings: {path!r} holds no prepared packings (a DEM sweep "
+                             f"file written by jshear has them once its preparation ran)")
+        group = f["packings"]
+        leaves = [group[str(i)][()] for i in range(int(group.attrs["n_leaves"]))]
+        return leaves, [int(s) for s in group.attrs["seeds"]], json.loads(str(group.attrs["meta"]))
 
 
 def load(path):

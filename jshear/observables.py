@@ -111,7 +111,8 @@ def shear_band_count(profile, span_bins: int, cap: float = 3.0):
     The local strain rate is the velocity difference over `span_bins` bins (5 d in the
     paper), on every sliding interval. gamma_a is its mean, gamma_m its maximum capped
     at `cap` gamma_a, and the threshold gamma_t = (gamma_m + gamma_a) / 2. The count is
-    the number of runs of consecutive intervals whose rate exceeds gamma_t (strictly):
+    the number of runs of consecutive intervals whose rate exceeds gamma_t (by more than
+    the rounding margin `band_margin`):
     a band narrower than the span lifts `span_bins` consecutive intervals, which are
     one band. A perfectly linear profile has rate = gamma_a = gamma_t everywhere and
     counts 0; noise on a linear profile gives noise crossings, as in the paper's fast
@@ -125,11 +126,21 @@ def shear_band_count(profile, span_bins: int, cap: float = 3.0):
     Returns:
       int32 scalar.
     """
+    profile = jnp.asarray(profile)
     rate = local_strain_rate(profile, span_bins)
     gamma_a = jnp.mean(rate)
     gamma_m = jnp.minimum(jnp.max(rate), cap * gamma_a)
     gamma_t = 0.5 * (gamma_m + gamma_a)
-    return count_clusters(rate > gamma_t, whole_is_zero=False)
+    return count_clusters(rate > gamma_t + band_margin(profile, span_bins),
+                          whole_is_zero=False)
+
+
+def band_margin(profile, span_bins: int):
+    """Rounding margin of the shear-band threshold: differences of velocities of size
+    |v| carry rounding of order eps |v|, so rates within 64 eps max|v| / span of gamma_t
+    don't count (a linear profile then counts 0 in float32 too)."""
+    eps = jnp.finfo(jnp.asarray(profile).dtype).eps
+    return 64 * eps * jnp.max(jnp.abs(profile)) / span_bins
 
 
 def window_drop(series):

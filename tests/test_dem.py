@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import jshear
+from conftest import DEM_SMALL
 from jshear import contact, dem
 
 MEAN_MASS = math.pi / 4
@@ -172,13 +173,12 @@ def test_pair_history_antisymmetric():
 
 # --- The shear scene ----------------------------------------------------------------
 
-SMALL = dict(n_grains=60, lx=8.0, duration=3.0, sample_every=0.1, n_blocks=3,
-             packing_start=0.45, relax_ekin=1e-6, progress=False)
+SMALL = DEM_SMALL
 
 
-@pytest.fixture(scope="module")
-def small_sweep():
-    return jshear.sweep("dem", vw=[0.1, 1.0], seeds=2, **SMALL)
+@pytest.fixture()
+def small_sweep(dem_small):
+    return dem_small
 
 
 def test_shear_sweep_records_and_physics(small_sweep):
@@ -212,18 +212,35 @@ def test_vmap_equals_loop_and_seed_reproducible(small_sweep):
                                rtol=1e-12)
 
 
-def test_dem_resume_equals_uninterrupted(tmp_path, small_sweep):
+def test_dem_resume_equals_uninterrupted(tmp_path, small_sweep, dem_small_file):
     path = tmp_path / "dem.h5"
-    part = jshear.sweep("dem", vw=[0.1, 1.0], seeds=2, out=path, max_chunks=1, **SMALL)
+    kw = dict(SMALL, vw=[0.1, 1.0], seeds=2, out=path, packings=dem_small_file)
+    part = jshear.sweep("dem", max_chunks=1, **kw)
     assert not part.complete
-    full = jshear.sweep("dem", vw=[0.1, 1.0], seeds=2, out=path, **SMALL)
+    full = jshear.sweep("dem", **kw)
     np.testing.assert_allclose(full.data["stress"], small_sweep.data["stress"], rtol=1e-9,
                                atol=1e-12)
 
 
-def test_neighbour_overflow_grows_and_matches():
-    small_w = jshear.sweep("dem", vw=[1.0], seeds=[0], max_neighbors=4, **SMALL)
-    big_w = jshear.sweep("dem", vw=[1.0], seeds=[0], max_neighbors=24, **SMALL)
+def test_packings_reused_from_a_sweep_file(small_sweep, dem_small_file):
+    again = jshear.sweep("dem", vw=[1.0], seeds=[1], packings=dem_small_file, **SMALL)
+    assert again.timing.get("prepare_particle_steps", 0) == 0  # nothing was prepared
+    assert again.timing["prepare_time_units"] == 0.0
+    # The same packing sheared the same way: the same run (to rounding of the new list).
+    np.testing.assert_allclose(again.data["gap"][0, 0], small_sweep.data["gap"][1, 1],
+                               rtol=1e-9)
+    with pytest.raises(ValueError, match=r"prepared with other parameters: mu: file 0.3, asked 0.5"):
+        jshear.sweep("dem", vw=[1.0], seeds=[1], packings=dem_small_file, **dict(SMALL, mu=0.5))
+    with pytest.raises(ValueError, match=r"has no packing for seeds \[7\]; it holds seeds \[0, 1\]"):
+        jshear.sweep("dem", vw=[1.0], seeds=[1, 7], packings=dem_small_file, **SMALL)
+    with pytest.raises(FileNotFoundError, match="packings: no such sweep file"):
+        jshear.sweep("dem", vw=[1.0], seeds=[1], packings="/nonexistent.h5", **SMALL)
+
+
+def test_neighbour_overflow_grows_and_matches(dem_small_file):
+    kw = dict(SMALL, vw=[1.0], seeds=[0], packings=dem_small_file)
+    small_w = jshear.sweep("dem", max_neighbors=4, **kw)
+    big_w = jshear.sweep("dem", max_neighbors=24, **kw)
     # Four slots overflow at once: the list grew (and the run was redone), never truncated.
     assert small_w.timing["neighbor_regrowths"] >= 1
     assert "neighbor_regrowths" not in big_w.timing

@@ -1,0 +1,235 @@
+"""DEM observables: shear-band counter, velocity-profile binning, plastic events,
+observable selection, frames and figures."""
+
+import jax
+import matplotlib
+import numpy as np
+import pytest
+
+import jshear
+from conftest import DEM_SCENE
+from jshear import dem, observables, plots
+
+matplotlib.use("Agg")
+
+
+def _bands_numpy(profile, span, cap=3.0):
+    """The paper's rule (section 3.2), written plainly: local rate over `span` bins,
+    gamma_t = (min(max, cap * mean) + mean) / 2, count the runs above gamma_t (plus the
+    documented rounding margin)."""
+    eps = np.finfo(np.asarray(profile).dtype).eps
+    profile = [float(v) for v in profile]
+    rate = [abs(profile[i + span] - profile[i]) / span for i in range(len(profile) - span)]
+    mean = sum(rate) / len(rate)
+    threshold = (min(max(rate), cap * mean) + mean) / 2
+    threshold += 64 * eps * max(abs(v) for v in profile) / span
+    runs, inside = 0, False
+    for r in rate:
+        if r > threshold and not inside:
+            runs += 1
+        inside = r > threshold
+    return runs
+
+
+def _kinks(n_bins, jumps):
+    """A profile that is flat except for steps of the given heights at the given bins."""
+    v = np.zeros(n_bins)
+    for at, height in jumps:
+        v[at:] += height
+    return v
+
+
+@pytest.mark.parametrize("profile,expected", [
+    (np.linspace(-1.0, 1.0, 40), 0),                        # linear: rate = mean = threshold
+    (_kinks(40, [(20, 1.0)]), 1),                           # one band
+    (_kinks(40, [(10, 1.0), (30, -1.0)]), 2),               # two separated bands
+    (_kinks(40, [(10, 1.0), (13, 1.0)]), 1),                # closer than the span: one band
+    (np.linspace(-1, 1, 40) + _kinks(40, [(20, 2.0)]), 1),  # a band on a linear background
+])
+def test_shear_band_count_synthetic(profile, expected, dtype):
+    got = int(observables.shear_band_count(np.asarray(profile, dtype), 5))
+    assert got == expected
+    assert _bands_numpy(np.asarray(profile, dtype), 5) == expected
+
+
+def test_shear_band_cap_acts_as_specified():
+    # Rates: 2.0 (big step of 10 over 5 bins) and 1.0 (step of 5) on 5 intervals each,
+    # 0 elsewhere (35 intervals): gamma_a = 15/35. Uncapped gamma_t = (2 + 0.43)/2 = 1.21
+    # sees one band; gamma_m capped at 3 gamma_a = 1.29 gives gamma_t = 0.86: two bands.
+    profile = _kinks(40, [(10, 10.0), (30, 5.0)])
+    assert int(observables.shear_band_count(profile, 5, cap=3.0)) == 2
+    assert int(observables.shear_band_count(profile, 5, cap=1e9)) == 1
+    assert _bands_numpy(profile, 5, cap=3.0) == 2
+
+
+def test_shear_band_count_matches_numpy_on_random_profiles():
+    rng = np.random.default_rng(0)
+    for n, span in [(12, 1), (12, 5), (40, 3), (40, 5)]:
+        profiles = np.cumsum(rng.standard_cauchy((100, n)), axis=1)
+        got = jax.vmap(observables.shear_band_count, (0, None))(profiles, span)
+        expected = [_bands_numpy(p, span) for p in profiles]
+        np.testing.assert_array_equal(np.asarray(got), expected)
+        assert len(set(expected)) > 2  # a variety of counts was compared
+
+
+def test_profile_sums_equal_numpy_histogram(dtype):
+    rng = np.random.default_rng(1)
+    z = rng.uniform(-1.0, 21.0, 500)  # some outside [0, 20): they go to the end bins
+    vx = rng.normal(size=500)
+    vx_sum, count = observables.profile_sums(np.asarray(z, dtype), np.asarray(vx, dtype),
+                                             0.0, 20.0, 13)
+    edges = np.linspace(0.0, 20.0, 14)
+    clipped = np.clip(z, 0.0, np.nextafter(20.0, 0))
+    ref_sum, _ = np.histogram(clipped, bins=edges, weights=vx)
+    ref_count, _ = np.histogram(clipped, bins=edges)
+    tol = {np.dtype(np.float32): 1e-4, np.dtype(np.float64): 1e-12}[dtype]
+    np.testing.assert_allclose(np.asarray(count), ref_count)
+    np.testing.assert_allclose(np.asarray(vx_sum), ref_sum, rtol=tol, atol=tol)
+
+
+def test_window_drop():
+    rising = np.linspace(0.0, 1.0, 10)
+    assert float(observables.window_drop(rising)) < 0
+    # First half mean 7/9, second half 2/9 (steps of 1/9).
+    assert float(observables.window_drop(rising[::-1])) == pytest.approx(5 / 9)
+    with pytest.raises(ValueError, match="at least 2"):
+        observables.window_drop(np.ones(1))
+
+
+def test_weighted_block_stats():
+    # n_sb mean over the weighted samples only: sum(values) / sum(weights).
+    values = np.array([[[2.0, 0.0, 6.0], [4.0, 4.0, 4.0]]])   # [P=1, S=2, B=3] sums
+    weights = np.array([[[1.0, 0.0, 2.0], [2.0, 2.0, 2.0]]])
+    st = observables.ensemble_mean_sem(values, weights)
+    # Seed means: 8/3 and 2; the grand mean is their mean.
+    assert st["mean"][0] == pytest.approx((8 / 3 + 2.0) / 2)
+    assert np.isfinite(st["sem"][0])
+
+
+# --- in a run --------------------------------------------------------------------
+
+TINY = dict(DEM_SCENE, progress=False)
+
+
+def test_profile_in_run_equals_numpy_binning_of_frames(dem_small_file):
+    """One step per record, frames at chunk ends: the last record of each chunk is the
+    profile of the frame's positions and velocities, binned here with numpy."""
+    probe = dem.program(vw=[0.5], seeds=1, **{k: v for k, v in TINY.items() if k != "progress"})
+    dt = probe.config["dt"]
+    res = jshear.sweep("dem", vw=[0.5], seeds=[0], sample_every=dt, duration=40 * dt,
+                       n_blocks=4, observables=["velocity_profile", "gap"], frames=True,
+                       packings=dem_small_file, **TINY)
+    n_bins = res.params["n_profile_bins"]
+    rw = res.params["wall_grain_diameter"] / 2
+    z_bottom, n = res.params["z_bottom"], res.params["n_grains"]
+    chunk_len = len(res.data["time"]) // 4
+    assert res.frames["time"].shape == (5,)
+    for k in range(1, 5):
+        pos = res.frames["pos"][0, 0, k]
+        vel = res.frames["vel"][0, 0, k]
+        top_z = pos[-1, 1]  # the top wall's grains come last
+        edges = np.linspace(z_bottom + rw, top_z - rw, n_bins + 1)
+        z = np.clip(pos[:n, 1], edges[0], np.nextafter(edges[-1], 0))
+        vsum, _ = np.histogram(z, bins=edges, weights=vel[:, 0])
+        count, _ = np.histogram(z, bins=edges)
+        expected = vsum / np.maximum(count, 1)
+        got = res.data["velocity_profile"][0, 0, k * chunk_len - 1]
+        np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-12)
+    # The gap record is the frame's wall distance (same step).
+    np.testing.assert_allclose(res.data["gap"][0, 0, chunk_len - 1],
+                               res.frames["pos"][0, 0, 1][-1, 1] - z_bottom, rtol=1e-12)
+
+
+def test_selection_computes_and_stores_only_what_is_asked(tmp_path, dem_small_file):
+    res = jshear.sweep("dem", vw=[0.3], seeds=1, duration=1.0, sample_every=0.1, n_blocks=2,
+                       observables=["ekin", "avalanche_sizes"], out=tmp_path / "sel.h5",
+                       packings=dem_small_file, **TINY)
+    assert sorted(res.blocks) == ["ekin", "stress"]
+    assert sorted(k for k in res.data if k != "time") == ["avalanche_sizes", "ekin", "stress"]
+    assert not res.frames
+    st = res.stats("ekin")
+    assert st["wall_s"] > 0
+    import h5py
+    with h5py.File(tmp_path / "sel.h5") as f:
+        assert sorted(f["blocks"]) == ["count", "ekin", "start_time", "stress"]
+        assert "frames" not in f
+    with pytest.raises(ValueError, match="no record 'n_sb'"):
+        res.mean("n_sb")
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(observables=["n_sb"], profile_bin=4.0, band_span=8.0), r"profile_bin = 4.0 and band_span"),
+    (dict(observables=["n_sb"], band_span=0.5), r"band_span must be finite and in \[1"),
+    (dict(observables=["velocity_profile"], series=["stress"]), r"series 'stress' must be among"),
+    (dict(observables=["n_sb"], sample_every=1e-5), r"sample_every must be >= 2 dt"),
+])
+def test_bad_observable_parameters(kwargs, match):
+    params = dict(TINY, vw=[0.1], seeds=1, duration=1.0, n_blocks=2)
+    params.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        jshear.sweep("dem", **params)
+
+
+@pytest.fixture()
+def frames_sweep(dem_small):
+    return dem_small
+
+
+def test_figures_from_a_dem_sweep(frames_sweep, tmp_path):
+    meso = jshear.sweep("meso", delta=[0.01, 0.5], seeds=2, L=20, steps=600, burn_in=100,
+                        progress=False)
+    figs = plots.figures(frames_sweep, outdir=tmp_path, meso=meso)
+    for name in ("dem_fig1_transients", "dem_fig2_avalanches", "dem_fig3_profiles",
+                 "dem_fig4a_nsb", "dem_fig4c_stress", "dem_fig6_ekin", "dem_snapshot",
+                 "compare_fig4_nsb", "compare_fig4_stress", "compare_avalanches"):
+        assert name in figs and (tmp_path / f"{name}.png").stat().st_size > 1000
+    plots.animation(frames_sweep, vw=1.0, path=tmp_path / "run.gif")
+    assert (tmp_path / "run.gif").stat().st_size > 1000
+    with pytest.raises(ValueError, match="color_by must be"):
+        plots.snapshot(frames_sweep, color_by="spin")
+
+
+def test_derived_quantities(frames_sweep):
+    res = frames_sweep
+    # I = 2 v_w / gap * d / sqrt(P / rho): from the measured gap, per record.
+    expected = 2 * res.vw[:, None, None] / res.data["gap"]
+    np.testing.assert_allclose(res.stats("inertial_number")["mean"],
+                               expected.mean(axis=(1, 2)), rtol=1e-3)
+    strain = res.strain()
+    assert strain.shape == (2, len(res.data["time"]))
+    assert strain[1, -1] == pytest.approx(2 * 1.0 * res.data["time"][-1] / res.mean("gap")[1])
+    # n_sb: the mean over windows with a plastic event, within [0, bins].
+    nsb = res.mean("n_sb")
+    assert np.all(nsb >= 0) and np.all(nsb <= res.params["n_profile_bins"])
+    events = res.data["plastic_events"]
+    assert set(np.unique(events)) <= {0.0, 1.0}
+    assert np.all(res.data["n_sb"][events == 0] == 0)
+    # Each seed's mean over its event windows, then the mean over seeds.
+    per_seed = res.data["n_sb"].sum(axis=2) / events.sum(axis=2)
+    np.testing.assert_allclose(nsb, per_seed.mean(axis=1), rtol=1e-12)
+
+
+def _peak_to_mean(profiles, span):
+    """Per window: max local rate / mean local rate (1 for a linear profile, large when
+    the shear is localised in a band)."""
+    rate = np.abs(profiles[..., span:] - profiles[..., :-span])
+    return rate.max(axis=-1) / rate.mean(axis=-1)
+
+
+@pytest.mark.slow
+def test_fast_shear_linear_slow_shear_localised():
+    """200 grains (about 19 d high), 10 time units: at v_w = 1 the time-mean profile is
+    nearly linear (largest deviation from its straight-line fit below 25 % of its range,
+    measured 16 %); at v_w = 0.1 the window profiles are localised: their max / mean local
+    strain rate is at least 1.3 times that at v_w = 1."""
+    res = jshear.sweep("dem", vw=[0.1, 1.0], seeds=2, n_grains=200, lx=10.0, duration=10.0,
+                       sample_every=0.2, n_blocks=5, packing_start=0.45, relax_ekin=1e-6,
+                       observables=["velocity_profile", "gap", "stress"], progress=False)
+    z = res.profile_z()
+    fast = res.mean("velocity_profile", discard=4.0)[1]
+    fit = np.polyval(np.polyfit(z, fast, 1), z)
+    assert np.max(np.abs(fast - fit)) < 0.25 * np.ptp(fast)
+    keep = res.data["time"] > 4.0
+    span = res.params["span_bins"]
+    ratio = [_peak_to_mean(res.data["velocity_profile"][p, :, keep], span).mean() for p in (0, 1)]
+    assert ratio[0] > 1.3 * ratio[1], ratio
