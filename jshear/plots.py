@@ -313,9 +313,11 @@ _FIGURE_NAMES = {
 }
 
 
-def _dem_profiles_figure(res, discard):
-    """Fig. 3: three instantaneous profiles of the slowest v_w and the fastest's."""
+def profiles_figure(source, *, discard: float = 0.0):
+    """Paper Fig. 3: three instantaneous profiles of the slowest v_w (left) and one of
+    the fastest (right), each with the time mean. Returns the Figure."""
     import matplotlib.pyplot as plt
+    res = _result(source)
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 4), constrained_layout=True)
     velocity_profiles(res, vw=res.param_values.min(), ax=a, discard=discard)
     velocity_profiles(res, vw=res.param_values.max(), ax=b, samples=1, discard=discard)
@@ -361,7 +363,7 @@ def figures(source, outdir=None, fmt: str = "png", discard: float = 0.0, meso=No
         if series and "gap" in res.blocks:
             figs[names["transients"]] = transients(res, names=series)[0].figure
         if "velocity_profile" in res.data and "gap" in res.blocks:
-            figs[names["profiles"]] = _dem_profiles_figure(res, discard)
+            figs[names["profiles"]] = profiles_figure(res, discard=discard)
         if res.frames:
             figs[names["snapshot"]] = snapshot(res, vw=res.param_values.min()).figure
         if meso is not None:

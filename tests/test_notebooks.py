@@ -12,8 +12,9 @@ NOTEBOOKS = sorted(f for f in os.listdir(os.path.join(HERE, "..", "notebooks"))
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
-def test_notebook_executes(name, monkeypatch):
+def test_notebook_executes(name, monkeypatch, tmp_path):
     monkeypatch.setenv("JSHEAR_NOTEBOOK_SMALL", "1")
+    monkeypatch.setenv("JSHEAR_NOTEBOOK_OUT", str(tmp_path))
     path = os.path.join(HERE, "..", "notebooks", name)
     nb = nbformat.read(path, as_version=4)
     NotebookClient(nb, timeout=600, kernel_name="python3",
