@@ -17,11 +17,12 @@ DEFAULT_AXIS = {
     # The paper's Fig. 4b/4d range, denser where n_sb and the stress turn.
     "meso": ("delta", [0.001, 0.01, 0.03, 0.06, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7,
                        0.8, 0.9, 1.0, 1.2]),
-    "dem": ("vw", [0.03, 0.1, 0.3, 1.0]),
+    "dem": ("vw", [0.1, 0.3, 1.0, 3.0]),
 }
+DEFAULT_SEEDS = {"meso": 8, "dem": 2}
 
 
-def _add_program_options(parser, builder, axis):
+def _add_program_options(parser, builder, axis, seeds):
     for name, par in inspect.signature(builder).parameters.items():
         flag = "--" + name.replace("_", "-")
         default = par.default
@@ -29,7 +30,8 @@ def _add_program_options(parser, builder, axis):
             parser.add_argument(flag, type=float, nargs="+", default=axis[1],
                                 help=f"sweep axis values (default {axis[1]})")
         elif name == "seeds":
-            parser.add_argument(flag, type=int, default=8, help="seeds per value (default 8)")
+            parser.add_argument(flag, type=int, default=seeds,
+                                help=f"seeds per value (default {seeds})")
         elif isinstance(default, (tuple, list)):
             parser.add_argument(flag, nargs="*", default=list(default),
                                 help=f"default {' '.join(map(str, default))}")
@@ -39,8 +41,19 @@ def _add_program_options(parser, builder, axis):
         elif isinstance(default, (int, float, str)):
             parser.add_argument(flag, type=type(default), default=default,
                                 help=f"default {default}")
+        elif name == "packings":
+            parser.add_argument(flag, default=None, help="sweep file whose packings to reuse")
+        elif name == "series":
+            parser.add_argument(flag, nargs="*", default=None,
+                                help="full series to keep (default: the model's)")
         elif default is None:
             parser.add_argument(flag, type=float, default=None, help="default None")
+
+
+def _discard(res, discard):
+    if res.model != "dem":
+        return 0.0  # the meso sweep's burn-in is already dropped
+    return 0.25 * float(res.params["duration"]) if discard is None else discard
 
 
 def main(argv=None) -> int:
@@ -58,13 +71,15 @@ def main(argv=None) -> int:
                         help="replace an --out file written by a different sweep")
         mp.add_argument("--max-chunks", type=int, default=None,
                         help="stop after this many chunks (resume by running again)")
-        _add_program_options(mp, builder, DEFAULT_AXIS[model])
-    p_plot = sub.add_parser("plot", help="draw the figures of a sweep file")
-    p_plot.add_argument("file")
+        _add_program_options(mp, builder, DEFAULT_AXIS[model], DEFAULT_SEEDS[model])
+    p_plot = sub.add_parser("plot", help="draw the figures of sweep files (a DEM and a "
+                            "meso file together also give the side-by-side panels)")
+    p_plot.add_argument("files", nargs="+")
     p_plot.add_argument("--outdir", default="figures")
     p_plot.add_argument("--format", default="png")
-    p_plot.add_argument("--discard", type=float, default=0.0,
-                        help="transient (time units) left out of the averages")
+    p_plot.add_argument("--discard", type=float, default=None,
+                        help="DEM transient (time units) left out of the averages "
+                             "(default: the first quarter of the duration)")
     args = parser.parse_args(argv)
 
     if args.command == "sweep":
@@ -92,9 +107,16 @@ def main(argv=None) -> int:
     import matplotlib
     matplotlib.use("Agg")
     from jshear import plots
+    from jshear.io import load
     try:
-        figs = plots.figures(args.file, outdir=args.outdir, fmt=args.format,
-                             discard=args.discard)
+        results = [load(path) for path in args.files]
+        meso = [r for r in results if r.model == "meso"]
+        figs = {}
+        for res in results:
+            partner = meso[0] if res.model == "dem" and len(meso) == 1 else None
+            figs.update(plots.figures(res, outdir=args.outdir, fmt=args.format,
+                                      discard=_discard(res, args.discard),
+                                      meso=partner))
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

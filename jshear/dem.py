@@ -601,7 +601,7 @@ def _check_vw(vw) -> np.ndarray:
     return arr
 
 
-def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float = 200.0,
+def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float = 20.0,
             sample_every: float = 0.1, polydispersity: float = 0.2,
             wall_grain_diameter: float = 1.4, pressure: float = 1.0, density: float = 1.0,
             mu: float = 0.3, kn: float = 1e4, restitution: float = 0.5,
@@ -611,7 +611,7 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
             series=None, profile_bin: float = 1.0, band_span: float = 5.0,
             band_cap: float = 3.0, plastic_drop: float = 0.0, frames: bool = False,
             n_blocks: int = 20, chunk_blocks: int = 1,
-            packing_start: float = 0.35, prep_drag: float = 1.0, relax_ekin: float = 1e-8,
+            packing_start: float = 0.45, prep_drag: float = 0.1, relax_ekin: float = 1e-6,
             relax_time_max: float = 400.0, packings=None, seed: int = 0):
     """The DEM shear scene as a sweep program (see `jshear.sweep`).
 
@@ -659,7 +659,8 @@ def program(*, vw, seeds, n_grains: int = 800, lx: float = 20.0, duration: float
         `jshear.plots.snapshot` and `animation`; more frames: more n_blocks.
       n_blocks, chunk_blocks: time blocks for errors; blocks per chunk of work.
       packing_start: packing fraction of the deposition. prep_drag: viscous drag (1/time)
-        during preparation only. relax_ekin: kinetic energy per grain (P d^2) under which a
+        during preparation only (the grains' drag slows the compression: measured for
+        200 grains, 1.0 took 163 time units to prepare, 0.3 57, 0.1 39, 0.03 49). relax_ekin: kinetic energy per grain (P d^2) under which a
         packing counts as relaxed. relax_time_max: give up relaxing after this time (a
         warning names the members).
       packings: path of an earlier DEM sweep file whose prepared packings to shear

@@ -209,19 +209,21 @@ def test_derived_quantities(frames_sweep):
     np.testing.assert_allclose(nsb, per_seed.mean(axis=1), rtol=1e-12)
 
 
-def _peak_to_mean(profiles, span):
-    """Per window: max local rate / mean local rate (1 for a linear profile, large when
-    the shear is localised in a band)."""
+def _steepest_share(profiles, span):
+    """Per window: the share of the wall-to-wall velocity difference found across the
+    steepest `span` bins (span / height for a linear profile, 1 for one band)."""
     rate = np.abs(profiles[..., span:] - profiles[..., :-span])
-    return rate.max(axis=-1) / rate.mean(axis=-1)
+    return rate.max(axis=-1) / np.abs(profiles[..., -1] - profiles[..., 0])
 
 
 @pytest.mark.slow
 def test_fast_shear_linear_slow_shear_localised():
-    """200 grains (about 19 d high), 10 time units: at v_w = 1 the time-mean profile is
-    nearly linear (largest deviation from its straight-line fit below 25 % of its range,
-    measured 16 %); at v_w = 0.1 the window profiles are localised: their max / mean local
-    strain rate is at least 1.3 times that at v_w = 1."""
+    """200 grains (about 19 d high), 10 time units, 2 seeds, the first 4 left out. At
+    v_w = 1 the time-mean profile is nearly linear: its largest deviation from a
+    straight-line fit is below 25 % of its range (measured 14 %). At v_w = 0.1 the window
+    profiles are localised: the steepest 5 d carry more than 45 % of the velocity
+    difference (measured 64 %; a linear profile: 5 / 19 = 26 %) and at least 1.2 times
+    the share at v_w = 1 (measured 44 %). The bin centres span about 19 d."""
     res = jshear.sweep("dem", vw=[0.1, 1.0], seeds=2, n_grains=200, lx=10.0, duration=10.0,
                        sample_every=0.2, n_blocks=5, packing_start=0.45, relax_ekin=1e-6,
                        observables=["velocity_profile", "gap", "stress"], progress=False)
@@ -231,5 +233,6 @@ def test_fast_shear_linear_slow_shear_localised():
     assert np.max(np.abs(fast - fit)) < 0.25 * np.ptp(fast)
     keep = res.data["time"] > 4.0
     span = res.params["span_bins"]
-    ratio = [_peak_to_mean(res.data["velocity_profile"][p, :, keep], span).mean() for p in (0, 1)]
-    assert ratio[0] > 1.3 * ratio[1], ratio
+    share = [_steepest_share(res.data["velocity_profile"][p][:, keep], span).mean()
+             for p in (0, 1)]
+    assert share[0] > 0.45 and share[0] > 1.2 * share[1], share

@@ -19,8 +19,14 @@ def _assert_same(a, b):
     assert sorted(a.blocks) == sorted(b.blocks)
     for name in a.blocks:
         np.testing.assert_array_equal(a.blocks[name], b.blocks[name])
+    assert sorted(a.data) == sorted(b.data)
     for name in a.data:
-        np.testing.assert_array_equal(a.data[name], b.data[name])
+        if name == "avalanche_sizes":  # a list of arrays, one per parameter value
+            assert len(a.data[name]) == len(b.data[name])
+            for x, y in zip(a.data[name], b.data[name]):
+                np.testing.assert_array_equal(x, y)
+        else:
+            np.testing.assert_array_equal(a.data[name], b.data[name])
 
 
 def test_hdf5_written_with_parameters_and_loads_back(tmp_path):
