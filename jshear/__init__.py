@@ -18,6 +18,7 @@ from jshear.io import load  # noqa: E402
 from jshear.result import Result  # noqa: E402
 from jshear.status import SimulationError  # noqa: E402
 from jshear.driver import Program, sweep  # noqa: E402
+from jshear.plan import plan  # noqa: E402
 
-__all__ = ["sweep", "load", "Result", "Program", "SimulationError", "meso", "observables",
+__all__ = ["sweep", "plan", "load", "Result", "Program", "SimulationError", "meso", "observables",
            "status", "driver", "__version__"]
