@@ -582,6 +582,36 @@ def _frame_fn(sys_: System, cfg: SystemConfig):
     return frame_fn
 
 
+def scene_geometry_box(n_grains, lx, polydispersity, wall_grain_diameter, packing_start):
+    """The largest coordinate of a scene (box height or lx)."""
+    sc = SceneConfig(n_grains, lx, polydispersity, wall_grain_diameter, 1.0, 1.0,
+                     packing_start, 0.0, 1.0, 1.0, 1)
+    return max(lx, scene_geometry(sc)[2])
+
+
+def _check_resolution(dtype: str, kn: float, pressure: float, coordinate: float):
+    """Refuse (or warn about) a float dtype that can't resolve the contact overlaps.
+
+    Contacts under the confining pressure overlap by about P d / kn; positions of size
+    `coordinate` are rounded to eps * coordinate. Measured in float32: a lost fraction of
+    a few % at kn = 1e4 (the default, so float32 is not), and at kn = 1e7 the head-on
+    restitution's phase mean is off by 2 % (6 % worst phase) against <= 0.7 % in float64
+    (benchmarks/RESULTS.md, "Stiff and extreme cases")."""
+    eps = float(np.finfo(np.dtype(dtype)).eps)
+    overlap = pressure / kn
+    lost = eps * coordinate / overlap
+    if lost > 1.0:
+        raise ValueError(
+            f"dtype={dtype!r} cannot resolve the contacts: positions up to {coordinate:.3g} "
+            f"are rounded to {eps * coordinate:.2g}, more than the overlap under the "
+            f"pressure, P d / kn = {overlap:.2g} (kn = {kn:g}); use dtype='float64' or a "
+            f"softer kn (<= {pressure / (eps * coordinate):.3g})")
+    if lost > 0.01:
+        warnings.warn(f"dtype={dtype!r}: position rounding ({eps * coordinate:.2g}) is "
+                      f"{lost:.0%} of the contact overlap under the pressure "
+                      f"({overlap:.2g}); float64 resolves it", RuntimeWarning, stacklevel=4)
+
+
 def _check_packing_meta(path, file_meta, meta, file_seeds, seeds):
     diff = [f"{k}: file {file_meta.get(k)!r}, asked {v!r}" for k, v in meta.items()
             if file_meta.get(k) != v]
@@ -738,6 +768,9 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         raise ValueError(f"duration must hold at least n_blocks = {n_blocks} samples of "
                          f"{interval:.4g}; got duration = {duration}")
 
+    _check_resolution(dtype, kn, pressure, scene_geometry_box(n_grains, lx, polydispersity,
+                                                              wall_grain_diameter,
+                                                              packing_start))
     sc = SceneConfig(n_grains, lx, polydispersity, wall_grain_diameter, pressure, density,
                      packing_start, prep_drag, relax_ekin, relax_time_max,
                      relax_check_every=max(50, int(round(0.5 / dt))))

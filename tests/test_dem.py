@@ -278,3 +278,37 @@ def test_blow_up_is_a_clear_error():
     with pytest.raises(jshear.SimulationError, match=r"overlap above the allowed threshold") as err:
         jshear.sweep("dem", vw=[1.0], seeds=[3], **dict(SMALL, kn=3.0, relax_time_max=20.0))
     assert err.value.member["seed"] == 3
+
+
+def _phase_mean_restitution(kn, dtype, n_pairs=16, restitution=0.5, seed=0):
+    """Head-on collisions of n_pairs pairs at the automatic dt = t_c/50, each starting at
+    a random phase of the time step; returns the measured restitution of each pair."""
+    law, t_c = _law(restitution, kn=kn)
+    dt = t_c / 50
+    gaps = np.random.default_rng(seed).uniform(0, 1.0, n_pairs) * dt
+    pos, vel = [], []
+    for k in range(n_pairs):
+        pos += [[3.0 * k + 2.0, 5.0], [3.0 * k + 3.0 + 1e-4 + gaps[k], 5.0]]
+        vel += [[0.5, 0.0], [-0.5, 0.0]]
+    run, carry = dem.free_grains(np.array(pos), np.array(vel), np.full(2 * n_pairs, 0.5),
+                                 law=law, dt=dt, box=(3.0 * n_pairs + 4, 20.0), dtype=dtype)
+    _, traj = run(carry, int(1.6 * t_c / dt) + int(2e-3 / dt) + 2)
+    v = np.asarray(traj["vel"])[-1, :, 0].reshape(n_pairs, 2)
+    return v[:, 1] - v[:, 0]
+
+
+@pytest.mark.parametrize("kn", [1e4, pytest.param(1e5, marks=pytest.mark.slow),
+                                pytest.param(1e6, marks=pytest.mark.slow), 1e7])
+def test_stiff_contacts_keep_restitution_at_automatic_dt(kn, dtype):
+    """At dt = t_c/50 one collision's restitution depends on where in a step the contact
+    starts (measured: up to 2 % off); the mean over start phases is within 1 % in
+    float64 for kn up to 1e7, and in float32 up to 1e6. At kn = 1e7 float32 is off by 2 %
+    (measured), and the DEM scene refuses it (its overlaps under the pressure are below
+    the float32 rounding of its positions)."""
+    e = _phase_mean_restitution(kn, dtype.name)
+    assert np.all(np.isfinite(e)) and np.all(np.abs(e - 0.5) < 0.035)  # stable, every pair
+    if dtype == np.float64 or kn <= 1e6:
+        assert e.mean() == pytest.approx(0.5, rel=0.01)
+    if dtype == np.float32 and kn >= 1e6:
+        with pytest.raises(ValueError, match="float32' cannot resolve the contacts"):
+            dem.program(vw=[1.0], seeds=1, kn=kn, dtype="float32")
