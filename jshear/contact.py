@@ -100,7 +100,7 @@ def collision(kn: float, meff: float, restitution: float, limit_damping: bool = 
 
 
 def pair_force(law: ContactLaw, dx, dz, dvx, dvz, omega_i, omega_j, radius_i, radius_j,
-               meff, xi_x, xi_z, dt, mask=None):
+               meff, xi_x, xi_z, dt, mask=None, friction: bool = True):
     """Contact force on i from j, new history and torque on i, for arrays of pairs.
 
     Components are separate arrays (structure of arrays): XLA fuses the whole law into
@@ -114,6 +114,9 @@ def pair_force(law: ContactLaw, dx, dz, dvx, dvz, omega_i, omega_j, radius_i, ra
       xi_x, xi_z: stored tangential displacement of the pair (from i's side).
       dt: time step.
       mask: optional bool `[...]`: pairs that may interact (padding slots False).
+      friction: static; False computes the normal force only (exact for mu = 0, where
+        the Coulomb cap zeroes the tangential force whatever the history): omega_*,
+        xi_* are ignored and torque, xi_x, xi_z come back None.
 
     Returns:
       (fx, fz, torque, xi_x, xi_z, overlap, fn): force and torque on i, updated history,
@@ -130,16 +133,22 @@ def pair_force(law: ContactLaw, dx, dz, dvx, dvz, omega_i, omega_j, radius_i, ra
     rsqinv = rinv * rinv
 
     vnnr = dvx * dx + dvz * dz
+    ccel = law.kn * (radsum - r) * rinv - meff * law.gamma_n * vnnr * rsqinv
+    if law.limit_damping:
+        ccel = jnp.maximum(ccel, 0.0)
+    overlap = jnp.where(touching, radsum - r, 0.0)
+    fn = jnp.where(touching, ccel * r, 0.0)
+    if not friction:
+        fx = jnp.where(touching, dx * ccel, 0.0)
+        fz = jnp.where(touching, dz * ccel, 0.0)
+        return fx, fz, None, None, None, overlap, fn
+
     vtx = dvx - dx * (vnnr * rsqinv)
     vtz = dvz - dz * (vnnr * rsqinv)
     wr = (radius_i * omega_i + radius_j * omega_j) * rinv
     # LAMMPS: vtr = vt - (omega_hat x del) wr; in the x-z plane omega_hat x del = (-dz, dx)
     vtrx = vtx + dz * wr
     vtrz = vtz - dx * wr
-
-    ccel = law.kn * (radsum - r) * rinv - meff * law.gamma_n * vnnr * rsqinv
-    if law.limit_damping:
-        ccel = jnp.maximum(ccel, 0.0)
 
     xi_x = xi_x + vtrx * dt
     xi_z = xi_z + vtrz * dt
@@ -168,6 +177,4 @@ def pair_force(law: ContactLaw, dx, dz, dvx, dvz, omega_i, omega_j, radius_i, ra
     torque = jnp.where(touching, -radius_i * (dx * fsz - dz * fsx) * rinv, 0.0)
     xi_x = jnp.where(touching, xi_x, 0.0)
     xi_z = jnp.where(touching, xi_z, 0.0)
-    overlap = jnp.where(touching, radsum - r, 0.0)
-    fn = jnp.where(touching, ccel * r, 0.0)
     return fx, fz, torque, xi_x, xi_z, overlap, fn

@@ -63,9 +63,10 @@ class DemState:
     Attributes:
       pos: `[n, 2]` positions (x periodic in [0, lx), z).
       vel: `[n, 2]` velocities.
-      omega: `[n]` angular velocities (about the normal of the x-z plane).
-      force: `[n, 2]` contact forces of the last step. torque: `[n]`.
-      radius, mass, inertia: `[n]`.
+      omega: `[n]` angular velocities (about the normal of the x-z plane); `[0]` in a
+        frictionless system (mu = 0: no torques, see `carries_friction`).
+      force: `[n, 2]` contact forces of the last step. torque: `[n]` (`[0]`).
+      radius, mass: `[n]`. inertia: `[n]` (`[0]`).
       wall_x0: `[2, n_wall]` x of the bottom and top wall grains at zero wall offset.
       wall_offset: `[2]` x displacement of the bottom and top walls.
       top_z, top_vz: height and z velocity of the top wall's grain centre line.
@@ -74,7 +75,7 @@ class DemState:
         neighbours, sorted (padding = n_total). Slot-major, so that each slot is a
         contiguous `[n]` vector.
       xi: `[2, max_neighbors, n]` tangential history (x and z components) of each
-        neighbour slot.
+        neighbour slot; `[0, max_neighbors, n]` in a frictionless system.
       time: model time. status: int32 bit mask (`jshear.status`).
     """
 
@@ -109,6 +110,8 @@ class SystemConfig(NamedTuple):
       skin: neighbour-list skin; rebuild when any particle moved more than skin/2.
       max_neighbors: neighbour slots per grain. max_overlap: overlap (in d) flagged as
       excessive. dtype: float dtype.
+      friction: carry tangential history and rotation; None: only where mu > 0 (with
+        mu = 0 the state has xi `[0, W, n]` and omega, torque, inertia `[0]`).
     """
 
     n_grains: int
@@ -126,6 +129,13 @@ class SystemConfig(NamedTuple):
     max_overlap: float = 0.2
     max_radius: float = 0.6
     dtype: str = "float64"
+    friction: bool | None = None
+
+
+def carries_friction(cfg: SystemConfig) -> bool:
+    """Whether a system carries tangential history and rotation: not for mu = 0, where
+    the tangential force is exactly zero (unless cfg.friction forces it)."""
+    return cfg.law.mu > 0 if cfg.friction is None else bool(cfg.friction)
 
 
 class System(NamedTuple):
@@ -181,6 +191,8 @@ def system(cfg: SystemConfig) -> System:
     n, nw = cfg.n_grains, cfg.n_wall
     n_total = n + 2 * nw
     dt, law = cfg.dt, cfg.law
+    friction = carries_friction(cfg)
+    n_xi = 2 if friction else 0
     box = np.array([cfg.lx, cfg.box_z], dtype=dtype)
     displacement, shift = space.periodic(box)
 
@@ -230,7 +242,7 @@ def system(cfg: SystemConfig) -> System:
         if nw:
             vel_all = jnp.concatenate([state.vel, wall_velocity(state, vw)])
             zeros_w = jnp.zeros((2 * nw,), dtype)
-            omega_all = jnp.concatenate([state.omega, zeros_w])
+            omega_all = jnp.concatenate([state.omega, zeros_w]) if friction else None
             radius_all = jnp.concatenate([state.radius, zeros_w + cfg.wall_radius])
             inv_mass_all = jnp.concatenate([1.0 / state.mass, zeros_w])  # walls: infinitely heavy
         else:
@@ -241,14 +253,20 @@ def system(cfg: SystemConfig) -> System:
         dvx = state.vel[None, :, 0] - vel_all[:, 0][j]
         dvz = state.vel[None, :, 1] - vel_all[:, 1][j]
         meff = 1.0 / (1.0 / state.mass[None, :] + inv_mass_all[j])
-        omega_j, radius_j = omega_all[j], radius_all[j]
-        fx, fz, tq, xi_x, xi_z, overlap, _ = pair_force(
-            law, dx, dz, dvx, dvz, state.omega[None, :], omega_j, state.radius[None, :],
-            radius_j, meff, state.xi[0], state.xi[1], dt, valid)
-        xi = jnp.stack([xi_x, xi_z])
+        radius_j = radius_all[j]
+        if friction:
+            fx, fz, tq, xi_x, xi_z, overlap, _ = pair_force(
+                law, dx, dz, dvx, dvz, state.omega[None, :], omega_all[j],
+                state.radius[None, :], radius_j, meff, state.xi[0], state.xi[1], dt, valid)
+            xi = jnp.stack([xi_x, xi_z])
+            torque = _row_sum(tq)
+        else:
+            fx, fz, _, _, _, overlap, _ = pair_force(
+                law, dx, dz, dvx, dvz, None, None, state.radius[None, :], radius_j, meff,
+                None, None, dt, valid, friction=False)
+            xi, torque = state.xi, state.torque
         force = (jnp.stack([_row_sum(fx), _row_sum(fz)], axis=-1)
                  - (state.mass * drag)[:, None] * state.vel)
-        torque = _row_sum(tq)
         if nw:
             on_bottom = valid & (partner >= n) & (partner < n + nw)
             on_top = valid & (partner >= n + nw)
@@ -318,7 +336,7 @@ def system(cfg: SystemConfig) -> System:
             states = dataclasses.replace(
                 states,
                 partner=jnp.full((m, width, n), n_total, jnp.int32),
-                xi=jnp.zeros((m, 2, width, n), dtype))
+                xi=jnp.zeros((m, n_xi, width, n), dtype))
         return states, batched
 
     def batched_step(carry, vw, drag):
@@ -435,6 +453,7 @@ def scene_fn(sc: SceneConfig, cfg: SystemConfig):
     h0, z_bottom, _ = scene_geometry(sc)
     rw = cfg.wall_radius
     n_total = cfg.n_grains + 2 * cfg.n_wall
+    friction = carries_friction(cfg)
 
     def init(key):
         k_r, k_b, k_t, k_pos = jax.random.split(key, 4)
@@ -444,16 +463,17 @@ def scene_fn(sc: SceneConfig, cfg: SystemConfig):
         pos, ok = _rsa_positions(k_pos, radius, cfg.lx, z_bottom + rw, z_bottom + h0 - rw)
         mass = sc.density * jnp.pi * radius**2
         zeros2 = jnp.zeros((cfg.n_grains, 2), dtype)
+        n_rot = cfg.n_grains if friction else 0
         return DemState(
-            pos=pos, vel=zeros2, omega=jnp.zeros_like(radius), force=zeros2,
-            torque=jnp.zeros_like(radius), radius=radius, mass=mass,
-            inertia=0.5 * mass * radius**2,
+            pos=pos, vel=zeros2, omega=jnp.zeros((n_rot,), dtype), force=zeros2,
+            torque=jnp.zeros((n_rot,), dtype), radius=radius, mass=mass,
+            inertia=(0.5 * mass * radius**2)[:n_rot],
             wall_x0=jnp.stack([_wall_x(k_b, cfg.n_wall, cfg.lx, dtype),
                                _wall_x(k_t, cfg.n_wall, cfg.lx, dtype)]),
             wall_offset=jnp.zeros(2, dtype), top_z=top_z, top_vz=jnp.zeros((), dtype),
             wall_force=jnp.zeros((2, 2), dtype),
             partner=jnp.full((cfg.max_neighbors, cfg.n_grains), n_total, jnp.int32),
-            xi=jnp.zeros((2, cfg.max_neighbors, cfg.n_grains), dtype),
+            xi=jnp.zeros((2 if friction else 0, cfg.max_neighbors, cfg.n_grains), dtype),
             time=jnp.zeros((), dtype),
             status=jnp.where(ok, 0, jstatus.ESCAPED).astype(jnp.int32))
 
@@ -695,8 +715,9 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         warning names the members).
       packings: path of an earlier DEM sweep file whose prepared packings to shear
         instead of preparing new ones (the file keeps them in /packings); its scene,
-        contact and preparation parameters and base seed must equal these, and it must
-        hold every seed asked for. Saves the preparation (most of a short sweep's time).
+        contact and preparation parameters and base seed must equal these (dt, dtype and
+        skin may differ: a packing can be sheared at another dt, or rounded to float32),
+        and it must hold every seed asked for. Saves the preparation (most of a short sweep's time).
       seed: base seed.
     """
     from jshear.driver import Program, observable_names as _names, check_seeds, select_observables
@@ -803,9 +824,12 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         n_grains=n_grains, lx=lx, polydispersity=polydispersity,
         wall_grain_diameter=wall_grain_diameter, pressure=pressure, density=density, mu=mu,
         kn=kn, restitution=restitution, kt_ratio=kt_ratio, gamma_t_ratio=gamma_t_ratio,
-        limit_damping=bool(limit_damping), wall_mass=wall_mass, dt=dt, skin=skin,
-        dtype=dtype, packing_start=packing_start, prep_drag=prep_drag,
+        limit_damping=bool(limit_damping), wall_mass=wall_mass,
+        packing_start=packing_start, prep_drag=prep_drag,
         relax_ekin=relax_ekin, relax_time_max=relax_time_max, seed=seed)
+    # Recorded with a packing, not required to match: a packing may be sheared at
+    # another dt or dtype (its floats are then rounded to this dtype).
+    packing_info = dict(prepared_dt=dt, prepared_dtype=dtype, prepared_skin=skin)
     if packings is not None:
         packings = os.fspath(packings)
         # Fail before anything runs: the file, its parameters and its seeds must fit.
@@ -817,7 +841,9 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         leaves, file_seeds, _ = jio.read_packings(packings)
         rows = np.array([file_seeds.index(s) for s in seed_list])
         tree = jax.tree_util.tree_structure(jax.eval_shape(init_scene, keys[:1]))
-        states = jax.tree_util.tree_unflatten(tree, [jnp.asarray(x[rows]) for x in leaves])
+        states = jax.tree_util.tree_unflatten(tree, [
+            jnp.asarray(x[rows], dtype if np.issubdtype(x.dtype, np.floating) else x.dtype)
+            for x in leaves])
         partner, xi = states.partner, states.xi
         # A list of this sweep's width (at least the packing's occupancy); the history
         # moves to it by partner id.
@@ -905,7 +931,7 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
                       for name in records},
         frame_fn=_frame_fn(sys_, cfg) if frames else None,
         packing_fn=lambda carry: (jax.tree_util.tree_map(lambda x: x[:S], carry[0]),
-                                  packing_meta),
+                                  dict(packing_meta, **packing_info)),
     )
 
 
@@ -915,12 +941,13 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
 
 def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None,
                 density: float = 1.0, max_neighbors: int = 8, skin: float = 0.3,
-                dtype: str = "float64"):
+                dtype: str = "float64", friction: bool | None = None):
     """Discs in a periodic box with the DEM engine's contact law and integrator, no walls.
 
     Args:
       pos, vel: `[n, 2]`; radius: `[n]`; omega: `[n]` (default 0).
       law: ContactLaw. dt: time step. box: (lx, lz) of the periodic box.
+      friction: carry history and rotation (None: where law.mu > 0; see SystemConfig).
 
     Returns:
       (run_fn, carry): `run_fn(carry, steps) -> (carry, trajectory)`, trajectory a dict of
@@ -935,17 +962,22 @@ def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None
     cfg = SystemConfig(n_grains=n, n_wall=0, lx=float(box[0]), box_z=float(box[1]), law=law,
                        dt=dt, skin=skin, max_neighbors=max_neighbors,
                        max_radius=float(np.max(np.asarray(radius))), dtype=dtype,
-                       max_overlap=1.0)
+                       max_overlap=1.0, friction=friction)
     sys_ = system(cfg)
+    n_rot = n if carries_friction(cfg) else 0
+    if omega is not None and n_rot == 0 and np.any(np.asarray(omega) != 0):
+        raise ValueError("omega: a frictionless system (mu = 0) carries no rotation; pass "
+                         "friction=True to spin grains that can't exchange torque")
     state = DemState(
         pos=jnp.asarray(pos), vel=jnp.asarray(vel, dtype),
-        omega=jnp.zeros(n, dtype) if omega is None else jnp.asarray(omega, dtype),
-        force=jnp.zeros((n, 2), dtype), torque=jnp.zeros(n, dtype), radius=radius, mass=mass,
-        inertia=0.5 * mass * radius**2, wall_x0=jnp.zeros((2, 0), dtype),
+        omega=(jnp.zeros(n_rot, dtype) if omega is None or n_rot == 0
+               else jnp.asarray(omega, dtype)),
+        force=jnp.zeros((n, 2), dtype), torque=jnp.zeros(n_rot, dtype), radius=radius,
+        mass=mass, inertia=(0.5 * mass * radius**2)[:n_rot], wall_x0=jnp.zeros((2, 0), dtype),
         wall_offset=jnp.zeros(2, dtype), top_z=jnp.zeros((), dtype),
         top_vz=jnp.zeros((), dtype), wall_force=jnp.zeros((2, 2), dtype),
         partner=jnp.full((max_neighbors, n), n, jnp.int32),
-        xi=jnp.zeros((2, max_neighbors, n), dtype), time=jnp.zeros((), dtype),
+        xi=jnp.zeros((2 if n_rot else 0, max_neighbors, n), dtype), time=jnp.zeros((), dtype),
         status=jnp.zeros((), jnp.int32))
     states = jax.tree_util.tree_map(lambda x: x[None], state)
     states, nbrs = sys_.allocate(states, max_neighbors)

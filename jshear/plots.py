@@ -205,6 +205,8 @@ def _colour_values(fr, color_by):
     if color_by == "vx":
         return fr["vel"][:, 0], r"$v_x$"
     if color_by == "omega":
+        if fr["omega"].shape[0] != fr["vel"].shape[0]:
+            raise ValueError("color_by='omega': this run carries no rotation (mu = 0)")
         return fr["omega"], r"$\omega$"
     raise ValueError(f"color_by must be 'vx' or 'omega', got {color_by!r}")
 

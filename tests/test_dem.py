@@ -101,7 +101,8 @@ def test_tangential_force_never_exceeds_coulomb(dtype):
     assert np.mean(f_t >= law.mu * np.abs(np.asarray(fn)) * (1 - 1e-3)) > 0.05
 
 
-def _gas(n_side=6, seed=0, mu=0.3, restitution=0.5, dtype="float64", max_neighbors=10, skin=0.3):
+def _gas(n_side=6, seed=0, mu=0.3, restitution=0.5, dtype="float64", max_neighbors=10, skin=0.3,
+         friction=None):
     rng = np.random.default_rng(seed)
     law, t_c = _law(restitution, mu=mu)
     spacing = 1.02
@@ -110,7 +111,7 @@ def _gas(n_side=6, seed=0, mu=0.3, restitution=0.5, dtype="float64", max_neighbo
     vel = rng.normal(0, 0.5, g.shape)
     box = (n_side * spacing, n_side * spacing)
     return dem.free_grains(g, vel, radius, law=law, dt=t_c / 50, box=box, dtype=dtype,
-                           max_neighbors=max_neighbors, skin=skin), law, radius
+                           max_neighbors=max_neighbors, skin=skin, friction=friction), law, radius
 
 
 def test_energy_conserved_without_damping_and_friction():
@@ -125,7 +126,7 @@ def test_energy_conserved_without_damping_and_friction():
     r = np.sqrt((d**2).sum(-1)) + np.eye(len(radius))[None] * 10
     overlap = np.clip(radius[:, None] + radius[None, :] - r, 0, None)
     energy = (0.5 * (mass * (vel**2).sum(-1)).sum(-1) + 0.25 * law.kn * (overlap**2).sum((1, 2)))
-    assert np.all(np.abs(omega) < 1e-12)  # no friction: no torque
+    assert omega.shape[-1] == 0  # no friction: no rotation is carried
     drift = np.abs(energy - energy[0]).max() / energy[0]
     # Velocity Verlet at dt = t_c/50: the energy oscillates during contacts by O(dt^2)
     # and does not drift; bound 1e-3 over 20000 steps with many collisions.
@@ -312,3 +313,19 @@ def test_stiff_contacts_keep_restitution_at_automatic_dt(kn, dtype):
     if dtype == np.float32 and kn >= 1e6:
         with pytest.raises(ValueError, match="float32' cannot resolve the contacts"):
             dem.program(vw=[1.0], seeds=1, kn=kn, dtype="float32")
+
+
+def test_frictionless_carries_no_history_or_rotation():
+    """mu = 0: the tangential force is exactly zero whatever the history, so the system
+    carries neither: xi is [0, W, n], omega/torque/inertia [0]; and the trajectory is
+    bitwise that of the full frictional code path run with mu = 0."""
+    (run_lean, carry_lean), _, _ = _gas(seed=3, mu=0.0)
+    (run_full, carry_full), _, _ = _gas(seed=3, mu=0.0, friction=True)
+    state = carry_lean[0]
+    assert state.xi.shape[1] == 0 and state.omega.shape[-1] == 0
+    assert state.torque.shape[-1] == 0 and state.inertia.shape[-1] == 0
+    assert carry_full[0].xi.shape[1] == 2
+    _, lean = run_lean(carry_lean, 2000)
+    _, full = run_full(carry_full, 2000)
+    np.testing.assert_array_equal(np.asarray(lean["pos"]), np.asarray(full["pos"]))
+    np.testing.assert_array_equal(np.asarray(full["omega"]), 0.0)
