@@ -41,7 +41,7 @@ from jax_md import dataclasses, partition, space
 from jshear import io as jio
 from jshear import observables
 from jshear import status as jstatus
-from jshear._checks import check_dtype, check_float, check_int
+from jshear._checks import check_choice, check_dtype, check_float, check_int
 from jshear.contact import ContactLaw, collision, pair_force
 
 _PEC = partition.PartitionErrorCode
@@ -52,7 +52,8 @@ STEP_RECORDS = ("stress", "stress_top", "stress_bottom", "normal_stress", "ekin"
 OBSERVABLES = STEP_RECORDS + ("inertial_number", "velocity_profile", "n_sb", "avalanche_sizes")
 # Packing fraction of a relaxed sheared packing (estimate, for the profile's bin count).
 PACKED_FRACTION = 0.82
-DEFAULT_SERIES = ("stress", "ekin", "gap", "velocity_profile", "n_sb", "plastic_events")
+DEFAULT_SERIES = ("stress", "ekin", "ekin_rot", "gap", "inertial_number", "velocity_profile",
+                  "n_sb", "plastic_events")
 
 
 @dataclasses.dataclass
@@ -112,6 +113,8 @@ class SystemConfig(NamedTuple):
       excessive. dtype: float dtype.
       friction: carry tangential history and rotation; None: only where mu > 0 (with
         mu = 0 the state has xi `[0, W, n]` and omega, torque, inertia `[0]`).
+      fixed_top: the top wall does not move in z (volume-controlled shear): no wall
+        dynamics are integrated.
     """
 
     n_grains: int
@@ -130,6 +133,7 @@ class SystemConfig(NamedTuple):
     max_radius: float = 0.6
     dtype: str = "float64"
     friction: bool | None = None
+    fixed_top: bool = False
 
 
 def carries_friction(cfg: SystemConfig) -> bool:
@@ -228,7 +232,8 @@ def system(cfg: SystemConfig) -> System:
         vel = state.vel + (0.5 * dt) * state.force / state.mass[:, None]
         omega = state.omega + (0.5 * dt) * state.torque / state.inertia
         pos = shift(state.pos, dt * vel)
-        top_vz = state.top_vz + 0.5 * dt * top_accel(state, drag) if nw else state.top_vz
+        moving_top = nw and not cfg.fixed_top
+        top_vz = state.top_vz + 0.5 * dt * top_accel(state, drag) if moving_top else state.top_vz
         top_z = state.top_z + dt * top_vz
         offset = state.wall_offset + dt * jnp.stack([vw, -vw]).astype(dtype)
         return dataclasses.replace(state, pos=pos, vel=vel, omega=omega, top_z=top_z,
@@ -297,7 +302,7 @@ def system(cfg: SystemConfig) -> System:
         omega = state.omega + (0.5 * dt) * torque / state.inertia
         state = dataclasses.replace(state, force=force, torque=torque, wall_force=wall_force,
                                     xi=xi, vel=vel, omega=omega, time=state.time + dt)
-        if nw:
+        if nw and not cfg.fixed_top:
             state = dataclasses.replace(state, top_vz=state.top_vz + 0.5 * dt * top_accel(state, drag))
         state = dataclasses.replace(state, status=status(state, max_overlap))
         scale = 1.0 / (cfg.lx * cfg.pressure)
@@ -662,7 +667,8 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
             band_cap: float = 3.0, plastic_drop: float = 0.0, frames: bool = False,
             n_blocks: int = 20, chunk_blocks: int = 1,
             packing_start: float = 0.45, prep_drag: float = 0.1, relax_ekin: float = 1e-6,
-            relax_time_max: float = 400.0, packings=None, seed: int = 0):
+            relax_time_max: float = 400.0, walls: str = "pressure", friction=None,
+            packings=None, seed: int = 0):
     """The DEM shear scene as a sweep program (see `jshear.sweep`).
 
     Args:
@@ -713,6 +719,12 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         200 grains, 1.0 took 163 time units to prepare, 0.3 57, 0.1 39, 0.03 49). relax_ekin: kinetic energy per grain (P d^2) under which a
         packing counts as relaxed. relax_time_max: give up relaxing after this time (a
         warning names the members).
+      walls: "pressure" (the top wall is a rigid body under the load, the paper's
+        scene) or "fixed" (volume-controlled shear: after the preparation at the
+        pressure, the top wall keeps its height; normal_stress is then measured, not set).
+      friction: carry tangential history and rotation; None: where mu > 0 (mu = 0 needs
+        neither: its tangential force is exactly zero). True with mu = 0 runs the full
+        frictional code path (the same trajectory; for benchmarks).
       packings: path of an earlier DEM sweep file whose prepared packings to shear
         instead of preparing new ones (the file keeps them in /packings); its scene,
         contact and preparation parameters and base seed must equal these (dt, dtype and
@@ -753,6 +765,9 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
     band_cap = check_float("band_cap", band_cap, minimum=1.0)
     plastic_drop = check_float("plastic_drop", plastic_drop, minimum=-math.inf)
     frames = bool(frames)
+    walls = check_choice("walls", walls, ("pressure", "fixed"))
+    if friction is not None:
+        friction = bool(friction)
 
     mass_mean = density * math.pi / 4
     gamma_n, t_c = collision(kn, mass_mean / 2, restitution, limit_damping)
@@ -801,7 +816,7 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
     cfg = SystemConfig(n_grains=n_grains, n_wall=n_wall, lx=lx, box_z=box_z, law=law, dt=dt,
                        pressure=pressure, wall_mass=wall_mass, wall_radius=rw,
                        z_bottom=z_bottom, skin=skin, max_neighbors=max_neighbors,
-                       max_radius=r_max, dtype=dtype)
+                       max_radius=r_max, dtype=dtype, friction=friction)
     sys_ = system(cfg)
     init_scene = jax.jit(jax.vmap(scene_fn(sc, cfg)))
     relax = relax_fn(sys_, sc, cfg)
@@ -814,7 +829,9 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
                          f"profile_bin <= {height / 3:.3g} and band_span <= "
                          f"{(n_bins - 2) * profile_bin:.3g}")
     prof = ProfileConfig(n_bins, span_bins, band_cap, plastic_drop)
-    record_fn = _dem_records_fn(sys_, cfg, n_sub, records, prof, density)
+    # Preparation always compresses at the pressure; shear may hold the top wall fixed.
+    sys_shear = system(cfg._replace(fixed_top=True)) if walls == "fixed" else sys_
+    record_fn = _dem_records_fn(sys_shear, cfg, n_sub, records, prof, density)
     S, P = len(seed_list), len(vws)
 
     def tile(x):
@@ -836,6 +853,25 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         _, file_seeds, file_meta = jio.read_packings(packings)
         _check_packing_meta(packings, file_meta, packing_meta, file_seeds, seed_list)
 
+    def _adapt_friction(states):
+        """A packing from a sweep with (without) friction state, for one without (with):
+        with mu = 0 the history and spins are irrelevant, so they start at zero."""
+        has = states.omega.shape[-1] > 0
+        if has == carries_friction(cfg):
+            return states
+        S_, n_ = states.radius.shape
+        n_rot = n_ if carries_friction(cfg) else 0
+        dt_ = states.radius.dtype
+        return dataclasses.replace(
+            states, omega=jnp.zeros((S_, n_rot), dt_), torque=jnp.zeros((S_, n_rot), dt_),
+            inertia=(0.5 * states.mass * states.radius**2)[:, :n_rot],
+            xi=jnp.zeros((S_, 2 if n_rot else 0) + states.xi.shape[2:], dt_))
+
+    def _shear_start(states):
+        if walls == "fixed":  # the wall is held where the preparation left it
+            return dataclasses.replace(states, top_vz=jnp.zeros_like(states.top_vz))
+        return states
+
     def prepared(keys, timing):
         """The S packings from `packings` (one per seed), with fresh neighbour lists."""
         leaves, file_seeds, _ = jio.read_packings(packings)
@@ -844,6 +880,7 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         states = jax.tree_util.tree_unflatten(tree, [
             jnp.asarray(x[rows], dtype if np.issubdtype(x.dtype, np.floating) else x.dtype)
             for x in leaves])
+        states = _adapt_friction(states)
         partner, xi = states.partner, states.xi
         # A list of this sweep's width (at least the packing's occupancy); the history
         # moves to it by partner id.
@@ -856,7 +893,7 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         # Member m = (vw m // S, seed m % S): prepare the S packings once, then tile.
         if packings is not None:
             out_states, out_nbrs = prepared(keys, timing)
-            return (jax.tree_util.tree_map(tile, out_states),
+            return (jax.tree_util.tree_map(tile, _shear_start(out_states)),
                     jax.tree_util.tree_map(tile, out_nbrs))
         states = init_scene(keys[:S])
         width = max_neighbors
@@ -883,7 +920,7 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         timing["prepare_time_units"] = float(int(steps) * dt)
         # The time at the start of shear is 0 for every member.
         out_states = dataclasses.replace(out_states, time=jnp.zeros_like(out_states.time))
-        states = jax.tree_util.tree_map(tile, out_states)
+        states = jax.tree_util.tree_map(tile, _shear_start(out_states))
         nbrs = jax.tree_util.tree_map(tile, out_nbrs)
         return states, nbrs
 
@@ -917,7 +954,7 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
                   n_profile_bins=n_bins, band_span=band_span, span_bins=span_bins,
                   band_cap=band_cap, plastic_drop=plastic_drop, frames=frames,
                   weights={"n_sb": "plastic_events"} if "n_sb" in records else {},
-                  packings=packings)
+                  walls=walls, friction=friction, packings=packings)
     return Program(
         model="dem", param_name="vw", param_values=vws, seeds=seed_list, config=config,
         init_fn=init_fn, record_fn=record_fn, steps_per_record=n_sub, n_warmup_records=0,

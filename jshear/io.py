@@ -213,9 +213,10 @@ class SweepStore:
             values = np.asarray(values)
             values = values.reshape((P, S) + values.shape[1:])
             if name not in group:
+                empty = 0 in values.shape[2:]  # e.g. no spins in a frictionless scene
                 group.create_dataset(name, shape=(P, S, n_frames) + values.shape[2:],
                                      dtype=values.dtype,
-                                     chunks=(1, 1, 1) + values.shape[2:])
+                                     chunks=None if empty else (1, 1, 1) + values.shape[2:])
             group[name][:, :, index] = values
         group["time"][index] = time
         group.attrs["frames_done"] = max(index + 1, int(group.attrs.get("frames_done", 0)))

@@ -329,3 +329,48 @@ def test_frictionless_carries_no_history_or_rotation():
     _, full = run_full(carry_full, 2000)
     np.testing.assert_array_equal(np.asarray(lean["pos"]), np.asarray(full["pos"]))
     np.testing.assert_array_equal(np.asarray(full["omega"]), 0.0)
+
+
+def test_packing_sheared_in_float32_and_at_another_dt(small_sweep, dem_small_file):
+    """A packing is a state: it may be sheared at another dt, or rounded to float32."""
+    base = dict(SMALL, vw=[1.0], seeds=[0], packings=dem_small_file, duration=0.6, n_blocks=2)
+    f64 = jshear.sweep("dem", **base)
+    f32 = jshear.sweep("dem", **dict(base, dtype="float32"))
+    fine = jshear.sweep("dem", **dict(base, dt=f64.params["dt"] / 2))
+    assert f32.data["gap"].dtype == np.float32
+    # The same packing: the gaps start equal (to float32 rounding) and stay close.
+    np.testing.assert_allclose(f32.data["gap"][0, 0, 0], f64.data["gap"][0, 0, 0], rtol=1e-5)
+    np.testing.assert_allclose(fine.data["gap"][0, 0, 0], f64.data["gap"][0, 0, 0], rtol=1e-4)
+
+
+def test_fixed_walls_hold_the_gap(dem_small_file):
+    """walls="fixed": volume-controlled shear after the pressure-controlled preparation;
+    the gap keeps the prepared height exactly and the normal stress is measured."""
+    kw = dict(SMALL, vw=[1.0], seeds=[0], packings=dem_small_file, duration=1.0, n_blocks=2)
+    free = jshear.sweep("dem", **kw)
+    fixed = jshear.sweep("dem", walls="fixed", **kw)
+    gap = fixed.data["gap"][0, 0]
+    assert np.all(gap == gap[0])
+    # The prepared height: the top wall grains' z in the packing file's first frame.
+    prepared = jshear.load(dem_small_file)
+    top_z = prepared.frames["pos"][0, 0, 0][-1, 1]
+    assert gap[0] == pytest.approx(top_z - prepared.params["z_bottom"], rel=1e-12)
+    assert np.ptp(free.data["gap"][0, 0]) > 1e-3  # the pressure-controlled wall moves
+    assert fixed.mean("normal_stress")[0] > 0
+    with pytest.raises(ValueError, match="walls must be one of 'pressure', 'fixed'"):
+        jshear.sweep("dem", walls="moving", **kw)
+
+
+def test_frictionless_scene_state_and_packings(tmp_path):
+    """A mu = 0 shear scene runs without friction state; friction=True carries it, from
+    the same packing, to the same result (to rounding: XLA compiles the two programs'
+    arithmetic differently, and a packing amplifies a last-bit difference)."""
+    kw = dict(SMALL, vw=[1.0], seeds=[0], mu=0.0, duration=0.4, n_blocks=2, frames=True)
+    lean = jshear.sweep("dem", out=tmp_path / "lean.h5", **kw)
+    assert lean.frames["omega"].shape[-1] == 0
+    assert np.all(lean.data["ekin_rot"] == 0)
+    full = jshear.sweep("dem", friction=True, packings=tmp_path / "lean.h5", **kw)
+    assert full.frames["omega"].shape[-1] == 60
+    np.testing.assert_array_equal(full.frames["omega"], 0.0)
+    np.testing.assert_allclose(lean.data["gap"], full.data["gap"], rtol=1e-9)
+    np.testing.assert_allclose(lean.data["stress"], full.data["stress"], rtol=1e-6, atol=1e-9)
