@@ -4,6 +4,9 @@ benchmarks/RESULTS.md and benchmarks/work_precision.png.
 
     python benchmarks/accuracy.py            # ~10 min on 2 cores
 
+Statistics: the standard error of the mean stress against wall time as seeds and
+duration grow, for the DEM and the mesoscopic model.
+
 Discretisation: one packing (100 grains, lx = 8), sheared at v_w = 1 for 20 time units at
 dt = t_c/10 ... t_c/200 in float64 and float32 against dt = t_c/400 in float64. The short
 trajectory error is the largest grain displacement difference after 0.25 time units
@@ -25,7 +28,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 import jshear  # noqa: E402
-from meso import machine, write_section  # noqa: E402
+from meso import error_vs_time, machine, write_section  # noqa: E402
 
 SCENE = dict(n_grains=100, lx=8.0)
 DURATION, DISCARD, N_BLOCKS = 20.0, 5.0, 80   # chunks of 0.25 time units
@@ -112,6 +115,7 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         rows, ref, ref_wall = discretisation(tmp)
         dem_stats = statistics_dem(tmp)
+    meso_stats = error_vs_time(quick=False)
     plot(rows, os.path.join(HERE, "work_precision.png"))
     lines = [
         "<!-- accuracy:start -->",
@@ -138,6 +142,9 @@ def main():
               "| seeds | duration | wall s | mean stress | standard error |", "|---|---|---|---|---|"]
     for seeds, duration, wall, mean, sem in dem_stats:
         lines.append(f"| {seeds} | {duration:g} | {wall:.1f} | {mean:.4f} | {sem:.2e} |")
+    lines += ["", "The mesoscopic model's mean stress at Delta = 0.1 (L = 80), burn-in 10 %:", "",
+              "| seeds | steps | wall s | mean stress | standard error |", "|---|---|---|---|---|"]
+    lines += [f"| {a} | {b} | {c:.2f} | {d:.5f} | {e:.2e} |" for a, b, c, d, e in meso_stats]
     lines += ["", "<!-- accuracy:end -->"]
     text = "\n".join(lines)
     print(text)

@@ -107,7 +107,6 @@ CASES = [
     ("DEM v_w = 10", _dem(vw=[10.0])),
     ("DEM polydispersity 0", _dem(vw=[1.0], polydispersity=0.0)),
     ("DEM polydispersity 0.5", _dem(vw=[1.0], polydispersity=0.5)),
-    ("DEM polydispersity 0.45", _dem(vw=[1.0], polydispersity=0.45)),
     ("DEM mu = 0", _dem(vw=[1.0], mu=0.0)),
     ("DEM mu = 1", _dem(vw=[1.0], mu=1.0)),
     ("DEM restitution 0.1", _dem(vw=[1.0], restitution=0.1)),

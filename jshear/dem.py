@@ -743,8 +743,7 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
     mu = check_float("mu", mu, minimum=0)
     kn = check_float("kn", kn, minimum=0, min_open=True)
     restitution = check_float("restitution", restitution, minimum=0, maximum=1, min_open=True)
-    polydispersity = check_float("polydispersity", polydispersity, minimum=0, maximum=0.5,
-                                 max_open=True)
+    polydispersity = check_float("polydispersity", polydispersity, minimum=0, maximum=0.5)
     wall_grain_diameter = check_float("wall_grain_diameter", wall_grain_diameter,
                                       minimum=0.5, maximum=3.0)
     kt_ratio = check_float("kt_ratio", kt_ratio, minimum=0)

@@ -263,7 +263,7 @@ def test_neighbour_overflow_grows_and_matches(dem_small_file):
     (dict(lx=4.0), r"lx must be >= 3 neighbour cutoffs"),
     (dict(vw=[-1.0]), r"vw must be finite wall speeds >= 0"),
     (dict(vw=[float("nan")]), r"vw must be finite wall speeds >= 0"),
-    (dict(polydispersity=0.6), r"polydispersity must be finite and in \[0, 0.5\)"),
+    (dict(polydispersity=0.6), r"polydispersity must be finite and in \[0, 0.5\]"),
     (dict(duration=0.1), r"duration must hold at least n_blocks"),
     (dict(observables=("stress", "gapp")), r"observables must be one of"),
 ])
