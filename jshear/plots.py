@@ -257,8 +257,8 @@ def animation(source, *, vw=None, seed: int = 0, color_by: str = "vx", path=None
     """A matplotlib animation of one member's saved frames (needs frames=True).
 
     Args:
-      path: save it there (a .gif is written with Pillow; other suffixes need the
-        matching matplotlib writer, e.g. ffmpeg for .mp4).
+      path: save it there and close its figure (a .gif is written with Pillow; other
+        suffixes need the matching matplotlib writer, e.g. ffmpeg for .mp4).
 
     Returns:
       matplotlib.animation.FuncAnimation.
@@ -280,6 +280,7 @@ def animation(source, *, vw=None, seed: int = 0, color_by: str = "vx", path=None
         path = os.fspath(path)
         writer = mpl_animation.PillowWriter(fps=fps) if path.endswith(".gif") else None
         anim.save(path, writer=writer)
+        plt.close(fig)  # saved: no stray figure in a notebook
     return anim
 
 
