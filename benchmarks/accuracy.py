@@ -28,7 +28,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 import jshear  # noqa: E402
-from meso import error_vs_time, machine, write_section  # noqa: E402
+from meso import error_vs_time, machine, publish  # noqa: E402
 
 SCENE = dict(n_grains=100, lx=8.0)
 DURATION, DISCARD, N_BLOCKS = 20.0, 5.0, 80   # chunks of 0.25 time units
@@ -146,9 +146,7 @@ def main():
               "| seeds | steps | wall s | mean stress | standard error |", "|---|---|---|---|---|"]
     lines += [f"| {a} | {b} | {c:.2f} | {d:.5f} | {e:.2e} |" for a, b, c, d, e in meso_stats]
     lines += ["", "<!-- accuracy:end -->"]
-    text = "\n".join(lines)
-    print(text)
-    write_section(os.path.join(HERE, "RESULTS.md"), "accuracy", text)
+    publish("accuracy", lines)
 
 
 if __name__ == "__main__":

@@ -206,10 +206,8 @@ def main():
         else:
             lines.append(f"| {n} | not run (lammps extra absent) | |")
     lines += ["", "<!-- dem:end -->"]
-    text = "\n".join(lines)
-    print(text)
-    from meso import write_section
-    write_section(os.path.join(HERE, "RESULTS.md"), "dem", text)
+    from meso import publish
+    publish("dem", lines)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ sys.path.insert(0, HERE)
 
 import jshear  # noqa: E402
 from jshear import dem  # noqa: E402
-from meso import machine, write_section  # noqa: E402
+from meso import machine, publish  # noqa: E402
 
 DEM = dict(n_grains=60, lx=8.0, duration=1.0, sample_every=0.1, n_blocks=2, seeds=1,
            progress=False, observables=["stress", "ekin", "gap", "normal_stress"])
@@ -131,7 +131,7 @@ def main():
         outcome, detail, seconds = _outcome(fn)
         print(f"{name}: {outcome}: {detail} ({seconds:.1f} s)", flush=True)
         rows.append(f"| {name} | {outcome} | {detail} | {seconds:.1f} |")
-    text = "\n".join([
+    publish("extremes", [
         "<!-- extremes:start -->",
         "## Stiff and extreme cases (`python benchmarks/extremes.py`)",
         "",
@@ -146,7 +146,6 @@ def main():
         "",
         "<!-- extremes:end -->",
     ])
-    write_section(os.path.join(HERE, "RESULTS.md"), "extremes", text)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ sys.path.insert(0, HERE)
 
 import jshear  # noqa: E402
 from jshear import dem  # noqa: E402
-from meso import machine, write_section  # noqa: E402
+from meso import machine, publish  # noqa: E402
 
 SCENE = dict(n_grains=400, lx=14.0, vw=[1.0], seeds=4, duration=4.0, n_blocks=4)
 
@@ -85,9 +85,7 @@ def main():
     for name, rate in m_rows:
         lines.append(f"| {name} | {rate:.3g} |")
     lines += ["", "<!-- lean:end -->"]
-    text = "\n".join(lines)
-    print(text)
-    write_section(os.path.join(HERE, "RESULTS.md"), "lean", text)
+    publish("lean", lines)
 
 
 if __name__ == "__main__":

@@ -134,9 +134,15 @@ def main():
     ]
     lines += [f"| {a} | {b} | {c:.2f} | {d:.5f} | {e:.2e} |" for a, b, c, d, e in rows]
     lines += ["", "<!-- meso:end -->"]
+    publish("meso", lines)
+
+
+def publish(name, lines):
+    """Print a section (a list of markdown lines, markers included) and write it into
+    benchmarks/RESULTS.md between its markers."""
     text = "\n".join(lines)
     print(text)
-    write_section(os.path.join(HERE, "RESULTS.md"), "meso", text)
+    write_section(os.path.join(HERE, "RESULTS.md"), name, text)
 
 
 def write_section(path, name, text):
