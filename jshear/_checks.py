@@ -36,6 +36,14 @@ def check_float(name: str, value, *, minimum=None, maximum=None,
     return value
 
 
+def check_bool(name: str, value) -> bool:
+    """`value` as a bool (True/False, numpy bools, 0/1), else a ValueError naming `name`."""
+    if isinstance(value, (bool, np.bool_)) or (isinstance(value, numbers.Integral)
+                                                and value in (0, 1)):
+        return bool(value)
+    raise ValueError(f"{name} must be True or False, got {value!r}")
+
+
 def check_choice(name: str, value, choices) -> str:
     if value not in choices:
         raise ValueError(f"{name} must be one of {', '.join(map(repr, choices))}; got {value!r}")

@@ -41,7 +41,7 @@ from jax_md import dataclasses, partition, space
 from jshear import io as jio
 from jshear import observables
 from jshear import status as jstatus
-from jshear._checks import check_choice, check_dtype, check_float, check_int
+from jshear._checks import check_bool, check_choice, check_dtype, check_float, check_int
 from jshear.contact import ContactLaw, collision, pair_force
 
 _PEC = partition.PartitionErrorCode
@@ -359,18 +359,19 @@ def system(cfg: SystemConfig) -> System:
                   displacement)
 
 
+def attach_list(sys_: System, states, width: int):
+    """A fresh batched neighbour list of at least `width` slots for `states` (host
+    side), each slot's history carried to its partner's new slot."""
+    partner, xi = states.partner, states.xi
+    states, nbrs = sys_.allocate(states, width)
+    states = dataclasses.replace(states, partner=partner, xi=xi)
+    return jax.jit(sys_.rebuild)(states, nbrs)
+
+
 def regrow(sys_: System, states, nbrs, factor: float = 1.5):
-    """More neighbour capacity (host side): a new batched list, history carried over
-    by partner id."""
-    width = states.partner.shape[-2]
-    old_partner, old_xi = states.partner, states.xi
-    new_width = int(math.ceil(width * factor))
-    grown, nbrs = sys_.allocate(dataclasses.replace(
-        states, partner=jnp.zeros((states.partner.shape[0], new_width, states.partner.shape[2]), jnp.int32),
-        xi=jnp.zeros(states.xi.shape[:2] + (new_width, states.xi.shape[3]), states.xi.dtype)), new_width)
-    # The driver reruns the chunk from the state before it, whose status is clean.
-    grown = dataclasses.replace(grown, partner=old_partner, xi=old_xi)
-    return jax.jit(sys_.rebuild)(grown, nbrs)
+    """More neighbour capacity (host side): a wider list, history carried by partner id.
+    (The driver reruns the chunk from the state before it, whose status is clean.)"""
+    return attach_list(sys_, states, int(math.ceil(states.partner.shape[-2] * factor)))
 
 
 # ----------------------------------------------------------------------------------
@@ -441,10 +442,15 @@ def n_wall_grains(lx: float) -> int:
     return max(3, int(round(lx / 1.05)))
 
 
+def grain_area(n_grains: int, polydispersity: float) -> float:
+    """Total area of n discs with diameters uniform in [1 - p, 1 + p]: n pi E[d^2] / 4."""
+    return n_grains * math.pi / 4 * (1 + polydispersity**2 / 3)
+
+
 def scene_geometry(sc: SceneConfig):
     """Heights of the deposition strip and the box for a scene."""
     p = sc.polydispersity
-    area = sc.n_grains * math.pi / 4 * (1 + p * p / 3)  # E[d^2] for d ~ U[1-p, 1+p]
+    area = grain_area(sc.n_grains, p)
     rw = sc.wall_grain_diameter / 2
     h0 = area / (sc.lx * sc.packing_start) + 2 * rw
     z_bottom = 2.0 + 2 * rw
@@ -607,20 +613,13 @@ def _frame_fn(sys_: System, cfg: SystemConfig):
     return frame_fn
 
 
-def scene_geometry_box(n_grains, lx, polydispersity, wall_grain_diameter, packing_start):
-    """The largest coordinate of a scene (box height or lx)."""
-    sc = SceneConfig(n_grains, lx, polydispersity, wall_grain_diameter, 1.0, 1.0,
-                     packing_start, 0.0, 1.0, 1.0, 1)
-    return max(lx, scene_geometry(sc)[2])
-
-
 def _check_resolution(dtype: str, kn: float, pressure: float, coordinate: float):
     """Refuse (or warn about) a float dtype that can't resolve the contact overlaps.
 
     Contacts under the confining pressure overlap by about P d / kn; positions of size
     `coordinate` are rounded to eps * coordinate. Measured in float32: a lost fraction of
     a few % at kn = 1e4 (the default, so float32 is not), and at kn = 1e7 the head-on
-    restitution's phase mean is off by 2 % (6 % worst phase) against <= 0.7 % in float64
+    restitution's phase mean is off by 2 % (6.5 % worst phase) against 0.95 % in float64
     (benchmarks/RESULTS.md, "Stiff and extreme cases")."""
     eps = float(np.finfo(np.dtype(dtype)).eps)
     overlap = pressure / kn
@@ -709,7 +708,7 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         more than this (sigma_xz / P): the mean over the window's second half is below
         the mean over its first half by more than plastic_drop (half-window means, so
         that single collisions with the wall don't count). Only those windows count for
-        n_sb. 0 (default): any fall; -inf: every window.
+        n_sb. 0 (default): any fall; a large negative value (e.g. -1e30): every window.
       frames: save a frame of every member (grain positions, radii, velocities, spins;
         wall grains after the bulk) at the start of shear and after every chunk, for
         `jshear.plots.snapshot` and `animation`; more frames: more n_blocks.
@@ -763,10 +762,10 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
     band_span = check_float("band_span", band_span, minimum=profile_bin)
     band_cap = check_float("band_cap", band_cap, minimum=1.0)
     plastic_drop = check_float("plastic_drop", plastic_drop, minimum=-math.inf)
-    frames = bool(frames)
+    frames = check_bool("frames", frames)
     walls = check_choice("walls", walls, ("pressure", "fixed"))
     if friction is not None:
-        friction = bool(friction)
+        friction = check_bool("friction", friction)
 
     mass_mean = density * math.pi / 4
     gamma_n, t_c = collision(kn, mass_mean / 2, restitution, limit_damping)
@@ -782,11 +781,11 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
     if lx < 3 * cutoff:
         raise ValueError(f"lx must be >= 3 neighbour cutoffs = {3 * cutoff:.3g} "
                          f"(cutoff = 2 r_max + skin), got {lx}")
-    layers = n_grains * math.pi / 4 * (1 + polydispersity**2 / 3) / (0.8 * lx)
+    layers = grain_area(n_grains, polydispersity) / (0.8 * lx)
     if layers < 4:
         raise ValueError(f"n_grains too small for lx = {lx}: the packing would be "
                          f"{layers:.1f} diameters high; need n_grains >= "
-                         f"{int(math.ceil(4 * 0.8 * lx / (math.pi / 4 * (1 + polydispersity**2 / 3))))}")
+                         f"{int(math.ceil(4 * 0.8 * lx / grain_area(1, polydispersity)))}")
     n_wall = n_wall_grains(lx)
     if wall_mass is None:
         wall_mass = n_wall * density * math.pi * rw**2
@@ -803,13 +802,11 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         raise ValueError(f"duration must hold at least n_blocks = {n_blocks} samples of "
                          f"{interval:.4g}; got duration = {duration}")
 
-    _check_resolution(dtype, kn, pressure, scene_geometry_box(n_grains, lx, polydispersity,
-                                                              wall_grain_diameter,
-                                                              packing_start))
     sc = SceneConfig(n_grains, lx, polydispersity, wall_grain_diameter, pressure, density,
                      packing_start, prep_drag, relax_ekin, relax_time_max,
                      relax_check_every=max(50, int(round(0.5 / dt))))
     _, z_bottom, box_z = scene_geometry(sc)
+    _check_resolution(dtype, kn, pressure, max(lx, box_z))
     law = ContactLaw(kn=kn, kt=kt_ratio * kn, gamma_n=gamma_n, gamma_t=gamma_t_ratio * gamma_n,
                      mu=mu, limit_damping=bool(limit_damping))
     cfg = SystemConfig(n_grains=n_grains, n_wall=n_wall, lx=lx, box_z=box_z, law=law, dt=dt,
@@ -819,7 +816,7 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
     sys_ = system(cfg)
     init_scene = jax.jit(jax.vmap(scene_fn(sc, cfg)))
     relax = relax_fn(sys_, sc, cfg)
-    height = (n_grains * math.pi / 4 * (1 + polydispersity**2 / 3)) / (lx * PACKED_FRACTION)
+    height = grain_area(n_grains, polydispersity) / (lx * PACKED_FRACTION)
     n_bins = int(round(height / profile_bin))
     span_bins = max(1, int(round(band_span / profile_bin)))
     if n_bins < span_bins + 2:
@@ -852,6 +849,11 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         _, file_seeds, file_meta = jio.read_packings(packings)
         _check_packing_meta(packings, file_meta, packing_meta, file_seeds, seed_list)
 
+    def _unflatten(keys, leaves):
+        """Batched DemState from saved leaves (shapes come from the leaves)."""
+        tree = jax.tree_util.tree_structure(jax.eval_shape(init_scene, keys[:1]))
+        return jax.tree_util.tree_unflatten(tree, leaves)
+
     def _adapt_friction(states):
         """A packing from a sweep with (without) friction state, for one without (with):
         with mu = 0 the history and spins are irrelevant, so they start at zero."""
@@ -875,18 +877,12 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         """The S packings from `packings` (one per seed), with fresh neighbour lists."""
         leaves, file_seeds, _ = jio.read_packings(packings)
         rows = np.array([file_seeds.index(s) for s in seed_list])
-        tree = jax.tree_util.tree_structure(jax.eval_shape(init_scene, keys[:1]))
-        states = jax.tree_util.tree_unflatten(tree, [
+        states = _unflatten(keys, [
             jnp.asarray(x[rows], dtype if np.issubdtype(x.dtype, np.floating) else x.dtype)
             for x in leaves])
-        states = _adapt_friction(states)
-        partner, xi = states.partner, states.xi
-        # A list of this sweep's width (at least the packing's occupancy); the history
-        # moves to it by partner id.
-        states, nbrs = sys_.allocate(states, max_neighbors)
-        states = dataclasses.replace(states, partner=partner, xi=xi)
         timing["prepare_time_units"] = 0.0
-        return jax.jit(sys_.rebuild)(states, nbrs)
+        # A list of this sweep's width (at least the packing's occupancy).
+        return attach_list(sys_, _adapt_friction(states), max_neighbors)
 
     def init_fn(keys, params, timing):
         # Member m = (vw m // S, seed m % S): prepare the S packings once, then tile.
@@ -927,14 +923,8 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         return carry[0]
 
     def load_fn(leaves, keys, params):
-        shapes = jax.eval_shape(init_scene, keys)
-        states = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(shapes),
-                                              [jnp.asarray(x) for x in leaves])
-        width = states.partner.shape[-2]
-        partner, xi = states.partner, states.xi
-        states, nbrs = sys_.allocate(states, width)
-        states = dataclasses.replace(states, partner=partner, xi=xi)
-        return jax.jit(sys_.rebuild)(states, nbrs)
+        states = _unflatten(keys, [jnp.asarray(x) for x in leaves])
+        return attach_list(sys_, states, states.partner.shape[-2])
 
     def grow_fn(carry):
         return regrow(sys_, *carry)

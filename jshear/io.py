@@ -143,8 +143,7 @@ class SweepStore:
         """Leaves of the checkpointed batched state, or None before the first one."""
         if "checkpoint" not in self.f:
             return None
-        group = self.f["checkpoint"]
-        return [group[str(i)][()] for i in range(int(group.attrs["n_leaves"]))]
+        return _read_leaves(self.f["checkpoint"])
 
     @property
     def timing(self) -> dict:
@@ -158,15 +157,20 @@ class SweepStore:
         self.f["timing"].attrs.update(self.timing)
         self.f.flush()
 
-    def _write_checkpoint(self, state):
+    def _write_leaves(self, name: str, tree):
+        """The leaves of a pytree as datasets 0, 1, ... of a fresh group `name`."""
         import jax
-        leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
-        if "checkpoint_new" in self.f:
-            del self.f["checkpoint_new"]
-        group = self.f.create_group("checkpoint_new")
+        if name in self.f:
+            del self.f[name]
+        group = self.f.create_group(name)
+        leaves = jax.tree_util.tree_leaves(tree)
         for i, leaf in enumerate(leaves):
-            group.create_dataset(str(i), data=leaf)
+            group.create_dataset(str(i), data=np.asarray(leaf))
         group.attrs["n_leaves"] = len(leaves)
+        return group
+
+    def _write_checkpoint(self, state):
+        self._write_leaves("checkpoint_new", state)
         if "checkpoint" in self.f:
             del self.f["checkpoint"]
         self.f.move("checkpoint_new", "checkpoint")
@@ -175,15 +179,8 @@ class SweepStore:
         """Checkpoint the initial (prepared) state, before any chunk; keep the model's
         prepared packings `(tree, meta)` for reuse by other sweeps."""
         if packings is not None:
-            import jax
             tree, meta = packings
-            if "packings" in self.f:
-                del self.f["packings"]
-            group = self.f.create_group("packings")
-            leaves = jax.tree_util.tree_leaves(tree)
-            for i, leaf in enumerate(leaves):
-                group.create_dataset(str(i), data=np.asarray(leaf))
-            group.attrs["n_leaves"] = len(leaves)
+            group = self._write_leaves("packings", tree)
             group.attrs["seeds"] = np.asarray(self.program.seeds)
             group.attrs["meta"] = json.dumps(meta, sort_keys=True)
         self._write_checkpoint(state)
@@ -235,6 +232,10 @@ class SweepStore:
         return Result.from_h5(self.f)
 
 
+def _read_leaves(group) -> list:
+    return [group[str(i)][()] for i in range(int(group.attrs["n_leaves"]))]
+
+
 def _py(value):
     return value.item() if isinstance(value, np.generic) else value
 
@@ -269,8 +270,7 @@ def read_packings(path):
             raise ValueError(f"packings: {path!r} holds no prepared packings (a DEM sweep "
                              f"file written by jshear has them once its preparation ran)")
         group = f["packings"]
-        leaves = [group[str(i)][()] for i in range(int(group.attrs["n_leaves"]))]
-        return leaves, [int(s) for s in group.attrs["seeds"]], json.loads(str(group.attrs["meta"]))
+        return _read_leaves(group), [int(s) for s in group.attrs["seeds"]], json.loads(str(group.attrs["meta"]))
 
 
 def load(path):

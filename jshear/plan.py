@@ -35,8 +35,8 @@ def plan(pilot, name: str = "stress", *, target_sem: float, discard: float = 0.0
       `jshear.sweep` with the pilot's other parameters), "estimated_wall_s",
       "pilot_sem" `[P]`, "predicted_sem" `[P]`, and "assumptions".
     """
-    from jshear.plots import _result
-    res = _result(pilot)
+    from jshear.result import as_result
+    res = as_result(pilot)
     if not res.complete:
         raise ValueError("plan needs a finished pilot sweep (result.complete is False)")
     target = check_float("target_sem", target_sem, minimum=0, min_open=True)

@@ -14,13 +14,8 @@ from jshear import observables
 
 
 def _result(source):
-    from jshear.io import load
-    from jshear.result import Result
-    if isinstance(source, Result):
-        return source
-    if isinstance(source, (str, os.PathLike)):
-        return load(source)
-    raise TypeError(f"expected a jshear Result or a sweep file path, got {type(source).__name__}")
+    from jshear.result import as_result
+    return as_result(source)
 
 
 def _axes(ax):

@@ -3,10 +3,21 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 
 from jshear import observables
+
+
+def as_result(source) -> "Result":
+    """A Result as it is, or loaded from a sweep file path."""
+    from jshear.io import load
+    if isinstance(source, Result):
+        return source
+    if isinstance(source, (str, os.PathLike)):
+        return load(source)
+    raise TypeError(f"expected a jshear Result or a sweep file path, got {type(source).__name__}")
 
 
 class Result:
@@ -177,18 +188,14 @@ class Result:
 
     # -- avalanches ------------------------------------------------------------------
     def _avalanche_stats(self, discard: float) -> dict:
-        """Mean avalanche size (time units): mean over seeds of each seed's mean size."""
+        """Mean avalanche size (time units): mean over seeds of each seed's mean size,
+        its error the seed scatter (`ensemble_mean_sem` with one block per seed)."""
         per_member = self.avalanche_sizes(discard=discard, pooled=False)
-        seed_means = np.array([[m.mean() if m.size else np.nan for m in row]
-                               for row in per_member])                     # [P, S]
-        n = np.sum(np.isfinite(seed_means), axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mean = np.nansum(seed_means, axis=1) / n
-            dev = np.nansum((seed_means - mean[:, None]) ** 2, axis=1)
-            sem = np.where(n > 1, np.sqrt(dev / np.maximum(n - 1, 1) / n), np.nan)
-        return {"mean": mean, "sem": sem, "sem_ensemble": sem,
-                "sem_time": np.full_like(mean, np.nan),
-                "wall_s": float(self.timing.get("total_s", np.nan))}
+        sums = np.array([[[m.sum()] for m in row] for row in per_member])    # [P, S, 1]
+        counts = np.array([[[m.size] for m in row] for row in per_member])  # [P, S, 1]
+        out = observables.ensemble_mean_sem(sums, counts)
+        out["wall_s"] = float(self.timing.get("total_s", np.nan))
+        return out
 
     def avalanche_sizes(self, *, name: str = "stress", level=None, kind: str = "below",
                         discard: float = 0.0, pooled: bool = True) -> list:

@@ -162,6 +162,9 @@ def test_selection_computes_and_stores_only_what_is_asked(tmp_path, dem_small_fi
     (dict(observables=["n_sb"], band_span=0.5), r"band_span must be finite and in \[1"),
     (dict(observables=["velocity_profile"], series=["stress"]), r"series 'stress' must be among"),
     (dict(observables=["n_sb"], sample_every=1e-5), r"sample_every must be >= 2 dt"),
+    (dict(frames="yes"), r"frames must be True or False"),
+    (dict(friction="no"), r"friction must be True or False"),
+    (dict(walls="moving"), r"walls must be one of 'pressure', 'fixed'"),
 ])
 def test_bad_observable_parameters(kwargs, match):
     params = dict(TINY, vw=[0.1], seeds=1, duration=1.0, n_blocks=2)
