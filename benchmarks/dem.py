@@ -1,7 +1,8 @@
 """Benchmark of the DEM engine: particle-steps per second in the shear scene, with LAMMPS.
 
 For each scene (800 grains, lx = 20; 3200 grains, lx = 40) one packing is prepared
-(short relaxation: the throughput does not depend on it), then sheared at v_w = 1:
+(relaxed under the pressure, then sheared for PRESHEAR time units, so that the timed
+steps see a dense sheared packing's contacts), then sheared at v_w = 1:
   * jshear, one member and a batch of 8 (the same packing 8 times), on one core and on
     both, float64 (default) and float32; compile time excluded;
   * LAMMPS (`lammps[mpi]`, gran/hooke/history limit_damping, fix nve/sphere disc) on the
@@ -31,8 +32,13 @@ SCENES = [(800, 20.0), (3200, 40.0)]
 ONE_CORE_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
+PRESHEAR = 2.0  # time units of shear before the timed steps
+
+
 def prepare(n_grains, lx, dtype):
-    """One packing (cached in the temp folder across the benchmark's processes)."""
+    """One packing, relaxed under the pressure and then sheared at v_w = 1 for PRESHEAR
+    time units, so that the timed steps see a dense sheared packing's contacts (cached
+    in the temp folder across the benchmark's processes)."""
     import warnings
 
     import jax
@@ -42,17 +48,24 @@ def prepare(n_grains, lx, dtype):
     from jshear import dem
     from jshear.driver import member_keys, member_params
     prog = dem.program(vw=[1.0], seeds=1, n_grains=n_grains, lx=lx, duration=1.0, n_blocks=1,
-                       relax_time_max=15.0, packing_start=0.45, dtype=dtype)
+                       dtype=dtype)
     keys, params = member_keys(prog), member_params(prog, jnp.dtype(dtype))
-    cache = os.path.join(tempfile.gettempdir(), f"jshear-bench-{n_grains}-{lx:g}-{dtype}.npz")
+    cache = os.path.join(tempfile.gettempdir(),
+                         f"jshear-bench-sheared-{n_grains}-{lx:g}-{dtype}.npz")
     if os.path.exists(cache):
         with np.load(cache) as f:
             leaves = [f[f"arr_{i}"] for i in range(len(f.files))]
         return prog, prog.load_fn(leaves, keys, params), {}
     timing = {}
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # a short relaxation is enough for timing
+        warnings.simplefilter("ignore")
         carry = prog.init_fn(keys, params, timing)
+    vw = jnp.ones((1,), jnp.dtype(dtype))
+    n_rec = int(round(PRESHEAR / prog.time_per_record))
+    carry, _ = jax.jit(lambda c: jax.lax.scan(lambda c, _: prog.record_fn(c, vw), c,
+                                              length=n_rec))(carry)
+    if int(np.asarray(carry[0].status).max()):
+        carry = prog.grow_fn(carry)  # rows too narrow for the sheared packing: wider
     np.savez(cache, *[np.asarray(x) for x in jax.tree_util.tree_leaves(prog.save_fn(carry))])
     return prog, carry, timing
 

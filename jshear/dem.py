@@ -18,8 +18,10 @@ Layers:
   wall at the pressure, relaxation), then shear, recorded every `sample_every`.
 
 Neighbour list: jax-md `partition.neighbor_list` (Dense, cell list) over bulk and wall
-grains with cutoff 2 r_max + skin. Each bulk grain's neighbour row is kept sorted by
-partner id, and the tangential history xi `[2, max_neighbors, n]` is aligned with it;
+grains with cutoff 2 r_max + skin gives the candidates; each bulk grain's row keeps those
+within r_i + r_j + skin (the only ones that can touch before the next rebuild: about 5
+in a dense packing, against 7-12 within the cutoff), sorted by partner id, and the
+tangential history xi `[2, max_neighbors, n]` is aligned with it;
 at a rebuild the history moves to the new slots by partner id. Sorted rows make the force
 sums independent of when rebuilds happen, so a run is the same whether the list is
 rebuilt every step or rarely, alone or batched.
@@ -188,8 +190,9 @@ def system(cfg: SystemConfig) -> System:
         positions(state) -> `[n_total, 2]` bulk and wall grain positions;
         status(state) -> int32;
         batched_step((states, nbrs), vw `[M]`, drag) -> ((states, nbrs), obs);
-        allocate(states) -> batched jax-md NeighborList (host side);
-        rebuild(states, nbrs) -> (states, nbrs), rows sorted and history remapped.
+        allocate(states, width) -> batched jax-md candidate list (host side);
+        rebuild(states, nbrs, width=None) -> (states, nbrs): rows of the contact
+          candidates, sorted, history remapped.
     """
     dtype = jnp.dtype(cfg.dtype)
     n, nw = cfg.n_grains, cfg.n_wall
@@ -317,32 +320,51 @@ def system(cfg: SystemConfig) -> System:
         obs["stress"] = 0.5 * (obs["stress_top"] + obs["stress_bottom"])
         return state, obs
 
-    def rebuild(states, nbrs):
+    def reach_rows(state, pos_all, cand):
+        """Grain i's candidates `[n, Wc]` (jax-md, cutoff 2 r_max + skin) cut to the
+        pairs within r_i + r_j + skin, sorted by partner id (padding n_total), and how
+        many each row holds. Only those pairs can touch before the next rebuild."""
+        valid = cand < n_total
+        j = jnp.where(valid, cand, 0)
+        radius_all = (jnp.concatenate([state.radius, jnp.full((2 * nw,), cfg.wall_radius, dtype)])
+                      if nw else state.radius)
+        dx = min_image(state.pos[:, None, 0] - pos_all[j, 0], box[0])
+        dz = min_image(state.pos[:, None, 1] - pos_all[j, 1], box[1])
+        reach = state.radius[:, None] + radius_all[j] + cfg.skin
+        keep = valid & (dx * dx + dz * dz < reach * reach)
+        return jnp.sort(jnp.where(keep, cand, n_total), axis=-1), jnp.sum(keep, axis=-1)
+
+    def rebuild(states, nbrs, width: int | None = None):
+        """New rows of `width` slots (static; None: the states' width), each slot's
+        history moved to its partner's new slot."""
         pos_all = jax.vmap(positions)(states)
         nbrs = jax.vmap(lambda p, nb: nb.update(p))(pos_all, nbrs)
-        partner = jnp.swapaxes(jnp.sort(nbrs.idx[:, :n], axis=-1), -1, -2).astype(jnp.int32)
+        rows, count = jax.vmap(reach_rows)(states, pos_all, nbrs.idx[:, :n])
+        width = states.partner.shape[-2] if width is None else width
+        if rows.shape[-1] < width:
+            rows = jnp.pad(rows, ((0, 0), (0, 0), (0, width - rows.shape[-1])),
+                           constant_values=n_total)
+        partner = jnp.swapaxes(rows[..., :width], -1, -2).astype(jnp.int32)
         xi = jax.vmap(_remap_history, (0, 0, 0, None))(states.partner, states.xi, partner, n_total)
-        overflow = (nbrs.error.code.astype(jnp.int32) & _NBR_OVERFLOW_BITS) != 0
+        overflow = ((nbrs.error.code.astype(jnp.int32) & _NBR_OVERFLOW_BITS) != 0) | jnp.any(
+            count > width, axis=-1)
         code = states.status | jnp.where(overflow, jstatus.NEIGHBOR_OVERFLOW, 0).astype(jnp.int32)
         return dataclasses.replace(states, partner=partner, xi=xi, status=code), nbrs
 
     def allocate(states, max_neighbors: int):
-        """Host side: a batched neighbour list of width max_neighbors for `states`."""
+        """Host side: a batched jax-md candidate list (pairs within the cutoff) for
+        `states`, wide enough for rows of max_neighbors contact candidates (pairs within
+        r_i + r_j + skin, a narrower set): twice that. `rebuild(states, nbrs,
+        max_neighbors)` then makes the rows."""
         pos0 = np.asarray(jax.vmap(positions)(states))[0]
         probe = neighbor_fn.allocate(jnp.asarray(pos0))
         occupancy = probe.idx.shape[1]
         # The cell list gets the same extra capacity, for the denser packings to come.
-        extra = max(0, max_neighbors - occupancy)
+        extra = max(0, 2 * max_neighbors - occupancy)
         template = neighbor_fn.allocate(jnp.asarray(pos0), extra_capacity=extra)
-        width = template.idx.shape[1]
         m = states.pos.shape[0]
         batched = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (m,) + x.shape), template)
-        if width != states.partner.shape[-2]:
-            states = dataclasses.replace(
-                states,
-                partner=jnp.full((m, width, n), n_total, jnp.int32),
-                xi=jnp.zeros((m, n_xi, width, n), dtype))
-        return states, batched
+        return batched
 
     def batched_step(carry, vw, drag):
         states, nbrs = carry
@@ -359,13 +381,23 @@ def system(cfg: SystemConfig) -> System:
                   displacement)
 
 
-def attach_list(sys_: System, states, width: int):
-    """A fresh batched neighbour list of at least `width` slots for `states` (host
-    side), each slot's history carried to its partner's new slot."""
-    partner, xi = states.partner, states.xi
-    states, nbrs = sys_.allocate(states, width)
-    states = dataclasses.replace(states, partner=partner, xi=xi)
-    return jax.jit(sys_.rebuild)(states, nbrs)
+def attach_list(sys_: System, states, width: int, timing: dict | None = None):
+    """A fresh batched neighbour list and rows of at least `width` slots for `states`
+    (host side), each slot's history carried to its partner's new slot. Rows too narrow
+    for the packing grow by 1.5x until they hold it (counted in
+    timing["neighbor_regrowths"])."""
+    rebuild = jax.jit(sys_.rebuild, static_argnums=2)
+    # A fresh list: an overflow flag of the one it replaces no longer holds.
+    states = dataclasses.replace(
+        states, status=states.status & jnp.int32(~jstatus.NEIGHBOR_OVERFLOW))
+    for _ in range(12):
+        out = rebuild(states, sys_.allocate(states, width), width)
+        if not np.any(np.asarray(out[0].status) & jstatus.NEIGHBOR_OVERFLOW):
+            return out
+        width = int(math.ceil(width * 1.5))
+        if timing is not None:
+            timing["neighbor_regrowths"] = timing.get("neighbor_regrowths", 0) + 1
+    return out
 
 
 def regrow(sys_: System, states, nbrs, factor: float = 1.5):
@@ -661,7 +693,7 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
             mu: float = 0.3, kn: float = 1e4, restitution: float = 0.5,
             kt_ratio: float = 2.0 / 7.0, gamma_t_ratio: float = 0.5,
             limit_damping: bool = True, wall_mass=None, dt=None, skin: float = 0.3,
-            max_neighbors: int = 16, dtype: str = "float64", observables=OBSERVABLES,
+            max_neighbors: int = 8, dtype: str = "float64", observables=OBSERVABLES,
             series=None, profile_bin: float = 1.0, band_span: float = 5.0,
             band_cap: float = 3.0, plastic_drop: float = 0.0, frames: bool = False,
             n_blocks: int = 20, chunk_blocks: int = 1,
@@ -685,8 +717,9 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
       wall_mass: mass of the top wall; None: the mass of its grains (rho pi r_w^2 each).
       dt: time step; None: t_c / 50 (t_c the collision time of a mean pair). Must be
         <= t_c / 5.
-      skin: neighbour-list skin. max_neighbors: neighbour slots per grain (grown on
-        overflow).
+      skin: neighbour-list skin. max_neighbors: contact-candidate slots per grain
+        (pairs closer than r_i + r_j + skin; a sheared dense packing has 5-6, at most
+        7 or 8), grown by 1.5x on overflow.
       dtype: "float64" (default) or "float32".
       observables: what to compute and store (each as block sums, for means with
         errors): stress (mean of both walls), stress_top, stress_bottom (shear force /
@@ -882,7 +915,7 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
             for x in leaves])
         timing["prepare_time_units"] = 0.0
         # A list of this sweep's width (at least the packing's occupancy).
-        return attach_list(sys_, _adapt_friction(states), max_neighbors)
+        return attach_list(sys_, _adapt_friction(states), max_neighbors, timing)
 
     def init_fn(keys, params, timing):
         # Member m = (vw m // S, seed m % S): prepare the S packings once, then tile.
@@ -893,8 +926,8 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         states = init_scene(keys[:S])
         width = max_neighbors
         for _ in range(6):
-            states_w, nbrs = sys_.allocate(states, width)
-            states_w, nbrs = jax.jit(sys_.rebuild)(states_w, nbrs)
+            states_w, nbrs = attach_list(sys_, states, width, timing)
+            width = states_w.partner.shape[-2]
             tc = time.perf_counter()
             relax_c = jax.jit(relax).lower(states_w, nbrs).compile()
             timing["compile_s"] = timing.get("compile_s", 0.0) + time.perf_counter() - tc
@@ -1006,8 +1039,7 @@ def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None
         xi=jnp.zeros((2 if n_rot else 0, max_neighbors, n), dtype), time=jnp.zeros((), dtype),
         status=jnp.zeros((), jnp.int32))
     states = jax.tree_util.tree_map(lambda x: x[None], state)
-    states, nbrs = sys_.allocate(states, max_neighbors)
-    carry = jax.jit(sys_.rebuild)(states, nbrs)
+    carry = attach_list(sys_, states, max_neighbors)
     # Forces of the initial positions, as LAMMPS's setup, before the first step.
     zero = jnp.zeros((1,), dtype)
     first, _ = jax.jit(jax.vmap(sys_.force_kick, (0, 0, None)))(carry[0], zero, 0.0)
