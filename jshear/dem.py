@@ -138,6 +138,23 @@ class SystemConfig(NamedTuple):
     fixed_top: bool = False
 
 
+@dataclasses.dataclass
+class Lists:
+    """Neighbour data of a batch besides the rows in the state.
+
+    Attributes:
+      candidates: jax-md Dense NeighborList over bulk and wall grains (cutoff
+        2 r_max + skin), batched `[M, ...]`: the candidates the rows are cut from.
+      wall_slot: `[M, K]` int32 flat indices s * n + i into the `[W, n]` rows of the
+        slots whose partner is a wall grain, ordered by (grain, partner) so that the
+        wall force sums in an order that does not depend on when the list was rebuilt
+        (padding W * n); K = (W // 2) * 2 n_wall.
+    """
+
+    candidates: partition.NeighborList
+    wall_slot: jax.Array
+
+
 def carries_friction(cfg: SystemConfig) -> bool:
     """Whether a system carries tangential history and rotation: not for mu = 0, where
     the tangential force is exactly zero (unless cfg.friction forces it)."""
@@ -185,14 +202,14 @@ def system(cfg: SystemConfig) -> System:
       System with
         kick_drift(state, vw, drag) -> state: half kick with the last forces, drift,
           walls moved (bottom +vw, top -vw in x; top in z by its velocity);
-        force_kick(state, vw, drag) -> (state, obs): contact forces at the new positions
+        force_kick(state, vw, drag, wall_slot) -> (state, obs): contact forces at the new positions
           (velocities at the half step, as LAMMPS), second half kick, status;
         positions(state) -> `[n_total, 2]` bulk and wall grain positions;
         status(state) -> int32;
-        batched_step((states, nbrs), vw `[M]`, drag) -> ((states, nbrs), obs);
-        allocate(states, width) -> batched jax-md candidate list (host side);
-        rebuild(states, nbrs, width=None) -> (states, nbrs): rows of the contact
-          candidates, sorted, history remapped.
+        batched_step((states, lists), vw `[M]`, drag) -> ((states, lists), obs);
+        allocate(states, width) -> empty batched `Lists` (host side);
+        rebuild(states, lists, width=None) -> (states, lists): rows of the contact
+          candidates, sorted, history remapped, wall slots listed.
     """
     dtype = jnp.dtype(cfg.dtype)
     n, nw = cfg.n_grains, cfg.n_wall
@@ -242,11 +259,9 @@ def system(cfg: SystemConfig) -> System:
         return dataclasses.replace(state, pos=pos, vel=vel, omega=omega, top_z=top_z,
                                    top_vz=top_vz, wall_offset=offset)
 
-    def forces(state, vw, drag):
+    def partner_data(state, vw, j):
+        """Positions, velocities, spins, radii and inverse masses of partners `j`."""
         pos_all = positions(state)
-        partner = state.partner
-        valid = partner < n_total
-        j = jnp.where(valid, partner, 0)
         if nw:
             vel_all = jnp.concatenate([state.vel, wall_velocity(state, vw)])
             zeros_w = jnp.zeros((2 * nw,), dtype)
@@ -256,32 +271,56 @@ def system(cfg: SystemConfig) -> System:
         else:
             vel_all, omega_all, radius_all = state.vel, state.omega, state.radius
             inv_mass_all = 1.0 / state.mass
-        dx = min_image(state.pos[None, :, 0] - pos_all[:, 0][j], box[0])
-        dz = min_image(state.pos[None, :, 1] - pos_all[:, 1][j], box[1])
-        dvx = state.vel[None, :, 0] - vel_all[:, 0][j]
-        dvz = state.vel[None, :, 1] - vel_all[:, 1][j]
-        meff = 1.0 / (1.0 / state.mass[None, :] + inv_mass_all[j])
-        radius_j = radius_all[j]
+        return (pos_all[:, 0][j], pos_all[:, 1][j], vel_all[:, 0][j], vel_all[:, 1][j],
+                omega_all[j] if friction else None, radius_all[j], inv_mass_all[j])
+
+    def pair_terms(state, i, valid, partner, xi_x, xi_z):
+        """The contact law between grains i (indices; None: every grain, as a row
+        broadcast against `[W, n]` slots) and their partners' `partner_data`."""
+        xj, zj, vxj, vzj, omj, rj, inv_mj = partner
+        if i is None:
+            pos_i, vel_i = state.pos[None], state.vel[None]
+            omega_i, radius_i, mass_i = (state.omega[None] if friction else None,
+                                         state.radius[None], state.mass[None])
+        else:
+            pos_i, vel_i = state.pos[i], state.vel[i]
+            omega_i, radius_i, mass_i = (state.omega[i] if friction else None,
+                                         state.radius[i], state.mass[i])
+        dx = min_image(pos_i[..., 0] - xj, box[0])
+        dz = min_image(pos_i[..., 1] - zj, box[1])
+        meff = 1.0 / (1.0 / mass_i + inv_mj)
+        return pair_force(law, dx, dz, vel_i[..., 0] - vxj, vel_i[..., 1] - vzj, omega_i, omj,
+                          radius_i, rj, meff, xi_x, xi_z, dt, valid, friction=friction)
+
+    def forces(state, vw, drag, wall_slot):
+        partner = state.partner
+        width = partner.shape[0]
+        valid = partner < n_total
+        j = jnp.where(valid, partner, 0)
+        xi_x, xi_z = (state.xi[0], state.xi[1]) if friction else (None, None)
+        fx, fz, tq, xi_x, xi_z, overlap, _ = pair_terms(
+            state, None, valid, partner_data(state, vw, j), xi_x, xi_z)
         if friction:
-            fx, fz, tq, xi_x, xi_z, overlap, _ = pair_force(
-                law, dx, dz, dvx, dvz, state.omega[None, :], omega_all[j],
-                state.radius[None, :], radius_j, meff, state.xi[0], state.xi[1], dt, valid)
             xi = jnp.stack([xi_x, xi_z])
             torque = _row_sum(tq)
         else:
-            fx, fz, _, _, _, overlap, _ = pair_force(
-                law, dx, dz, dvx, dvz, None, None, state.radius[None, :], radius_j, meff,
-                None, None, dt, valid, friction=False)
             xi, torque = state.xi, state.torque
         force = (jnp.stack([_row_sum(fx), _row_sum(fz)], axis=-1)
                  - (state.mass * drag)[:, None] * state.vel)
         if nw:
-            on_bottom = valid & (partner >= n) & (partner < n + nw)
-            on_top = valid & (partner >= n + nw)
-            def total(on):
-                return jnp.stack([jnp.sum(_row_sum(jnp.where(on, fx, 0.0))),
-                                  jnp.sum(_row_sum(jnp.where(on, fz, 0.0)))])
-            wall_force = -jnp.stack([total(on_bottom), total(on_top)])
+            # The walls' reaction from their few contacts, evaluated again on those slots
+            # alone: cheaper than carrying masked per-slot sums through the whole law.
+            listed = wall_slot < width * n
+            flat = jnp.where(listed, wall_slot, 0)
+            s_w, i_w = flat // n, flat % n
+            j_w = j[s_w, i_w]
+            wx, wz = (state.xi[0][s_w, i_w], state.xi[1][s_w, i_w]) if friction else (None, None)
+            wfx, wfz, *_ = pair_terms(state, i_w, listed & valid[s_w, i_w],
+                                      partner_data(state, vw, j_w), wx, wz)
+            bottom = j_w < n + nw
+            wall_force = -jnp.stack([
+                jnp.stack([jnp.sum(jnp.where(bottom, wfx, 0.0)), jnp.sum(jnp.where(bottom, wfz, 0.0))]),
+                jnp.stack([jnp.sum(jnp.where(bottom, 0.0, wfx)), jnp.sum(jnp.where(bottom, 0.0, wfz))])])
         else:
             wall_force = state.wall_force
         return force, torque, wall_force, xi, jnp.max(overlap)
@@ -299,8 +338,8 @@ def system(cfg: SystemConfig) -> System:
             code = code | jnp.where(max_overlap > cfg.max_overlap, jstatus.EXCESS_OVERLAP, 0)
         return code.astype(jnp.int32)
 
-    def force_kick(state, vw, drag):
-        force, torque, wall_force, xi, max_overlap = forces(state, vw, drag)
+    def force_kick(state, vw, drag, wall_slot):
+        force, torque, wall_force, xi, max_overlap = forces(state, vw, drag, wall_slot)
         vel = state.vel + (0.5 * dt) * force / state.mass[:, None]
         omega = state.omega + (0.5 * dt) * torque / state.inertia
         state = dataclasses.replace(state, force=force, torque=torque, wall_force=wall_force,
@@ -334,11 +373,20 @@ def system(cfg: SystemConfig) -> System:
         keep = valid & (dx * dx + dz * dz < reach * reach)
         return jnp.sort(jnp.where(keep, cand, n_total), axis=-1), jnp.sum(keep, axis=-1)
 
-    def rebuild(states, nbrs, width: int | None = None):
+    def wall_slots(partner, k):
+        """`Lists.wall_slot` of one member's rows `[W, n]` (k slots), and its count."""
+        flat = partner.reshape(-1)
+        is_wall = (flat >= n) & (flat < n_total)
+        grain = jnp.tile(jnp.arange(n), partner.shape[0])
+        order = jnp.lexsort((flat, grain, ~is_wall))[:k]  # wall slots first, by (i, j)
+        return (jnp.where(is_wall[order], order, flat.shape[0]).astype(jnp.int32),
+                jnp.sum(is_wall))
+
+    def rebuild(states, lists, width: int | None = None):
         """New rows of `width` slots (static; None: the states' width), each slot's
         history moved to its partner's new slot."""
         pos_all = jax.vmap(positions)(states)
-        nbrs = jax.vmap(lambda p, nb: nb.update(p))(pos_all, nbrs)
+        nbrs = jax.vmap(lambda p, nb: nb.update(p))(pos_all, lists.candidates)
         rows, count = jax.vmap(reach_rows)(states, pos_all, nbrs.idx[:, :n])
         width = states.partner.shape[-2] if width is None else width
         if rows.shape[-1] < width:
@@ -346,10 +394,13 @@ def system(cfg: SystemConfig) -> System:
                            constant_values=n_total)
         partner = jnp.swapaxes(rows[..., :width], -1, -2).astype(jnp.int32)
         xi = jax.vmap(_remap_history, (0, 0, 0, None))(states.partner, states.xi, partner, n_total)
-        overflow = ((nbrs.error.code.astype(jnp.int32) & _NBR_OVERFLOW_BITS) != 0) | jnp.any(
-            count > width, axis=-1)
+        k = (width // 2) * 2 * nw
+        wall_slot, n_wall_slots = jax.vmap(wall_slots, (0, None))(partner, k)
+        overflow = (((nbrs.error.code.astype(jnp.int32) & _NBR_OVERFLOW_BITS) != 0)
+                    | jnp.any(count > width, axis=-1) | (n_wall_slots > k))
         code = states.status | jnp.where(overflow, jstatus.NEIGHBOR_OVERFLOW, 0).astype(jnp.int32)
-        return dataclasses.replace(states, partner=partner, xi=xi, status=code), nbrs
+        return (dataclasses.replace(states, partner=partner, xi=xi, status=code),
+                Lists(nbrs, wall_slot))
 
     def allocate(states, max_neighbors: int):
         """Host side: a batched jax-md candidate list (pairs within the cutoff) for
@@ -364,18 +415,18 @@ def system(cfg: SystemConfig) -> System:
         template = neighbor_fn.allocate(jnp.asarray(pos0), extra_capacity=extra)
         m = states.pos.shape[0]
         batched = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (m,) + x.shape), template)
-        return batched
+        return Lists(batched, jnp.zeros((m, (max_neighbors // 2) * 2 * nw), jnp.int32))
 
     def batched_step(carry, vw, drag):
-        states, nbrs = carry
+        states, lists = carry
         states = jax.vmap(kick_drift, (0, 0, None))(states, vw, drag)
         pos_all = jax.vmap(positions)(states)
-        moved = pos_all - nbrs.reference_position
+        moved = pos_all - lists.candidates.reference_position
         moved_x, moved_z = min_image(moved[..., 0], box[0]), min_image(moved[..., 1], box[1])
         need = jnp.any(moved_x * moved_x + moved_z * moved_z > (cfg.skin / 2) ** 2)
-        states, nbrs = jax.lax.cond(need, rebuild, lambda s, nb: (s, nb), states, nbrs)
-        states, obs = jax.vmap(force_kick, (0, 0, None))(states, vw, drag)
-        return (states, nbrs), obs
+        states, lists = jax.lax.cond(need, rebuild, lambda s, nb: (s, nb), states, lists)
+        states, obs = jax.vmap(force_kick, (0, 0, None, 0))(states, vw, drag, lists.wall_slot)
+        return (states, lists), obs
 
     return System(kick_drift, force_kick, positions, status, batched_step, allocate, rebuild,
                   displacement)
@@ -400,7 +451,7 @@ def attach_list(sys_: System, states, width: int, timing: dict | None = None):
     return out
 
 
-def regrow(sys_: System, states, nbrs, factor: float = 1.5):
+def regrow(sys_: System, states, lists, factor: float = 1.5):
     """More neighbour capacity (host side): a wider list, history carried by partner id.
     (The driver reruns the chunk from the state before it, whose status is clean.)"""
     return attach_list(sys_, states, int(math.ceil(states.partner.shape[-2] * factor)))
@@ -1042,7 +1093,8 @@ def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None
     carry = attach_list(sys_, states, max_neighbors)
     # Forces of the initial positions, as LAMMPS's setup, before the first step.
     zero = jnp.zeros((1,), dtype)
-    first, _ = jax.jit(jax.vmap(sys_.force_kick, (0, 0, None)))(carry[0], zero, 0.0)
+    first, _ = jax.jit(jax.vmap(sys_.force_kick, (0, 0, None, 0)))(carry[0], zero, 0.0,
+                                                                      carry[1].wall_slot)
     carry = (dataclasses.replace(carry[0], force=first.force, torque=first.torque,
                                  xi=carry[0].xi), carry[1])
 
