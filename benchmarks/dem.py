@@ -70,16 +70,23 @@ def prepare(n_grains, lx, dtype):
     return prog, carry, timing
 
 
-def worker(n_grains, lx, members, steps, dtype):
+def worker(n_grains, lx, members, group, steps, dtype):
     import jax
     import jax.numpy as jnp
     import numpy as np
+
+    from jshear.driver import _in_member_groups
     prog, carry, _ = prepare(n_grains, lx, dtype)
     carry = jax.tree_util.tree_map(lambda x: jnp.repeat(x, members, axis=0), carry)
     vw = jnp.ones((members,), jnp.dtype(dtype))
+    n_rec = max(1, steps // prog.steps_per_record)
+    # As the sweep runs a chunk: members in groups (None: all vmapped together).
+    chunk = _in_member_groups(
+        lambda c, v, _: jax.lax.scan(lambda c, _: prog.record_fn(c, v), c, length=n_rec),
+        group, members)
 
     def run(c):
-        return jax.lax.scan(lambda c, _: prog.record_fn(c, vw), c, length=max(1, steps // prog.steps_per_record))
+        return chunk(c, vw, None)
 
     f = jax.jit(run).lower(carry).compile()
     carry, _ = jax.block_until_ready(f(carry))
@@ -169,12 +176,13 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--quick", action="store_true", help="800 grains only")
-    ap.add_argument("--worker", nargs=4, metavar=("N", "LX", "MEMBERS", "DTYPE"))
+    ap.add_argument("--worker", nargs=5, metavar=("N", "LX", "MEMBERS", "GROUP", "DTYPE"))
     ap.add_argument("--lammps", nargs=2, metavar=("N", "LX"))
     args = ap.parse_args()
     if args.worker:
-        n, lx, m, dtype = args.worker
-        print(json.dumps(worker(int(n), float(lx), int(m), args.steps, dtype)))
+        n, lx, m, group, dtype = args.worker
+        group = None if group == "all" else int(group)
+        print(json.dumps(worker(int(n), float(lx), int(m), group, args.steps, dtype)))
         return
     if args.lammps:
         n, lx = args.lammps
@@ -185,11 +193,11 @@ def main():
     rows, lammps_rows = [], []
     for n, lx in scenes:
         for dtype in ("float64", "float32"):
-            for members in (1, 8):
+            for members, group in ((1, "all"), (8, "1"), (8, "all")):
                 for one_core in (True, False):
                     r = spawn(["--steps", str(args.steps), "--worker", str(n), str(lx),
-                               str(members), dtype], one_core)
-                    rows.append((n, lx, dtype, members, "1" if one_core else "2", r))
+                               str(members), group, dtype], one_core)
+                    rows.append((n, lx, dtype, members, group, "1" if one_core else "2", r))
                     print(rows[-1], flush=True)
         try:
             lr = spawn(["--steps", str(args.steps), "--lammps", str(n), str(lx)], True)
@@ -203,14 +211,17 @@ def main():
              f"Machine: {machine()}. Shear at v_w = 1 after a short preparation, "
              f"dt = t_c/50, {args.steps} steps, compile excluded. Rates are bulk "
              "particle-steps per second; ratio = jshear / LAMMPS on one core, same scene.", "",
-             "| grains | lx | dtype | members | cores | jshear particle-steps/s | ratio to LAMMPS (1 core) |",
-             "|---|---|---|---|---|---|---|"]
+             "members run one after another inside the compiled chunk (group 1, the",
+             "sweep's default on a CPU) or all vmapped together (group all, its default on a GPU).", "",
+             "| grains | lx | dtype | members | group | cores | jshear particle-steps/s | ratio to LAMMPS (1 core) |",
+             "|---|---|---|---|---|---|---|---|"]
     lammps_rate = {(n, lx): (lr or {}).get("rate") for n, lx, lr in lammps_rows}
-    for n, lx, dtype, m, cores, r in rows:
+    for n, lx, dtype, m, group, cores, r in rows:
         ref = lammps_rate.get((n, lx))
         ratio = f"{r['rate'] / ref:.2f}" if ref else "n/a"
         flag = "" if r["status"] == 0 else f" (status {r['status']})"
-        lines.append(f"| {n} | {lx:g} | {dtype} | {m} | {cores} | {r['rate']:.3g}{flag} | {ratio} |")
+        lines.append(f"| {n} | {lx:g} | {dtype} | {m} | {group if m > 1 else '-'} | {cores} | "
+                     f"{r['rate']:.3g}{flag} | {ratio} |")
     lines += ["", "| grains | LAMMPS particle-steps/s (1 core) | LAMMPS's own Performance line |",
               "|---|---|---|"]
     for n, lx, lr in lammps_rows:

@@ -152,7 +152,9 @@ def pair_force(law: ContactLaw, dx, dz, dvx, dvz, omega_i, omega_j, radius_i, ra
 
     xi_x = xi_x + vtrx * dt
     xi_z = xi_z + vtrz * dt
-    shrmag = jnp.sqrt(xi_x * xi_x + xi_z * xi_z)
+    # LAMMPS rescales only where shrmag = |xi| != 0; |xi|^2 != 0 is the same test
+    # (the square underflows exactly where the root would be zero) without the root.
+    has_history = (xi_x * xi_x + xi_z * xi_z) != 0.0
     rsht = (xi_x * dx + xi_z * dz) * rsqinv
     xi_x = xi_x - rsht * dx
     xi_z = xi_z - rsht * dz
@@ -165,7 +167,7 @@ def pair_force(law: ContactLaw, dx, dz, dvx, dvz, omega_i, omega_j, radius_i, ra
     fn_cap = law.mu * jnp.abs(ccel * r)
     slide = fs > fn_cap
     scale = jnp.where(slide, fn_cap / jnp.where(slide, fs, 1.0), 1.0)
-    rescale = slide & (shrmag != 0.0)
+    rescale = slide & has_history
     if law.kt > 0:
         xi_x = jnp.where(rescale, scale * (xi_x + damp_x / law.kt) - damp_x / law.kt, xi_x)
         xi_z = jnp.where(rescale, scale * (xi_z + damp_z / law.kt) - damp_z / law.kt, xi_z)

@@ -750,7 +750,7 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
             n_blocks: int = 20, chunk_blocks: int = 1,
             packing_start: float = 0.45, prep_drag: float = 0.1, relax_ekin: float = 1e-6,
             relax_time_max: float = 400.0, walls: str = "pressure", friction=None,
-            packings=None, seed: int = 0):
+            packings=None, member_group="auto", seed: int = 0):
     """The DEM shear scene as a sweep program (see `jshear.sweep`).
 
     Args:
@@ -813,6 +813,11 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         contact and preparation parameters and base seed must equal these (dt, dtype and
         skin may differ: a packing can be sheared at another dt, or rounded to float32),
         and it must hold every seed asked for. Saves the preparation (most of a short sweep's time).
+      member_group: members sheared together (vmapped) in one compiled chunk; the
+        groups run one after another in it. "auto": 1 on a CPU (one member at a time
+        keeps its arrays in cache: 2x the throughput of 8 vmapped members of 800 grains
+        on one core, benchmarks/RESULTS.md), all members on a GPU; "all"; or an int >= 1.
+        The run time changes, not the results (equal to rounding).
       seed: base seed.
     """
     from jshear.driver import Program, observable_names as _names, check_seeds, select_observables
@@ -848,6 +853,7 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
     plastic_drop = check_float("plastic_drop", plastic_drop, minimum=-math.inf)
     frames = check_bool("frames", frames)
     walls = check_choice("walls", walls, ("pressure", "fixed"))
+    member_group = _member_group(member_group)
     if friction is not None:
         friction = check_bool("friction", friction)
 
@@ -1042,7 +1048,21 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         frame_fn=_frame_fn(sys_, cfg) if frames else None,
         packing_fn=lambda carry: (jax.tree_util.tree_map(lambda x: x[:S], carry[0]),
                                   dict(packing_meta, **packing_info)),
+        member_group=member_group,
     )
+
+
+def _member_group(value) -> int | None:
+    """`program(member_group=...)` as the driver's int or None (all members at once)."""
+    if isinstance(value, str) and value.strip().isdigit():
+        value = int(value)  # from the command line
+    if value == "auto":
+        return 1 if jax.default_backend() == "cpu" else None
+    if value == "all" or value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"member_group must be 'auto', 'all' or an int >= 1; got {value!r}")
+    return int(value)
 
 
 # ----------------------------------------------------------------------------------

@@ -73,6 +73,10 @@ class Program:
       packing_fn: optional `carry -> (pytree, meta)` after initialisation: the prepared
         initial states per seed and a JSON-able dict of what made them, kept in the
         file's /packings for reuse (`jshear.dem.program(packings=...)`).
+      member_group: members run together (vmapped) in a chunk; groups run one after
+        another inside the same compiled chunk (`lax.map`). None: all members at once.
+        Every carry leaf must have the member axis first. Not part of the sweep's
+        identity: it changes the run time, not the physics (results agree to rounding).
     """
 
     model: str
@@ -103,6 +107,7 @@ class Program:
     record_specs: dict = dataclasses.field(default_factory=dict)
     frame_fn: Callable | None = None
     packing_fn: Callable | None = None
+    member_group: int | None = None
 
     @property
     def n_members(self) -> int:
@@ -126,6 +131,8 @@ class Program:
 
     def __post_init__(self):
         check_int("n_blocks", self.n_blocks, minimum=1, maximum=self.n_records)
+        if self.member_group is not None:
+            check_int("member_group", self.member_group, minimum=1)
         check_int("chunk_blocks", self.chunk_blocks, minimum=1, maximum=self.n_blocks)
 
     def block_count(self) -> np.ndarray:
@@ -244,6 +251,38 @@ def member_params(program: Program, dtype) -> jax.Array:
     return jnp.asarray(np.repeat(program.param_values, len(program.seeds)), dtype=dtype)
 
 
+def _in_member_groups(chunk_fn, group: int | None, n_members: int):
+    """`chunk_fn(carry, params, n_active) -> (carry, records)` run on groups of `group`
+    members one after another (`lax.map`), inside one compiled program.
+
+    Carry leaves are `[M, ...]`, records `[chunk_len, M, ...]` (or None), as for the
+    whole batch. The last group is padded with copies of the last member, whose results
+    are dropped. On a CPU a small group keeps a member's working set in cache: vmapped
+    over 8 members of 800 grains, each step streams 8x the arrays through the same
+    fusions and runs 2x slower per member than one member alone (benchmarks/RESULTS.md).
+    """
+    if group is None or group >= n_members:
+        return chunk_fn
+    n_groups = -(-n_members // group)
+    pad = n_groups * group - n_members
+
+    def split(x):
+        if pad:
+            x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
+        return x.reshape((n_groups, group) + x.shape[1:])
+
+    def grouped(carry, params, n_active):
+        carry, records = jax.lax.map(lambda cp: chunk_fn(cp[0], cp[1], n_active),
+                                     jax.tree_util.tree_map(split, (carry, params)))
+        carry = jax.tree_util.tree_map(
+            lambda x: x.reshape((n_groups * group,) + x.shape[2:])[:n_members], carry)
+        records = jax.tree_util.tree_map(  # [G, T, g, ...] -> [T, M, ...]
+            lambda x: jnp.moveaxis(x, 0, 1).reshape(
+                (x.shape[1], n_groups * group) + x.shape[3:])[:, :n_members], records)
+        return carry, records
+    return grouped
+
+
 def _masked_scan(step_fn, state, param, n_active, length):
     """Scan `step_fn` `length` times; steps at index >= n_active leave the state as is."""
     def body(carry, i):
@@ -289,12 +328,17 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
     work_per_record = program.steps_per_record * program.work_per_step * M
     t0 = time.perf_counter()
 
-    def advance(carry, params, n_active):
-        return _masked_scan(program.record_fn, carry, params, n_active, chunk_len)
+    group = program.member_group
+    advance = _in_member_groups(
+        lambda carry, params, n_active: _masked_scan(program.record_fn, carry, params,
+                                                     n_active, chunk_len), group, M)
+    drop = lambda c, p: (program.record_fn(c, p)[0], None)  # records unused: XLA drops them
+    warm_groups = _in_member_groups(
+        lambda carry, params, n_active: _masked_scan(drop, carry, params, n_active,
+                                                     chunk_len), group, M)
 
     def warm(carry, params, n_active):
-        drop = lambda c, p: (program.record_fn(c, p)[0], None)  # records unused: XLA drops them
-        return _masked_scan(drop, carry, params, n_active, chunk_len)[0]
+        return warm_groups(carry, params, n_active)[0]
 
     compiled = {}
 

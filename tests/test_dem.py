@@ -213,6 +213,18 @@ def test_vmap_equals_loop_and_seed_reproducible(small_sweep):
                                rtol=1e-12)
 
 
+def test_member_groups_equal_one_vmapped_batch(dem_small_file):
+    # Members one after another (and in groups of 3: one group padded) inside the
+    # compiled chunk, or all vmapped together: the same runs.
+    kw = dict(SMALL, vw=[0.1, 1.0], seeds=2, packings=dem_small_file)
+    together = jshear.sweep("dem", member_group="all", **kw)
+    for group in (1, 3):
+        grouped = jshear.sweep("dem", member_group=group, **kw)
+        for name in ("stress", "gap", "ekin"):
+            np.testing.assert_allclose(grouped.data[name], together.data[name], rtol=1e-9,
+                                       atol=1e-12)
+
+
 def test_dem_resume_equals_uninterrupted(tmp_path, small_sweep, dem_small_file):
     path = tmp_path / "dem.h5"
     kw = dict(SMALL, vw=[0.1, 1.0], seeds=2, out=path, packings=dem_small_file)
@@ -266,6 +278,8 @@ def test_neighbour_overflow_grows_and_matches(dem_small_file):
     (dict(polydispersity=0.6), r"polydispersity must be finite and in \[0, 0.5\]"),
     (dict(duration=0.1), r"duration must hold at least n_blocks"),
     (dict(observables=("stress", "gapp")), r"observables must be one of"),
+    (dict(member_group=0), r"member_group must be 'auto', 'all' or an int >= 1; got 0"),
+    (dict(member_group="some"), r"member_group must be 'auto', 'all' or an int >= 1"),
 ])
 def test_bad_parameters_refused(kwargs, match):
     params = dict(SMALL, vw=[0.1], seeds=1)
