@@ -38,7 +38,8 @@ PRESHEAR = 2.0  # time units of shear before the timed steps
 def prepare(n_grains, lx, dtype):
     """One packing, relaxed under the pressure and then sheared at v_w = 1 for PRESHEAR
     time units, so that the timed steps see a dense sheared packing's contacts (cached
-    in the temp folder across the benchmark's processes)."""
+    in the temp folder across the benchmark's processes). Prepared in float64; float32
+    runs shear it rounded."""
     import warnings
 
     import jax
@@ -51,10 +52,13 @@ def prepare(n_grains, lx, dtype):
                        dtype=dtype)
     keys, params = member_keys(prog), member_params(prog, jnp.dtype(dtype))
     cache = os.path.join(tempfile.gettempdir(),
-                         f"jshear-bench-sheared-{n_grains}-{lx:g}-{dtype}.npz")
+                         f"jshear-bench-sheared-{n_grains}-{lx:g}-float64.npz")
+    if dtype != "float64":  # the float64 packing, rounded
+        prepare(n_grains, lx, "float64")
     if os.path.exists(cache):
         with np.load(cache) as f:
             leaves = [f[f"arr_{i}"] for i in range(len(f.files))]
+        leaves = [x.astype(dtype) if np.issubdtype(x.dtype, np.floating) else x for x in leaves]
         return prog, prog.load_fn(leaves, keys, params), {}
     timing = {}
     with warnings.catch_warnings():

@@ -11,8 +11,9 @@ LAMMPS's nve/sphere (discs: I = m r^2 / 2).
 Layers:
 * `system(config)` builds the pure functions of one system (`kick_drift`, `force_kick`,
   `positions`, `status`) and the batch-level step `batched_step`, which takes the
-  neighbour-list rebuild decision once for the whole batch, outside vmap (under vmap
-  jax-md's per-member "rebuild if moved" would become "rebuild every step").
+  neighbour-list rebuild decision once for the batch it is given, outside vmap (under
+  vmap jax-md's per-member "rebuild if moved" would become "rebuild every step"). The
+  sweep gives it one member at a time on a CPU (`member_group`).
 * `scene(config)` places one seed's grains (random sequential deposition) and walls.
 * `program(...)` is the sweep program: preparation (deposition, compression by the top
   wall at the pressure, relaxation), then shear, recorded every `sample_every`.
@@ -424,7 +425,16 @@ def system(cfg: SystemConfig) -> System:
         moved = pos_all - lists.candidates.reference_position
         moved_x, moved_z = min_image(moved[..., 0], box[0]), min_image(moved[..., 1], box[1])
         need = jnp.any(moved_x * moved_x + moved_z * moved_z > (cfg.skin / 2) ** 2)
-        states, lists = jax.lax.cond(need, rebuild, lambda s, nb: (s, nb), states, lists)
+
+        # Only what a rebuild changes passes through the branches.
+        def build(sub):
+            partner, xi, status, lists_ = sub
+            new, new_lists = rebuild(dataclasses.replace(states, partner=partner, xi=xi,
+                                                         status=status), lists_)
+            return new.partner, new.xi, new.status, new_lists
+        partner, xi, status, lists = jax.lax.cond(
+            need, build, lambda sub: sub, (states.partner, states.xi, states.status, lists))
+        states = dataclasses.replace(states, partner=partner, xi=xi, status=status)
         states, obs = jax.vmap(force_kick, (0, 0, None, 0))(states, vw, drag, lists.wall_slot)
         return (states, lists), obs
 
