@@ -212,11 +212,12 @@ def main():
         print(lammps_rows[-1], flush=True)
 
     lines = ["<!-- dem:start -->", "## DEM shear scene (`python benchmarks/dem.py`)", "",
-             f"Machine: {machine()}. Shear at v_w = 1 after a short preparation, "
-             f"dt = t_c/50, {args.steps} steps, compile excluded. Rates are bulk "
-             "particle-steps per second; ratio = jshear / LAMMPS on one core, same scene.", "",
-             "members run one after another inside the compiled chunk (group 1, the",
-             "sweep's default on a CPU) or all vmapped together (group all, its default on a GPU).", "",
+             f"Machine: {machine()}. Shear at v_w = 1 of a relaxed packing already sheared "
+             f"for {PRESHEAR:g} time units, dt = t_c/50, {args.steps} steps, compile excluded. "
+             "Rates are bulk particle-steps per second; ratio = jshear / LAMMPS on one core, "
+             "same scene. A batch's members run one after another inside the compiled chunk "
+             "(group 1, the sweep's default on a CPU) or all vmapped together (group all, "
+             "its default on a GPU).", "",
              "| grains | lx | dtype | members | group | cores | jshear particle-steps/s | ratio to LAMMPS (1 core) |",
              "|---|---|---|---|---|---|---|---|"]
     lammps_rate = {(n, lx): (lr or {}).get("rate") for n, lx, lr in lammps_rows}
