@@ -260,47 +260,44 @@ def system(cfg: SystemConfig) -> System:
         return dataclasses.replace(state, pos=pos, vel=vel, omega=omega, top_z=top_z,
                                    top_vz=top_vz, wall_offset=offset)
 
-    def partner_data(state, vw, j):
-        """Positions, velocities, spins, radii and inverse masses of partners `j`."""
+    def partner_tables(state, vw):
+        """x, z, v_x, v_z, spin (None without friction), radius and inverse mass of every
+        bulk and wall grain `[n_total]` (walls: moving, not spinning, infinitely heavy)."""
         pos_all = positions(state)
         if nw:
             vel_all = jnp.concatenate([state.vel, wall_velocity(state, vw)])
             zeros_w = jnp.zeros((2 * nw,), dtype)
             omega_all = jnp.concatenate([state.omega, zeros_w]) if friction else None
             radius_all = jnp.concatenate([state.radius, zeros_w + cfg.wall_radius])
-            inv_mass_all = jnp.concatenate([1.0 / state.mass, zeros_w])  # walls: infinitely heavy
+            inv_mass_all = jnp.concatenate([1.0 / state.mass, zeros_w])
         else:
             vel_all, omega_all, radius_all = state.vel, state.omega, state.radius
             inv_mass_all = 1.0 / state.mass
-        return (pos_all[:, 0][j], pos_all[:, 1][j], vel_all[:, 0][j], vel_all[:, 1][j],
-                omega_all[j] if friction else None, radius_all[j], inv_mass_all[j])
+        return (pos_all[:, 0], pos_all[:, 1], vel_all[:, 0], vel_all[:, 1],
+                omega_all if friction else None, radius_all, inv_mass_all)
 
-    def pair_terms(state, i, valid, partner, xi_x, xi_z):
+    def pair_terms(state, i, j, valid, tables, xi_x, xi_z):
         """The contact law between grains i (indices; None: every grain, as a row
-        broadcast against `[W, n]` slots) and their partners' `partner_data`."""
-        xj, zj, vxj, vzj, omj, rj, inv_mj = partner
-        if i is None:
-            pos_i, vel_i = state.pos[None], state.vel[None]
-            omega_i, radius_i, mass_i = (state.omega[None] if friction else None,
-                                         state.radius[None], state.mass[None])
-        else:
-            pos_i, vel_i = state.pos[i], state.vel[i]
-            omega_i, radius_i, mass_i = (state.omega[i] if friction else None,
-                                         state.radius[i], state.mass[i])
+        broadcast against `[W, n]` slots) and partners j, read from `partner_tables`."""
+        take = (lambda a: a[None]) if i is None else (lambda a: a[i])
+        xj, zj, vxj, vzj, omj, rj, inv_mj = (None if t is None else t[j] for t in tables)
+        pos_i, vel_i = take(state.pos), take(state.vel)
         dx = min_image(pos_i[..., 0] - xj, box[0])
         dz = min_image(pos_i[..., 1] - zj, box[1])
-        meff = 1.0 / (1.0 / mass_i + inv_mj)
-        return pair_force(law, dx, dz, vel_i[..., 0] - vxj, vel_i[..., 1] - vzj, omega_i, omj,
-                          radius_i, rj, meff, xi_x, xi_z, dt, valid, friction=friction)
+        meff = 1.0 / (1.0 / take(state.mass) + inv_mj)
+        return pair_force(law, dx, dz, vel_i[..., 0] - vxj, vel_i[..., 1] - vzj,
+                          take(state.omega) if friction else None, omj, take(state.radius),
+                          rj, meff, xi_x, xi_z, dt, valid, friction=friction)
 
     def forces(state, vw, drag, wall_slot):
         partner = state.partner
         width = partner.shape[0]
         valid = partner < n_total
         j = jnp.where(valid, partner, 0)
+        tables = partner_tables(state, vw)
         xi_x, xi_z = (state.xi[0], state.xi[1]) if friction else (None, None)
-        fx, fz, tq, xi_x, xi_z, overlap, _ = pair_terms(
-            state, None, valid, partner_data(state, vw, j), xi_x, xi_z)
+        fx, fz, tq, xi_x, xi_z, overlap, _ = pair_terms(state, None, j, valid, tables,
+                                                        xi_x, xi_z)
         if friction:
             xi = jnp.stack([xi_x, xi_z])
             torque = _row_sum(tq)
@@ -316,12 +313,10 @@ def system(cfg: SystemConfig) -> System:
             s_w, i_w = flat // n, flat % n
             j_w = j[s_w, i_w]
             wx, wz = (state.xi[0][s_w, i_w], state.xi[1][s_w, i_w]) if friction else (None, None)
-            wfx, wfz, *_ = pair_terms(state, i_w, listed & valid[s_w, i_w],
-                                      partner_data(state, vw, j_w), wx, wz)
-            bottom = j_w < n + nw
-            wall_force = -jnp.stack([
-                jnp.stack([jnp.sum(jnp.where(bottom, wfx, 0.0)), jnp.sum(jnp.where(bottom, wfz, 0.0))]),
-                jnp.stack([jnp.sum(jnp.where(bottom, 0.0, wfx)), jnp.sum(jnp.where(bottom, 0.0, wfz))])])
+            wfx, wfz, *_ = pair_terms(state, i_w, j_w, listed & valid[s_w, i_w], tables, wx, wz)
+            on_wall = jnp.stack([j_w < n + nw, j_w >= n + nw])  # [bottom, top] x slots
+            wall_force = -jnp.stack([jnp.sum(jnp.where(on_wall, wfx, 0.0), axis=1),
+                                     jnp.sum(jnp.where(on_wall, wfz, 0.0), axis=1)], axis=-1)
         else:
             wall_force = state.wall_force
         return force, torque, wall_force, xi, jnp.max(overlap)
@@ -374,6 +369,10 @@ def system(cfg: SystemConfig) -> System:
         keep = valid & (dx * dx + dz * dz < reach * reach)
         return jnp.sort(jnp.where(keep, cand, n_total), axis=-1), jnp.sum(keep, axis=-1)
 
+    def wall_capacity(width):
+        """Wall slots listed per member: half a row's slots for every wall grain."""
+        return (width // 2) * 2 * nw
+
     def wall_slots(partner, k):
         """`Lists.wall_slot` of one member's rows `[W, n]` (k slots), and its count."""
         flat = partner.reshape(-1)
@@ -395,7 +394,7 @@ def system(cfg: SystemConfig) -> System:
                            constant_values=n_total)
         partner = jnp.swapaxes(rows[..., :width], -1, -2).astype(jnp.int32)
         xi = jax.vmap(_remap_history, (0, 0, 0, None))(states.partner, states.xi, partner, n_total)
-        k = (width // 2) * 2 * nw
+        k = wall_capacity(width)
         wall_slot, n_wall_slots = jax.vmap(wall_slots, (0, None))(partner, k)
         overflow = (((nbrs.error.code.astype(jnp.int32) & _NBR_OVERFLOW_BITS) != 0)
                     | jnp.any(count > width, axis=-1) | (n_wall_slots > k))
@@ -416,7 +415,7 @@ def system(cfg: SystemConfig) -> System:
         template = neighbor_fn.allocate(jnp.asarray(pos0), extra_capacity=extra)
         m = states.pos.shape[0]
         batched = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (m,) + x.shape), template)
-        return Lists(batched, jnp.zeros((m, (max_neighbors // 2) * 2 * nw), jnp.int32))
+        return Lists(batched, jnp.zeros((m, wall_capacity(max_neighbors)), jnp.int32))
 
     def batched_step(carry, vw, drag):
         states, lists = carry
@@ -425,16 +424,7 @@ def system(cfg: SystemConfig) -> System:
         moved = pos_all - lists.candidates.reference_position
         moved_x, moved_z = min_image(moved[..., 0], box[0]), min_image(moved[..., 1], box[1])
         need = jnp.any(moved_x * moved_x + moved_z * moved_z > (cfg.skin / 2) ** 2)
-
-        # Only what a rebuild changes passes through the branches.
-        def build(sub):
-            partner, xi, status, lists_ = sub
-            new, new_lists = rebuild(dataclasses.replace(states, partner=partner, xi=xi,
-                                                         status=status), lists_)
-            return new.partner, new.xi, new.status, new_lists
-        partner, xi, status, lists = jax.lax.cond(
-            need, build, lambda sub: sub, (states.partner, states.xi, states.status, lists))
-        states = dataclasses.replace(states, partner=partner, xi=xi, status=status)
+        states, lists = jax.lax.cond(need, rebuild, lambda s, ls: (s, ls), states, lists)
         states, obs = jax.vmap(force_kick, (0, 0, None, 0))(states, vw, drag, lists.wall_slot)
         return (states, lists), obs
 
@@ -830,7 +820,8 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
         The run time changes, not the results (equal to rounding).
       seed: base seed.
     """
-    from jshear.driver import Program, observable_names as _names, check_seeds, select_observables
+    from jshear.driver import (Program, check_seeds, observable_names as _names,
+                               resolve_member_group, select_observables)
 
     vws = _check_vw(vw)
     seed_list = check_seeds(seeds)
@@ -863,7 +854,7 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
     plastic_drop = check_float("plastic_drop", plastic_drop, minimum=-math.inf)
     frames = check_bool("frames", frames)
     walls = check_choice("walls", walls, ("pressure", "fixed"))
-    member_group = _member_group(member_group)
+    member_group = resolve_member_group(member_group)
     if friction is not None:
         friction = check_bool("friction", friction)
 
@@ -1060,19 +1051,6 @@ def program(*, vw, seeds, n_grains: int = 200, lx: float = 10.0, duration: float
                                   dict(packing_meta, **packing_info)),
         member_group=member_group,
     )
-
-
-def _member_group(value) -> int | None:
-    """`program(member_group=...)` as the driver's int or None (all members at once)."""
-    if isinstance(value, str) and value.strip().isdigit():
-        value = int(value)  # from the command line
-    if value == "auto":
-        return 1 if jax.default_backend() == "cpu" else None
-    if value == "all" or value is None:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"member_group must be 'auto', 'all' or an int >= 1; got {value!r}")
-    return int(value)
 
 
 # ----------------------------------------------------------------------------------

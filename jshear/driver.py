@@ -251,6 +251,21 @@ def member_params(program: Program, dtype) -> jax.Array:
     return jnp.asarray(np.repeat(program.param_values, len(program.seeds)), dtype=dtype)
 
 
+def resolve_member_group(value) -> int | None:
+    """A model's `member_group` option as `Program.member_group`: "auto" (1 on a CPU,
+    all members at once elsewhere), "all" / None (all at once) or an int >= 1 (also
+    as a string, from the command line)."""
+    if isinstance(value, str) and value.strip().isdigit():
+        value = int(value)
+    if value == "auto":
+        return 1 if jax.default_backend() == "cpu" else None
+    if value == "all" or value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"member_group must be 'auto', 'all' or an int >= 1; got {value!r}")
+    return int(value)
+
+
 def _in_member_groups(chunk_fn, group: int | None, n_members: int):
     """`chunk_fn(carry, params, n_active) -> (carry, records)` run on groups of `group`
     members one after another (`lax.map`), inside one compiled program.
@@ -328,17 +343,18 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
     work_per_record = program.steps_per_record * program.work_per_step * M
     t0 = time.perf_counter()
 
-    group = program.member_group
-    advance = _in_member_groups(
-        lambda carry, params, n_active: _masked_scan(program.record_fn, carry, params,
-                                                     n_active, chunk_len), group, M)
-    drop = lambda c, p: (program.record_fn(c, p)[0], None)  # records unused: XLA drops them
-    warm_groups = _in_member_groups(
-        lambda carry, params, n_active: _masked_scan(drop, carry, params, n_active,
-                                                     chunk_len), group, M)
+    def chunk_of(step_fn):
+        return _in_member_groups(
+            lambda carry, params, n_active: _masked_scan(step_fn, carry, params, n_active,
+                                                         chunk_len),
+            program.member_group, M)
+
+    advance = chunk_of(program.record_fn)
+    # Records unused: XLA drops them.
+    warm_chunk = chunk_of(lambda c, p: (program.record_fn(c, p)[0], None))
 
     def warm(carry, params, n_active):
-        return warm_groups(carry, params, n_active)[0]
+        return warm_chunk(carry, params, n_active)[0]
 
     compiled = {}
 
