@@ -403,10 +403,10 @@ def system(cfg: SystemConfig) -> System:
                 Lists(nbrs, wall_slot))
 
     def allocate(states, max_neighbors: int):
-        """Host side: a batched jax-md candidate list (pairs within the cutoff) for
-        `states`, wide enough for rows of max_neighbors contact candidates (pairs within
-        r_i + r_j + skin, a narrower set): twice that. `rebuild(states, nbrs,
-        max_neighbors)` then makes the rows."""
+        """Host side: `Lists` for `states` whose jax-md candidate list (pairs within the
+        cutoff) is wide enough for rows of max_neighbors contact candidates (pairs within
+        r_i + r_j + skin, a narrower set): twice that. `rebuild(states, lists,
+        max_neighbors)` then makes the rows and the wall slots."""
         pos0 = np.asarray(jax.vmap(positions)(states))[0]
         probe = neighbor_fn.allocate(jnp.asarray(pos0))
         occupancy = probe.idx.shape[1]
