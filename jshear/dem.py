@@ -173,6 +173,8 @@ class System(NamedTuple):
     allocate: callable
     rebuild: callable
     displacement: callable
+    partner_tables: callable
+    pair_terms: callable
 
 
 def _row_sum(a):
@@ -210,7 +212,10 @@ def system(cfg: SystemConfig) -> System:
         batched_step((states, lists), vw `[M]`, drag) -> ((states, lists), obs);
         allocate(states, width) -> empty batched `Lists` (host side);
         rebuild(states, lists, width=None) -> (states, lists): rows of the contact
-          candidates, sorted, history remapped, wall slots listed.
+          candidates, sorted, history remapped, wall slots listed;
+        partner_tables(state, vw) -> the `[n_total]` columns the law reads partners from;
+        pair_terms(state, i, j, valid, tables, xi_x, xi_z) -> `pair_force`'s outputs for
+          grains i (None: every grain's row) against partners j.
     """
     dtype = jnp.dtype(cfg.dtype)
     n, nw = cfg.n_grains, cfg.n_wall
@@ -429,7 +434,7 @@ def system(cfg: SystemConfig) -> System:
         return (states, lists), obs
 
     return System(kick_drift, force_kick, positions, status, batched_step, allocate, rebuild,
-                  displacement)
+                  displacement, partner_tables, pair_terms)
 
 
 def attach_list(sys_: System, states, width: int, timing: dict | None = None):
