@@ -14,7 +14,8 @@ m_eff = m_i m_j / (m_i + m_j) (m_i alone when j is a wall grain):
     Coulomb:     if |F_t| > mu |F_n|:  xi <- (mu|F_n|/|F_t|)(xi + m_eff gamma_t v_t / k_t)
                                               - m_eff gamma_t v_t / k_t,
                                        F_t <- F_t mu|F_n|/|F_t|
-    torque:      tau_i = -R_i (n x F_t),   n x F = n_x F_z - n_z F_x
+    torque:      tau_i = -R_i (n x F_t),  tau_j = -R_j (n x F_t),  n x F = n_x F_z - n_z F_x
+                 (one lever n x F_t for both: n and F_t both flip sign from j's side)
 
 The history xi is stored per contact and reset to 0 when the pair separates (delta <= 0).
 This is the order of operations of LAMMPS's pair_gran_hooke_history, so that a jshear run
@@ -101,7 +102,7 @@ def collision(kn: float, meff: float, restitution: float, limit_damping: bool = 
 
 def pair_force(law: ContactLaw, dx, dz, dvx, dvz, omega_i, omega_j, radius_i, radius_j,
                meff, xi_x, xi_z, dt, mask=None, friction: bool = True):
-    """Contact force on i from j, new history and torque on i, for arrays of pairs.
+    """Contact force on i from j, new history and torque lever, for arrays of pairs.
 
     Components are separate arrays (structure of arrays): XLA fuses the whole law into
     one pass, about 8x faster on a CPU than the same arithmetic on `[..., 2]` vectors.
@@ -116,11 +117,12 @@ def pair_force(law: ContactLaw, dx, dz, dvx, dvz, omega_i, omega_j, radius_i, ra
       mask: optional bool `[...]`: pairs that may interact (padding slots False).
       friction: static; False computes the normal force only (exact for mu = 0, where
         the Coulomb cap zeroes the tangential force whatever the history): omega_*,
-        xi_* are ignored and torque, xi_x, xi_z come back None.
+        xi_* are ignored and lever, xi_x, xi_z come back None.
 
     Returns:
-      (fx, fz, torque, xi_x, xi_z, overlap, fn): force and torque on i, updated history,
-      overlap and normal force. Non-touching pairs give exactly zero force and history.
+      (fx, fz, lever, xi_x, xi_z, overlap, fn): force on i, the torque lever n x F_t
+      (torque on i: -R_i lever; on j: -R_j lever), updated history, overlap and normal
+      force. Non-touching pairs give exactly zero force, lever and history.
     """
     rsq = dx * dx + dz * dz
     radsum = radius_i + radius_j
@@ -176,7 +178,7 @@ def pair_force(law: ContactLaw, dx, dz, dvx, dvz, omega_i, omega_j, radius_i, ra
 
     fx = jnp.where(touching, dx * ccel + fsx, 0.0)
     fz = jnp.where(touching, dz * ccel + fsz, 0.0)
-    torque = jnp.where(touching, -radius_i * (dx * fsz - dz * fsx) * rinv, 0.0)
+    lever = jnp.where(touching, (dx * fsz - dz * fsx) * rinv, 0.0)
     xi_x = jnp.where(touching, xi_x, 0.0)
     xi_z = jnp.where(touching, xi_z, 0.0)
-    return fx, fz, torque, xi_x, xi_z, overlap, fn
+    return fx, fz, lever, xi_x, xi_z, overlap, fn

@@ -150,10 +150,17 @@ class Lists:
         slots whose partner is a wall grain, ordered by (grain, partner) so that the
         wall force sums in an order that does not depend on when the list was rebuilt
         (padding W * n); K = (W // 2) * 2 n_wall.
+      pair_slot: `[M, P]` int32 each pair's own slot s * n + i, the slot of the pair
+        (i, j) in the row of its lower index i < j (bulk-wall pairs: the bulk grain's),
+        ascending (padding W * n): the law runs once per pair, on these slots.
+      slot_pair: `[M, W, n]` int32 the pair each row slot reads its force, lever and
+        history from (its own pair, or the reverse of its partner's; padding P).
     """
 
     candidates: partition.NeighborList
     wall_slot: jax.Array
+    pair_slot: jax.Array
+    slot_pair: jax.Array
 
 
 def carries_friction(cfg: SystemConfig) -> bool:
@@ -173,8 +180,6 @@ class System(NamedTuple):
     allocate: callable
     rebuild: callable
     displacement: callable
-    partner_tables: callable
-    pair_terms: callable
 
 
 def _row_sum(a):
@@ -205,17 +210,15 @@ def system(cfg: SystemConfig) -> System:
       System with
         kick_drift(state, vw, drag) -> state: half kick with the last forces, drift,
           walls moved (bottom +vw, top -vw in x; top in z by its velocity);
-        force_kick(state, vw, drag, wall_slot) -> (state, obs): contact forces at the new positions
-          (velocities at the half step, as LAMMPS), second half kick, status;
+        force_kick(state, vw, drag, lists) -> (state, obs): contact forces at the new
+          positions (velocities at the half step, as LAMMPS), second half kick, status
+          (lists: one member's `Lists`);
         positions(state) -> `[n_total, 2]` bulk and wall grain positions;
         status(state) -> int32;
         batched_step((states, lists), vw `[M]`, drag) -> ((states, lists), obs);
         allocate(states, width) -> empty batched `Lists` (host side);
         rebuild(states, lists, width=None) -> (states, lists): rows of the contact
-          candidates, sorted, history remapped, wall slots listed;
-        partner_tables(state, vw) -> the `[n_total]` columns the law reads partners from;
-        pair_terms(state, i, j, valid, tables, xi_x, xi_z) -> `pair_force`'s outputs for
-          grains i (None: every grain's row) against partners j.
+          candidates, sorted, history remapped, pairs and wall slots listed.
     """
     dtype = jnp.dtype(cfg.dtype)
     n, nw = cfg.n_grains, cfg.n_wall
@@ -282,44 +285,56 @@ def system(cfg: SystemConfig) -> System:
                 omega_all if friction else None, radius_all, inv_mass_all)
 
     def pair_terms(state, i, j, valid, tables, xi_x, xi_z):
-        """The contact law between grains i (indices; None: every grain, as a row
-        broadcast against `[W, n]` slots) and partners j, read from `partner_tables`."""
-        take = (lambda a: a[None]) if i is None else (lambda a: a[i])
+        """The contact law between bulk grains i and partners j (index arrays of the same
+        shape), the partners read from `partner_tables`."""
         xj, zj, vxj, vzj, omj, rj, inv_mj = (None if t is None else t[j] for t in tables)
-        pos_i, vel_i = take(state.pos), take(state.vel)
-        dx = min_image(pos_i[..., 0] - xj, box[0])
-        dz = min_image(pos_i[..., 1] - zj, box[1])
-        meff = 1.0 / (1.0 / take(state.mass) + inv_mj)
-        return pair_force(law, dx, dz, vel_i[..., 0] - vxj, vel_i[..., 1] - vzj,
-                          take(state.omega) if friction else None, omj, take(state.radius),
+        dx = min_image(state.pos[i, 0] - xj, box[0])
+        dz = min_image(state.pos[i, 1] - zj, box[1])
+        meff = 1.0 / (1.0 / state.mass[i] + inv_mj)
+        return pair_force(law, dx, dz, state.vel[i, 0] - vxj, state.vel[i, 1] - vzj,
+                          state.omega[i] if friction else None, omj, state.radius[i],
                           rj, meff, xi_x, xi_z, dt, valid, friction=friction)
 
-    def forces(state, vw, drag, wall_slot):
+    def forces(state, vw, drag, lists):
+        # The law runs once per pair, on the pair's own slot (the row of its lower
+        # index); each slot then reads its pair's results, with the reaction's sign from
+        # the higher index's side, and every row sums in partner order as before.
         partner = state.partner
         width = partner.shape[0]
-        valid = partner < n_total
-        j = jnp.where(valid, partner, 0)
+        flat_partner = partner.reshape(-1)
+        listed = lists.pair_slot < width * n
+        own = jnp.where(listed, lists.pair_slot, 0)
+        j = flat_partner[own]
+        valid = listed & (j < n_total)
         tables = partner_tables(state, vw)
-        xi_x, xi_z = (state.xi[0], state.xi[1]) if friction else (None, None)
-        fx, fz, tq, xi_x, xi_z, overlap, _ = pair_terms(state, None, j, valid, tables,
-                                                        xi_x, xi_z)
+        xi_x, xi_z = ((state.xi[0].reshape(-1)[own], state.xi[1].reshape(-1)[own])
+                      if friction else (None, None))
+        fx, fz, lever, xi_x, xi_z, overlap, _ = pair_terms(
+            state, own % n, jnp.where(valid, j, 0), valid, tables, xi_x, xi_z)
+
+        def padded(a):  # `[P]` pair values and a zero for the padding slots to read
+            return jnp.concatenate([a, jnp.zeros((1,), a.dtype)])
+
+        def per_slot(a):
+            return padded(a)[lists.slot_pair]
+        sign = jnp.where(partner > jnp.arange(n), 1.0, -1.0).astype(dtype)
         if friction:
-            xi = jnp.stack([xi_x, xi_z])
-            torque = _row_sum(tq)
+            xi = jnp.stack([sign * per_slot(xi_x), sign * per_slot(xi_z)])
+            torque = -state.radius * _row_sum(per_slot(lever))
         else:
             xi, torque = state.xi, state.torque
-        force = (jnp.stack([_row_sum(fx), _row_sum(fz)], axis=-1)
+        force = (jnp.stack([_row_sum(sign * per_slot(fx)), _row_sum(sign * per_slot(fz))],
+                           axis=-1)
                  - (state.mass * drag)[:, None] * state.vel)
         if nw:
-            # The walls' reaction from their few contacts, evaluated again on those slots
-            # alone: cheaper than carrying masked per-slot sums through the whole law.
-            listed = wall_slot < width * n
-            flat = jnp.where(listed, wall_slot, 0)
-            s_w, i_w = flat // n, flat % n
-            j_w = j[s_w, i_w]
-            wx, wz = (state.xi[0][s_w, i_w], state.xi[1][s_w, i_w]) if friction else (None, None)
-            wfx, wfz, *_ = pair_terms(state, i_w, j_w, listed & valid[s_w, i_w], tables, wx, wz)
+            # The walls' reaction. A slot with a wall partner is its pair's own slot
+            # (wall grains come after every bulk grain): force on the grain, sign +1.
+            on_list = lists.wall_slot < width * n
+            w_slot = jnp.where(on_list, lists.wall_slot, 0)
+            j_w = flat_partner[w_slot]
+            w_pair = jnp.where(on_list, lists.slot_pair.reshape(-1)[w_slot], fx.shape[0])
             on_wall = jnp.stack([j_w < n + nw, j_w >= n + nw])  # [bottom, top] x slots
+            wfx, wfz = padded(fx)[w_pair], padded(fz)[w_pair]
             wall_force = -jnp.stack([jnp.sum(jnp.where(on_wall, wfx, 0.0), axis=1),
                                      jnp.sum(jnp.where(on_wall, wfz, 0.0), axis=1)], axis=-1)
         else:
@@ -339,8 +354,8 @@ def system(cfg: SystemConfig) -> System:
             code = code | jnp.where(max_overlap > cfg.max_overlap, jstatus.EXCESS_OVERLAP, 0)
         return code.astype(jnp.int32)
 
-    def force_kick(state, vw, drag, wall_slot):
-        force, torque, wall_force, xi, max_overlap = forces(state, vw, drag, wall_slot)
+    def force_kick(state, vw, drag, lists):
+        force, torque, wall_force, xi, max_overlap = forces(state, vw, drag, lists)
         vel = state.vel + (0.5 * dt) * force / state.mass[:, None]
         omega = state.omega + (0.5 * dt) * torque / state.inertia
         state = dataclasses.replace(state, force=force, torque=torque, wall_force=wall_force,
@@ -378,6 +393,30 @@ def system(cfg: SystemConfig) -> System:
         """Wall slots listed per member: half a row's slots for every wall grain."""
         return (width // 2) * 2 * nw
 
+    def pair_capacity(width):
+        """Pairs listed per member: 0.4 W n (dense sheared packings fill ~0.34 W n)."""
+        return int(math.ceil(0.4 * width * n))
+
+    def pair_lists(partner, capacity):
+        """`Lists.pair_slot` and `Lists.slot_pair` of one member's rows `[W, n]`, and
+        whether every pair fits and is found from both sides."""
+        width = partner.shape[0]
+        flat = partner.reshape(-1)
+        grain = jnp.tile(jnp.arange(n), width)
+        own = (flat > grain) & (flat < n_total)
+        (pair_slot,) = jnp.nonzero(own, size=capacity, fill_value=width * n)
+        rank = jnp.where(own, jnp.cumsum(own) - 1, capacity)
+        rank = jnp.minimum(rank, capacity)
+        # A slot (i, j < i) reads the pair (j, i), listed at j's slot of partner i.
+        back = flat < grain
+        j = jnp.where(back, flat, 0)
+        match = partner[:, j] == grain[None, :]                       # [W, W n]
+        back_slot = jnp.argmax(match, axis=0) * n + j
+        found = jnp.any(match, axis=0)
+        slot_pair = jnp.where(own, rank, jnp.where(back & found, rank[back_slot], capacity))
+        fits = (jnp.sum(own) <= capacity) & jnp.all(found | ~back)
+        return pair_slot.astype(jnp.int32), slot_pair.reshape(width, n).astype(jnp.int32), fits
+
     def wall_slots(partner, k):
         """`Lists.wall_slot` of one member's rows `[W, n]` (k slots), and its count."""
         flat = partner.reshape(-1)
@@ -401,11 +440,13 @@ def system(cfg: SystemConfig) -> System:
         xi = jax.vmap(_remap_history, (0, 0, 0, None))(states.partner, states.xi, partner, n_total)
         k = wall_capacity(width)
         wall_slot, n_wall_slots = jax.vmap(wall_slots, (0, None))(partner, k)
+        pair_slot, slot_pair, pairs_fit = jax.vmap(pair_lists, (0, None))(
+            partner, pair_capacity(width))
         overflow = (((nbrs.error.code.astype(jnp.int32) & _NBR_OVERFLOW_BITS) != 0)
-                    | jnp.any(count > width, axis=-1) | (n_wall_slots > k))
+                    | jnp.any(count > width, axis=-1) | (n_wall_slots > k) | ~pairs_fit)
         code = states.status | jnp.where(overflow, jstatus.NEIGHBOR_OVERFLOW, 0).astype(jnp.int32)
         return (dataclasses.replace(states, partner=partner, xi=xi, status=code),
-                Lists(nbrs, wall_slot))
+                Lists(nbrs, wall_slot, pair_slot, slot_pair))
 
     def allocate(states, max_neighbors: int):
         """Host side: `Lists` for `states` whose jax-md candidate list (pairs within the
@@ -420,7 +461,9 @@ def system(cfg: SystemConfig) -> System:
         template = neighbor_fn.allocate(jnp.asarray(pos0), extra_capacity=extra)
         m = states.pos.shape[0]
         batched = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (m,) + x.shape), template)
-        return Lists(batched, jnp.zeros((m, wall_capacity(max_neighbors)), jnp.int32))
+        return Lists(batched, jnp.zeros((m, wall_capacity(max_neighbors)), jnp.int32),
+                     jnp.zeros((m, pair_capacity(max_neighbors)), jnp.int32),
+                     jnp.zeros((m, max_neighbors, n), jnp.int32))
 
     def batched_step(carry, vw, drag):
         states, lists = carry
@@ -430,11 +473,11 @@ def system(cfg: SystemConfig) -> System:
         moved_x, moved_z = min_image(moved[..., 0], box[0]), min_image(moved[..., 1], box[1])
         need = jnp.any(moved_x * moved_x + moved_z * moved_z > (cfg.skin / 2) ** 2)
         states, lists = jax.lax.cond(need, rebuild, lambda s, ls: (s, ls), states, lists)
-        states, obs = jax.vmap(force_kick, (0, 0, None, 0))(states, vw, drag, lists.wall_slot)
+        states, obs = jax.vmap(force_kick, (0, 0, None, 0))(states, vw, drag, lists)
         return (states, lists), obs
 
     return System(kick_drift, force_kick, positions, status, batched_step, allocate, rebuild,
-                  displacement, partner_tables, pair_terms)
+                  displacement)
 
 
 def attach_list(sys_: System, states, width: int, timing: dict | None = None):
@@ -1107,7 +1150,7 @@ def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None
     # Forces of the initial positions, as LAMMPS's setup, before the first step.
     zero = jnp.zeros((1,), dtype)
     first, _ = jax.jit(jax.vmap(sys_.force_kick, (0, 0, None, 0)))(carry[0], zero, 0.0,
-                                                                      carry[1].wall_slot)
+                                                                      carry[1])
     carry = (dataclasses.replace(carry[0], force=first.force, torque=first.torque,
                                  xi=carry[0].xi), carry[1])
 

@@ -163,6 +163,23 @@ def _history_by_pair(partner, xi):
     return out
 
 
+def test_pair_list_overflow_grows_the_rows():
+    """The law runs once per pair from a list of 0.4 W n pairs. On this square lattice
+    every grain has 4 partners within reach (2 n pairs): rows of W = 4 slots hold them,
+    but their pair list (58 < 72) does not. The overflow is flagged, the rows grow, and
+    the run is the one of wide rows (never a dropped pair)."""
+    (run_narrow, carry_narrow), _, _ = _gas(seed=4, max_neighbors=4)
+    (run_wide, carry_wide), _, _ = _gas(seed=4, max_neighbors=10)
+    assert carry_narrow[0].partner.shape[-2] > 4
+    assert int(carry_narrow[0].status[0]) == 0
+    n_pairs = int(np.sum(carry_narrow[0].partner[0] < 36)) // 2
+    assert n_pairs == 72
+    _, narrow = run_narrow(carry_narrow, 300)
+    _, wide = run_wide(carry_wide, 300)
+    np.testing.assert_allclose(np.asarray(narrow["pos"]), np.asarray(wide["pos"]), rtol=0,
+                               atol=1e-12)
+
+
 def test_pair_history_antisymmetric():
     (run, carry), _, _ = _gas(seed=2)
     _, traj = run(carry, 1000)
@@ -332,7 +349,10 @@ def test_stiff_contacts_keep_restitution_at_automatic_dt(kn, dtype):
 def test_frictionless_carries_no_history_or_rotation():
     """mu = 0: the tangential force is exactly zero whatever the history, so the system
     carries neither: xi is [0, W, n], omega/torque/inertia [0]; and the trajectory is
-    bitwise that of the full frictional code path run with mu = 0."""
+    that of the full frictional code path run with mu = 0, to rounding. (Not bitwise:
+    they are two compiled programs, and XLA's CPU compiler fuses multiply-adds into FMAs
+    differently in them, a last-bit difference in a pair force after ~100 steps here;
+    compiled without FMA, `XLA_FLAGS=--xla_cpu_max_isa=AVX`, they are bitwise equal.)"""
     (run_lean, carry_lean), _, _ = _gas(seed=3, mu=0.0)
     (run_full, carry_full), _, _ = _gas(seed=3, mu=0.0, friction=True)
     state = carry_lean[0]
@@ -341,7 +361,10 @@ def test_frictionless_carries_no_history_or_rotation():
     assert carry_full[0].xi.shape[1] == 2
     _, lean = run_lean(carry_lean, 2000)
     _, full = run_full(carry_full, 2000)
-    np.testing.assert_array_equal(np.asarray(lean["pos"]), np.asarray(full["pos"]))
+    np.testing.assert_allclose(np.asarray(lean["pos"]), np.asarray(full["pos"]), rtol=0,
+                               atol=1e-12)
+    np.testing.assert_allclose(np.asarray(lean["vel"]), np.asarray(full["vel"]), rtol=0,
+                               atol=1e-12)
     np.testing.assert_array_equal(np.asarray(full["omega"]), 0.0)
 
 
