@@ -10,7 +10,7 @@ LAMMPS's nve/sphere (discs: I = m r^2 / 2).
 
 Layers:
 * `system(config)` builds the pure functions of one system (`kick_drift`, `force_kick`,
-  `positions`, `status`) and the batch-level step `batched_step`, which takes the
+  `positions`, `status`) and the batch-level steps `batched_steps`, which take the
   neighbour-list rebuild decision once for the batch it is given, outside vmap (under
   vmap jax-md's per-member "rebuild if moved" would become "rebuild every step"). The
   sweep gives it one member at a time on a CPU (`member_group`).
@@ -176,7 +176,7 @@ class System(NamedTuple):
     force_kick: callable
     positions: callable
     status: callable
-    batched_step: callable
+    batched_steps: callable
     allocate: callable
     rebuild: callable
     displacement: callable
@@ -215,7 +215,8 @@ def system(cfg: SystemConfig) -> System:
           (lists: one member's `Lists`);
         positions(state) -> `[n_total, 2]` bulk and wall grain positions;
         status(state) -> int32;
-        batched_step((states, lists), vw `[M]`, drag) -> ((states, lists), obs);
+        batched_steps((states, lists), vw `[M]`, drag, n_steps, record) ->
+          ((states, lists), stacked record(states, obs) of each step);
         allocate(states, width) -> empty batched `Lists` (host side);
         rebuild(states, lists, width=None) -> (states, lists): rows of the contact
           candidates, sorted, history remapped, pairs and wall slots listed.
@@ -465,18 +466,65 @@ def system(cfg: SystemConfig) -> System:
                      jnp.zeros((m, pair_capacity(max_neighbors)), jnp.int32),
                      jnp.zeros((m, max_neighbors, n), jnp.int32))
 
-    def batched_step(carry, vw, drag):
-        states, lists = carry
+    def drift(states, lists, vw, drag):
+        """The first half of a batch's step, and whether its list must be rebuilt (one
+        decision for the batch: any particle moved more than skin/2)."""
         states = jax.vmap(kick_drift, (0, 0, None))(states, vw, drag)
-        pos_all = jax.vmap(positions)(states)
-        moved = pos_all - lists.candidates.reference_position
+        moved = jax.vmap(positions)(states) - lists.candidates.reference_position
         moved_x, moved_z = min_image(moved[..., 0], box[0]), min_image(moved[..., 1], box[1])
-        need = jnp.any(moved_x * moved_x + moved_z * moved_z > (cfg.skin / 2) ** 2)
-        states, lists = jax.lax.cond(need, rebuild, lambda s, ls: (s, ls), states, lists)
-        states, obs = jax.vmap(force_kick, (0, 0, None, 0))(states, vw, drag, lists)
-        return (states, lists), obs
+        return states, jnp.any(moved_x * moved_x + moved_z * moved_z > (cfg.skin / 2) ** 2)
 
-    return System(kick_drift, force_kick, positions, status, batched_step, allocate, rebuild,
+    def batched_steps(carry, vw, drag, n_steps: int, record):
+        """n_steps steps of a batch: kick and drift, a rebuild where needed, forces and
+        kick. The steps between two rebuilds run in an inner loop with no branch in it
+        and the rebuild between two such loops: a `lax.cond` in every step, though
+        rarely taken, made the step ~25 % slower on a CPU (800 grains, one core: 132
+        against 104 us; its outputs get buffers of their own).
+
+        Args:
+          carry: (states, lists), after a whole step. vw: `[M]`. drag: scalar.
+          n_steps: static. record: `(states, obs) -> pytree`, each step's output.
+
+        Returns:
+          ((states, lists), record's outputs stacked `[n_steps, ...]`).
+        """
+        states, lists = carry
+        states, need = drift(states, lists, vw, drag)
+        kick = jax.vmap(force_kick, (0, 0, None, 0))
+        shapes = jax.eval_shape(lambda s, ls: record(*kick(s, vw, drag, ls)), states, lists)
+        out = jax.tree_util.tree_map(lambda x: jnp.zeros((n_steps,) + x.shape, x.dtype), shapes)
+
+        def finish(states, lists, t, out):
+            """Forces and second half kick of step t; its record."""
+            states, obs = kick(states, vw, drag, lists)
+            out = jax.tree_util.tree_map(
+                lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, t, 0), out,
+                record(states, obs))
+            return states, out
+
+        def steps_without_rebuild(c):
+            states, lists, t, _, out = c
+            states, out = finish(states, lists, t, out)
+            states, need = drift(states, lists, vw, drag)
+            return states, lists, t + 1, need, out
+
+        def rebuild_then_steps(c):
+            states, lists, t, need, out = c
+            states, lists = jax.lax.cond(need, rebuild, lambda s, ls: (s, ls), states, lists)
+            return jax.lax.while_loop(lambda c: (c[2] < n_steps - 1) & ~c[3],
+                                      steps_without_rebuild,
+                                      (states, lists, t, jnp.array(False), out))
+
+        # Steps 0 .. n-2 finish in loops between rebuilds, and the last one after them
+        # (with its rebuild, if it needs one, done by the outer loop), so that the carry
+        # ends after a whole step: its next drift is the next call's first.
+        states, lists, _, _, out = jax.lax.while_loop(
+            lambda c: (c[2] < n_steps - 1) | c[3], rebuild_then_steps,
+            (states, lists, jnp.int32(0), need, out))
+        states, out = finish(states, lists, n_steps - 1, out)
+        return (states, lists), out
+
+    return System(kick_drift, force_kick, positions, status, batched_steps, allocate, rebuild,
                   displacement)
 
 
@@ -644,13 +692,12 @@ def relax_fn(sys_: System, sc: SceneConfig, cfg: SystemConfig):
 
         def block(carry):
             states, nbrs, done, i = carry
-            (new, new_nbrs), obs = jax.lax.scan(
-                lambda c, _: sys_.batched_step(c, zeros_vw, sc.prep_drag), (states, nbrs),
-                length=k)
+            (new, new_nbrs), ekin_steps = sys_.batched_steps(
+                (states, nbrs), zeros_vw, sc.prep_drag, k, lambda s, obs: obs["ekin"])
             # A relaxed member keeps its state and its neighbour list (whose reference
             # positions must stay those its partner rows were built from).
             new, nbrs = _freeze(done, (new, new_nbrs), (states, nbrs))
-            ekin = jnp.where(done, 0.0, obs["ekin"][-1]) / cfg.n_grains
+            ekin = jnp.where(done, 0.0, ekin_steps[-1]) / cfg.n_grains
             relaxed = (ekin < sc.relax_ekin) & (jnp.abs(new.top_vz) * jnp.sqrt(cfg.wall_mass)
                                                 < jnp.sqrt(2 * sc.relax_ekin))
             failed = new.status != 0
@@ -705,15 +752,13 @@ def _dem_records_fn(sys_: System, cfg: SystemConfig, n_sub: int, names, prof: Pr
     inertial_scale = 2.0 / math.sqrt(cfg.pressure / density)  # gamma_dot = 2 v_w / gap, d = 1
 
     def record_fn(carry, vw):
-        def body(c, _):
-            c, obs = sys_.batched_step(c, vw, 0.0)
+        def step_record(st, obs):
             out = {k: obs[k] for k in step_names}
             if profile:
-                st = c[0]
                 out["vx_sum"], out["count"] = bins(st.pos[..., 1], st.vel[..., 0], z_lo,
                                                    st.top_z - cfg.wall_radius, prof.n_bins)
-            return c, out
-        carry, obs = jax.lax.scan(body, carry, length=n_sub)
+            return out
+        carry, obs = sys_.batched_steps(carry, vw, 0.0, n_sub, step_record)
         rec = {k: jnp.mean(obs[k], axis=0) for k in names if k in STEP_RECORDS}
         if "inertial_number" in names:
             rec["inertial_number"] = jnp.mean(inertial_scale * vw / obs["gap"], axis=0)
@@ -1154,16 +1199,15 @@ def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None
     carry = (dataclasses.replace(carry[0], force=first.force, torque=first.torque,
                                  xi=carry[0].xi), carry[1])
 
-    @jax.jit
-    def _run(carry, length_marker):
-        def body(c, _):
-            c, _ = sys_.batched_step(c, zero, 0.0)
-            s = jax.tree_util.tree_map(lambda x: x[0], c[0])
-            return c, dict(pos=s.pos, vel=s.vel, omega=s.omega, force=s.force,
-                           torque=s.torque, xi=s.xi, partner=s.partner)
-        return jax.lax.scan(body, carry, length=length_marker.shape[0])
+    def trajectory(states, _):
+        s = jax.tree_util.tree_map(lambda x: x[0], states)
+        return dict(pos=s.pos, vel=s.vel, omega=s.omega, force=s.force, torque=s.torque,
+                    xi=s.xi, partner=s.partner)
+
+    _run = jax.jit(lambda carry, steps: sys_.batched_steps(carry, zero, 0.0, steps, trajectory),
+                   static_argnums=1)
 
     def run_fn(carry, steps: int):
-        return _run(carry, jnp.zeros((steps,)))
+        return _run(carry, steps)
 
     return run_fn, carry
