@@ -23,9 +23,11 @@ grains with cutoff 2 r_max + skin gives the candidates; each bulk grain's row ke
 within r_i + r_j + skin (the only ones that can touch before the next rebuild: about 5
 in a dense packing, against 7-12 within the cutoff), sorted by partner id, and the
 tangential history xi `[2, max_neighbors, n]` is aligned with it;
-at a rebuild the history moves to the new slots by partner id. Sorted rows make the force
-sums independent of when rebuilds happen, so a run is the same whether the list is
-rebuilt every step or rarely, alone or batched.
+at a rebuild the history moves to the new slots by partner id. The contact law runs once
+per pair i < j, from a pair list made at each rebuild (`Lists.pair_slot`); each slot reads
+its pair's force, torque lever and history back (the reaction with the opposite sign).
+Sorted rows make the force sums independent of when rebuilds happen, so a run is the
+same whether the list is rebuilt every step or rarely, alone or batched.
 """
 
 from __future__ import annotations
