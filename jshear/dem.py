@@ -148,10 +148,10 @@ class Lists:
     Attributes:
       candidates: jax-md Dense NeighborList over bulk and wall grains (cutoff
         2 r_max + skin), batched `[M, ...]`: the candidates the rows are cut from.
-      wall_slot: `[M, K]` int32 flat indices s * n + i into the `[W, n]` rows of the
-        slots whose partner is a wall grain, ordered by (grain, partner) so that the
-        wall force sums in an order that does not depend on when the list was rebuilt
-        (padding W * n); K = (W // 2) * 2 n_wall.
+      wall_pair: `[M, K]` int32 the pairs of a bulk grain and a wall grain, as indices
+        into the pair list, ordered by (grain, partner) so that the wall force sums in
+        an order that does not depend on when the list was rebuilt (padding P);
+        K = (W // 2) * 2 n_wall.
       pair_slot: `[M, P]` int32 each pair's own slot s * n + i, the slot of the pair
         (i, j) in the row of its lower index i < j (bulk-wall pairs: the bulk grain's),
         ascending (padding W * n): the law runs once per pair, on these slots.
@@ -160,7 +160,7 @@ class Lists:
     """
 
     candidates: partition.NeighborList
-    wall_slot: jax.Array
+    wall_pair: jax.Array
     pair_slot: jax.Array
     slot_pair: jax.Array
 
@@ -305,15 +305,14 @@ def system(cfg: SystemConfig) -> System:
         partner = state.partner
         width = partner.shape[0]
         flat_partner = partner.reshape(-1)
-        listed = lists.pair_slot < width * n
-        own = jnp.where(listed, lists.pair_slot, 0)
-        j = flat_partner[own]
-        valid = listed & (j < n_total)
+        valid = lists.pair_slot < width * n
+        own = jnp.where(valid, lists.pair_slot, 0)
+        j = jnp.where(valid, flat_partner[own], 0)
         tables = partner_tables(state, vw)
         xi_x, xi_z = ((state.xi[0].reshape(-1)[own], state.xi[1].reshape(-1)[own])
                       if friction else (None, None))
         fx, fz, lever, xi_x, xi_z, overlap, _ = pair_terms(
-            state, own % n, jnp.where(valid, j, 0), valid, tables, xi_x, xi_z)
+            state, own % n, j, valid, tables, xi_x, xi_z)
 
         def padded(a):  # `[P]` pair values and a zero for the padding slots to read
             return jnp.concatenate([a, jnp.zeros((1,), a.dtype)])
@@ -330,14 +329,11 @@ def system(cfg: SystemConfig) -> System:
                            axis=-1)
                  - (state.mass * drag)[:, None] * state.vel)
         if nw:
-            # The walls' reaction. A slot with a wall partner is its pair's own slot
-            # (wall grains come after every bulk grain): force on the grain, sign +1.
-            on_list = lists.wall_slot < width * n
-            w_slot = jnp.where(on_list, lists.wall_slot, 0)
-            j_w = flat_partner[w_slot]
-            w_pair = jnp.where(on_list, lists.slot_pair.reshape(-1)[w_slot], fx.shape[0])
-            on_wall = jnp.stack([j_w < n + nw, j_w >= n + nw])  # [bottom, top] x slots
-            wfx, wfz = padded(fx)[w_pair], padded(fz)[w_pair]
+            # The walls' reaction: minus the force on the grains of their pairs (padding
+            # reads a zero).
+            on_bottom = padded(j)[lists.wall_pair] < n + nw
+            on_wall = jnp.stack([on_bottom, ~on_bottom])  # [bottom, top] x pairs
+            wfx, wfz = padded(fx)[lists.wall_pair], padded(fz)[lists.wall_pair]
             wall_force = -jnp.stack([jnp.sum(jnp.where(on_wall, wfx, 0.0), axis=1),
                                      jnp.sum(jnp.where(on_wall, wfz, 0.0), axis=1)], axis=-1)
         else:
@@ -393,23 +389,23 @@ def system(cfg: SystemConfig) -> System:
         return jnp.sort(jnp.where(keep, cand, n_total), axis=-1), jnp.sum(keep, axis=-1)
 
     def wall_capacity(width):
-        """Wall slots listed per member: half a row's slots for every wall grain."""
+        """Wall pairs listed per member: half a row's slots for every wall grain."""
         return (width // 2) * 2 * nw
 
     def pair_capacity(width):
         """Pairs listed per member: 0.4 W n (dense sheared packings fill ~0.34 W n)."""
         return int(math.ceil(0.4 * width * n))
 
-    def pair_lists(partner, capacity):
-        """`Lists.pair_slot` and `Lists.slot_pair` of one member's rows `[W, n]`, and
-        whether every pair fits and is found from both sides."""
+    def pair_lists(partner, capacity, k):
+        """The pair list of one member's rows `[W, n]`: `Lists.pair_slot`,
+        `Lists.slot_pair` and `Lists.wall_pair` (k entries), and whether all of it fits
+        (every pair listed and found from both sides, every wall pair listed)."""
         width = partner.shape[0]
         flat = partner.reshape(-1)
         grain = jnp.tile(jnp.arange(n), width)
         own = (flat > grain) & (flat < n_total)
         (pair_slot,) = jnp.nonzero(own, size=capacity, fill_value=width * n)
-        rank = jnp.where(own, jnp.cumsum(own) - 1, capacity)
-        rank = jnp.minimum(rank, capacity)
+        rank = jnp.where(own, jnp.minimum(jnp.cumsum(own) - 1, capacity), capacity)
         # A slot (i, j < i) reads the pair (j, i), listed at j's slot of partner i.
         back = flat < grain
         j = jnp.where(back, flat, 0)
@@ -417,17 +413,14 @@ def system(cfg: SystemConfig) -> System:
         back_slot = jnp.argmax(match, axis=0) * n + j
         found = jnp.any(match, axis=0)
         slot_pair = jnp.where(own, rank, jnp.where(back & found, rank[back_slot], capacity))
-        fits = (jnp.sum(own) <= capacity) & jnp.all(found | ~back)
-        return pair_slot.astype(jnp.int32), slot_pair.reshape(width, n).astype(jnp.int32), fits
-
-    def wall_slots(partner, k):
-        """`Lists.wall_slot` of one member's rows `[W, n]` (k slots), and its count."""
-        flat = partner.reshape(-1)
+        # Pairs with a wall grain (always their bulk grain's own slot), by (i, j).
         is_wall = (flat >= n) & (flat < n_total)
-        grain = jnp.tile(jnp.arange(n), partner.shape[0])
-        order = jnp.lexsort((flat, grain, ~is_wall))[:k]  # wall slots first, by (i, j)
-        return (jnp.where(is_wall[order], order, flat.shape[0]).astype(jnp.int32),
-                jnp.sum(is_wall))
+        order = jnp.lexsort((flat, grain, ~is_wall))[:k]  # wall slots first
+        wall_pair = jnp.where(is_wall[order], rank[order], capacity)
+        fits = ((jnp.sum(own) <= capacity) & jnp.all(found | ~back)
+                & (jnp.sum(is_wall) <= k))
+        return (pair_slot.astype(jnp.int32), slot_pair.reshape(width, n).astype(jnp.int32),
+                wall_pair.astype(jnp.int32), fits)
 
     def rebuild(states, lists, width: int | None = None):
         """New rows of `width` slots (static; None: the states' width), each slot's
@@ -441,21 +434,19 @@ def system(cfg: SystemConfig) -> System:
                            constant_values=n_total)
         partner = jnp.swapaxes(rows[..., :width], -1, -2).astype(jnp.int32)
         xi = jax.vmap(_remap_history, (0, 0, 0, None))(states.partner, states.xi, partner, n_total)
-        k = wall_capacity(width)
-        wall_slot, n_wall_slots = jax.vmap(wall_slots, (0, None))(partner, k)
-        pair_slot, slot_pair, pairs_fit = jax.vmap(pair_lists, (0, None))(
-            partner, pair_capacity(width))
+        pair_slot, slot_pair, wall_pair, pairs_fit = jax.vmap(pair_lists, (0, None, None))(
+            partner, pair_capacity(width), wall_capacity(width))
         overflow = (((nbrs.error.code.astype(jnp.int32) & _NBR_OVERFLOW_BITS) != 0)
-                    | jnp.any(count > width, axis=-1) | (n_wall_slots > k) | ~pairs_fit)
+                    | jnp.any(count > width, axis=-1) | ~pairs_fit)
         code = states.status | jnp.where(overflow, jstatus.NEIGHBOR_OVERFLOW, 0).astype(jnp.int32)
         return (dataclasses.replace(states, partner=partner, xi=xi, status=code),
-                Lists(nbrs, wall_slot, pair_slot, slot_pair))
+                Lists(nbrs, wall_pair, pair_slot, slot_pair))
 
     def allocate(states, max_neighbors: int):
         """Host side: `Lists` for `states` whose jax-md candidate list (pairs within the
         cutoff) is wide enough for rows of max_neighbors contact candidates (pairs within
         r_i + r_j + skin, a narrower set): twice that. `rebuild(states, lists,
-        max_neighbors)` then makes the rows and the wall slots."""
+        max_neighbors)` then makes the rows and the pair lists."""
         pos0 = np.asarray(jax.vmap(positions)(states))[0]
         probe = neighbor_fn.allocate(jnp.asarray(pos0))
         occupancy = probe.idx.shape[1]
@@ -490,6 +481,8 @@ def system(cfg: SystemConfig) -> System:
         Returns:
           ((states, lists), record's outputs stacked `[n_steps, ...]`).
         """
+        if n_steps < 1:
+            raise ValueError(f"n_steps must be >= 1, got {n_steps}")
         states, lists = carry
         states, need = drift(states, lists, vw, drag)
         kick = jax.vmap(force_kick, (0, 0, None, 0))
@@ -1210,6 +1203,6 @@ def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None
                    static_argnums=1)
 
     def run_fn(carry, steps: int):
-        return _run(carry, steps)
+        return _run(carry, check_int("steps", steps, minimum=1))
 
     return run_fn, carry

@@ -180,6 +180,14 @@ def test_pair_list_overflow_grows_the_rows():
                                atol=1e-12)
 
 
+def test_free_grains_steps_refused_before_running():
+    (run, carry), _, _ = _gas(seed=5)
+    with pytest.raises(ValueError, match=r"steps must be in \[1, inf\], got 0"):
+        run(carry, 0)
+    with pytest.raises(ValueError, match="steps must be an integer, got 2.5"):
+        run(carry, 2.5)
+
+
 def test_pair_history_antisymmetric():
     (run, carry), _, _ = _gas(seed=2)
     _, traj = run(carry, 1000)

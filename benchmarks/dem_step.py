@@ -1,0 +1,97 @@
+"""Where one DEM step's time goes: one member of the benchmark's sheared packing
+(`benchmarks/dem.py`'s `prepare`), one core, float64, min of 3 runs of 500 steps each:
+
+  * the whole step as the sweep runs it (`System.batched_steps`, rebuilds included);
+  * the contact step alone (`force_kick`: law on the pair list, sums, walls, status);
+  * kick and drift alone;
+  * a rebuild (neighbour list, rows, history, pair lists) done at every step.
+
+Writes the "dem-step" section of benchmarks/RESULTS.md.
+
+    python benchmarks/dem_step.py      # ~2 min with dem.py's cached packings
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from unittest import mock
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+from dem import ONE_CORE_XLA, SCENES  # noqa: E402
+
+STEPS = 500
+
+
+def measure(n_grains, lx):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from dem import prepare
+    from jshear import dem
+    with mock.patch.object(dem, "system", wraps=dem.system) as spy:
+        prog, carry, _ = prepare(n_grains, lx, "float64")
+    sys_ = dem.system(spy.call_args_list[0].args[0])
+    states, lists = carry
+    vw, drag = jnp.ones((1,)), jnp.zeros(())
+
+    def looped(body):
+        return jax.jit(lambda c: jax.lax.scan(lambda c, _: (body(c), None), c, length=STEPS)[0])
+
+    cases = {
+        "whole step (batched_steps)": (jax.jit(lambda c: sys_.batched_steps(
+            c, vw, drag, STEPS, lambda s, obs: obs["stress"])[0]), carry),
+        "contact step (force_kick)": (looped(lambda s: jax.vmap(
+            sys_.force_kick, (0, 0, None, 0))(s, vw, drag, lists)[0]), states),
+        "kick and drift": (looped(lambda s: jax.vmap(
+            sys_.kick_drift, (0, 0, None))(s, vw, drag)), states),
+        "rebuild": (looped(lambda c: sys_.rebuild(*c)), carry),
+    }
+    out = {}
+    for name, (f, c0) in cases.items():
+        jax.block_until_ready(f(c0))
+        best = np.inf
+        for _ in range(3):
+            t = time.perf_counter()
+            jax.block_until_ready(f(c0))
+            best = min(best, time.perf_counter() - t)
+        out[name] = best / STEPS * 1e6
+    return dict(n=n_grains, us=out)
+
+
+def main():
+    if len(sys.argv) == 4 and sys.argv[1] == "--worker":
+        print(json.dumps(measure(int(sys.argv[2]), float(sys.argv[3]))))
+        return
+    from meso import machine, publish
+    results = []
+    for n, lx in SCENES:
+        env = dict(os.environ, XLA_FLAGS=ONE_CORE_XLA)
+        run = subprocess.run(["taskset", "-c", "0", sys.executable, os.path.abspath(__file__),
+                              "--worker", str(n), str(lx)], capture_output=True, text=True,
+                             env=env)
+        if run.returncode != 0:
+            raise RuntimeError(run.stderr[-3000:])
+        results.append(json.loads(run.stdout.strip().splitlines()[-1]))
+        print(results[-1], flush=True)
+    names = list(results[0]["us"])
+    lines = ["<!-- dem-step:start -->", "## One DEM step (`python benchmarks/dem_step.py`)", "",
+             f"Machine: {machine()}; one core, float64, one member of `benchmarks/dem.py`'s "
+             f"sheared packing at v_w = 1, min of 3 runs of {STEPS} steps; microseconds per "
+             "step (the whole step includes its few rebuilds; the rebuild row is one done "
+             "at every step).", "",
+             "| grains | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for r in results:
+        lines.append(f"| {r['n']} | " + " | ".join(f"{r['us'][k]:.0f}" for k in names) + " |")
+    lines += ["", "<!-- dem-step:end -->"]
+    publish("dem-step", lines)
+
+
+if __name__ == "__main__":
+    main()
