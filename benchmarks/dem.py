@@ -50,7 +50,7 @@ def prepare(n_grains, lx, dtype):
     import numpy as np
 
     from jshear import dem
-    from jshear.driver import member_keys, member_params
+    from jshear.program import member_keys, member_params
     prog = dem.program(vw=[1.0], seeds=1, n_grains=n_grains, lx=lx, duration=1.0, n_blocks=1,
                        dtype=dtype)
     keys, params = member_keys(prog), member_params(prog, jnp.dtype(dtype))
@@ -71,8 +71,8 @@ def prepare(n_grains, lx, dtype):
     n_rec = int(round(PRESHEAR / prog.time_per_record))
     carry, _ = jax.jit(lambda c: jax.lax.scan(lambda c, _: prog.record_fn(c, vw), c,
                                               length=n_rec))(carry)
-    if int(np.asarray(carry[0].status).max()):
-        carry = prog.grow_fn(carry)  # rows too narrow for the sheared packing: wider
+    if int(np.asarray(carry.state.status).max()):
+        carry = prog.hooks.grow_fn(carry)  # rows too narrow for the sheared packing: wider
     np.savez(cache, *[np.asarray(x) for x in jax.tree_util.tree_leaves(prog.save_fn(carry))])
     return prog, carry, timing
 
@@ -103,9 +103,9 @@ def worker(n_grains, lx, members, group, steps, dtype):
         carry, _ = jax.block_until_ready(f(carry))
         best = min(best, time.perf_counter() - t)
     n_steps = max(1, steps // prog.steps_per_record) * prog.steps_per_record
-    codes = np.asarray(carry[0].status)
+    codes = np.asarray(carry.state.status)
     return dict(rate=n_grains * members * n_steps / best, status=int(codes.max()),
-                steps=n_steps, width=int(carry[0].partner.shape[-2]))
+                steps=n_steps, width=int(carry.state.partner.shape[-2]))
 
 
 def lammps_run(n_grains, lx, steps):
@@ -114,7 +114,7 @@ def lammps_run(n_grains, lx, steps):
 
     from reference.lammps_ref import law_commands, open_lammps
     prog, carry, _ = prepare(n_grains, lx, "float64")
-    state = jax.tree_util.tree_map(lambda x: np.asarray(x[0]), carry[0])
+    state = jax.tree_util.tree_map(lambda x: np.asarray(x[0]), carry.state)
     cfg = prog.config
     n_wall = cfg["n_wall"]
     walls = []

@@ -20,7 +20,6 @@ import os
 import subprocess
 import sys
 import time
-from unittest import mock
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
@@ -38,11 +37,10 @@ def measure(n_grains, lx):
     from dem import prepare
     from jshear import dem
     from jshear.contact import pair_force
-    with mock.patch.object(dem, "system", wraps=dem.system) as spy:
-        prog, carry, _ = prepare(n_grains, lx, "float64")
-    cfg = spy.call_args_list[0].args[0]
+    prog, carry, _ = prepare(n_grains, lx, "float64")
+    cfg = dem.DemParams(n_grains=n_grains, lx=lx, duration=1.0, dtype="float64").system()
     sys_ = dem.system(cfg)
-    states, lists = carry
+    states, lists = carry.state, carry.contacts
     vw, drag = jnp.ones((1,)), jnp.zeros(())
 
     # One member's pair list and the grains' tables (walls: still, for this timing).
@@ -78,7 +76,7 @@ def measure(n_grains, lx):
             sys_.force_kick, (0, 0, None, 0))(s, vw, drag, lists)[0]), states),
         "kick and drift": (looped(lambda s: jax.vmap(
             sys_.kick_drift, (0, 0, None))(s, vw, drag)), states),
-        "rebuild": (looped(lambda c: sys_.rebuild(*c)), carry),
+        "rebuild": (looped(lambda c: sys_.rebuild(c)), carry),
         "law alone": (looped(lambda c: law(c, fixed)), law_carry),
         "law with its input gathers": (looped(  # pos depends on the carry: gathered each step
             lambda c: law(c, law_inputs(pos + 0.0 * c[2][0]))), law_carry),

@@ -4,21 +4,30 @@
 bands, batched over seeds and parameters, jit-compiled. Start with `jshear.sweep`.
 
 Importing jshear turns on jax's 64-bit mode (`jax_enable_x64`) so that float64 runs are
-available; every jshear array has an explicit dtype (float32 by default).
+available; every jshear array has an explicit dtype (float32 by default). The models are
+found through `jshear.models` and imported when first used (`jshear.dem`, `jshear.meso`).
 """
 
 import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
-__version__ = "0.1.0"
-
-from jshear import driver, meso, observables, status  # noqa: E402
+from jshear._version import __version__  # noqa: E402
+from jshear import models, observables, status  # noqa: E402
+from jshear.driver import sweep  # noqa: E402
 from jshear.io import load  # noqa: E402
+from jshear.plan import plan  # noqa: E402
+from jshear.program import Program  # noqa: E402
 from jshear.result import Result  # noqa: E402
 from jshear.status import SimulationError  # noqa: E402
-from jshear.driver import Program, sweep  # noqa: E402
-from jshear.plan import plan  # noqa: E402
 
-__all__ = ["sweep", "plan", "load", "Result", "Program", "SimulationError", "meso", "observables",
-           "status", "driver", "__version__"]
+__all__ = ["sweep", "plan", "load", "Result", "Program", "SimulationError", "models",
+           "observables", "status", "__version__"]
+
+
+def __getattr__(name):
+    # `jshear.meso`, `jshear.dem` without importing them up front.
+    if name in ("meso", "dem"):
+        import importlib
+        return importlib.import_module(f"jshear.{name}")
+    raise AttributeError(f"module 'jshear' has no attribute {name!r}")

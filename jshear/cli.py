@@ -1,95 +1,129 @@
 """Command line: `python -m jshear sweep MODEL [options]` and `python -m jshear plot FILE`.
 
-The sweep options are the model's parameters (those of `jshear.meso.program` or
-`jshear.dem.program`), spelled with dashes: `--burn-in 2000`, `--delta 0.1 0.3 1.0`.
+The sweep options come from the model (`jshear.models`): its sweep axis, the options
+every sweep shares (`jshear.options`) and the fields of its parameters dataclass
+(`jshear.params`), spelled with dashes: `--burn-in 2000`, `--delta 0.1 0.3 1.0`.
 """
 
 from __future__ import annotations
 
 import argparse
-import inspect
 import os
 import sys
 
 import numpy as np
 
-DEFAULT_AXIS = {
-    # The paper's Fig. 4b/4d range, denser where n_sb and the stress turn.
-    "meso": ("delta", [0.001, 0.01, 0.03, 0.06, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7,
-                       0.8, 0.9, 1.0, 1.2]),
-    "dem": ("vw", [0.1, 0.3, 1.0, 3.0]),
-}
-DEFAULT_SEEDS = {"meso": 8, "dem": 2}
+from jshear import models
+from jshear import options as joptions
+from jshear import params as jparams
+
+_TRUE, _FALSE, _NONE = ("true", "yes", "1", "on"), ("false", "no", "0", "off"), ("none", "auto")
 
 
-def _add_program_options(parser, builder, axis, seeds):
-    for name, par in inspect.signature(builder).parameters.items():
-        flag = "--" + name.replace("_", "-")
-        default = par.default
-        if name == axis[0]:
-            parser.add_argument(flag, type=float, nargs="+", default=axis[1],
-                                help=f"sweep axis values (default {axis[1]})")
-        elif name == "seeds":
-            parser.add_argument(flag, type=int, default=seeds,
-                                help=f"seeds per value (default {seeds})")
-        elif isinstance(default, (tuple, list)):
-            parser.add_argument(flag, nargs="*", default=list(default),
-                                help=f"default {' '.join(map(str, default))}")
-        elif isinstance(default, bool):
-            parser.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"),
-                                default=default, help=f"default {default}")
-        elif isinstance(default, (int, float, str)):
-            parser.add_argument(flag, type=type(default), default=default,
-                                help=f"default {default}")
-        elif name == "packings":
-            parser.add_argument(flag, default=None, help="sweep file whose packings to reuse")
-        elif name == "series":
-            parser.add_argument(flag, nargs="*", default=None,
-                                help="full series to keep (default: the model's)")
-        elif default is None:
-            parser.add_argument(flag, type=float, default=None, help="default None")
+def _bool_parser(flag: str, optional: bool):
+    def parse(text: str):
+        word = text.strip().lower()
+        if word in _TRUE:
+            return True
+        if word in _FALSE:
+            return False
+        if optional and word in _NONE:
+            return None
+        allowed = "true or false" + (" (or none: the default rule)" if optional else "")
+        raise argparse.ArgumentTypeError(f"{flag} must be {allowed}, got {text!r}")
+    return parse
 
 
-def _discard(res, discard):
-    if res.model != "dem":
-        return 0.0  # the meso sweep's burn-in is already dropped
-    return 0.25 * float(res.params["duration"]) if discard is None else discard
+def _optional_float(text: str):
+    return None if text.strip().lower() in _NONE else float(text)
+
+
+def _add_param(parser, field):
+    meta = jparams.meta(field)
+    flag = "--" + field.name.replace("_", "-")
+    kind, default = meta["kind"], field.default
+    help_text = f"{meta['help']} (default {default})"
+    if kind is bool or kind == "optional bool":
+        parser.add_argument(flag, type=_bool_parser(flag, kind == "optional bool"),
+                            default=default, metavar="BOOL", help=help_text)
+    elif kind == "optional float":
+        parser.add_argument(flag, type=_optional_float, default=default, help=help_text)
+    elif kind == "path":
+        parser.add_argument(flag, default=default, help=help_text)
+    elif kind in (int, float, str):
+        parser.add_argument(flag, type=kind, default=default, choices=meta["choices"],
+                            help=help_text)
+    else:
+        raise TypeError(f"parameter {field.name}: no command-line kind {kind!r}")
+
+
+def _add_shared(parser, model):
+    h = joptions.SHARED_HELP
+    parser.add_argument("--" + model.axis.replace("_", "-"), dest=model.axis, type=float,
+                        nargs="+", default=list(model.cli_axis),
+                        help=f"sweep axis values (default {list(model.cli_axis)})")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[model.cli_seeds],
+                        help=f"{h['seeds']} (default {model.cli_seeds})")
+    parser.add_argument("--seed", type=int, default=joptions.SHARED["seed"],
+                        help=f"{h['seed']} (default 0)")
+    parser.add_argument("--n-blocks", type=int, default=joptions.SHARED["n_blocks"],
+                        help=f"{h['n_blocks']} (default {joptions.SHARED['n_blocks']})")
+    parser.add_argument("--chunk-blocks", type=int, default=joptions.SHARED["chunk_blocks"],
+                        help=f"{h['chunk_blocks']} (default 1)")
+    parser.add_argument("--member-group", default=None,
+                        help=f"{h['member_group']} (default {model.member_group!r})")
+    parser.add_argument("--observables", nargs="+", default=None,
+                        help=f"{h['observables']}: {' '.join(model.observables.available)}")
+    parser.add_argument("--series", nargs="*", default=None, help=h["series"])
+
+
+def _sweep_kwargs(args, model) -> dict:
+    kwargs = {model.axis: getattr(args, model.axis)}
+    seeds = args.seeds
+    kwargs["seeds"] = seeds[0] if len(seeds) == 1 else seeds
+    for name in ("seed", "n_blocks", "chunk_blocks", "member_group", "observables", "series"):
+        if getattr(args, name) is not None:
+            kwargs[name] = getattr(args, name)
+    for field in jparams.fields(model.params_type):
+        kwargs[field.name] = getattr(args, field.name)
+    return kwargs
 
 
 def main(argv=None) -> int:
-    from jshear.driver import _programs
-    programs = _programs()
     parser = argparse.ArgumentParser(prog="python -m jshear", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p_sweep = sub.add_parser("sweep", help="run a sweep and write an HDF5 file")
-    models = p_sweep.add_subparsers(dest="model", required=True)
-    for model, builder in programs.items():
-        mp = models.add_parser(model, help=f"the {model} model")
+    kinds = p_sweep.add_subparsers(dest="model", required=True)
+    for name in models.names():
+        model = models.get(name)
+        mp = kinds.add_parser(name, help=f"the {name} model")
         mp.add_argument("--out", required=True, help="HDF5 file written as the sweep goes")
         mp.add_argument("--no-progress", action="store_true")
         mp.add_argument("--overwrite", action="store_true",
                         help="replace an --out file written by a different sweep")
         mp.add_argument("--max-chunks", type=int, default=None,
                         help="stop after this many chunks (resume by running again)")
-        _add_program_options(mp, builder, DEFAULT_AXIS[model], DEFAULT_SEEDS[model])
-    p_plot = sub.add_parser("plot", help="draw the figures of sweep files (a DEM and a "
-                            "meso file together also give the side-by-side panels)")
+        _add_shared(mp, model)
+        for field in jparams.fields(model.params_type):
+            _add_param(mp, field)
+    p_plot = sub.add_parser("plot", help="draw the figures of sweep files (files of models "
+                            "that pair, e.g. a DEM and a meso file, also give the side-by-side "
+                            "panels)")
     p_plot.add_argument("files", nargs="+")
     p_plot.add_argument("--outdir", default="figures")
     p_plot.add_argument("--format", default="png")
     p_plot.add_argument("--discard", type=float, default=None,
-                        help="DEM transient (time units) left out of the averages "
-                             "(default: the first quarter of the duration)")
+                        help="transient (time units) left out of the averages "
+                             "(default: the model's, e.g. the DEM's first quarter)")
     args = parser.parse_args(argv)
 
     if args.command == "sweep":
         import jshear
-        builder = programs[args.model]
-        params = {name: getattr(args, name) for name in inspect.signature(builder).parameters
-                  if getattr(args, name, None) is not None}
+        model = models.get(args.model)
         try:
             res = jshear.sweep(args.model, out=args.out, progress=not args.no_progress,
-                               overwrite=args.overwrite, max_chunks=args.max_chunks, **params)
+                               overwrite=args.overwrite, max_chunks=args.max_chunks,
+                               **_sweep_kwargs(args, model))
         except (ValueError, jshear.SimulationError) as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
@@ -110,13 +144,15 @@ def main(argv=None) -> int:
     from jshear.io import load
     try:
         results = [load(path) for path in args.files]
-        meso = [r for r in results if r.model == "meso"]
         figs = {}
         for res in results:
-            partner = meso[0] if res.model == "dem" and len(meso) == 1 else None
+            partner_model = models.lookup(res.model, "compare_with")
+            partners = [r for r in results if r.model == partner_model]
+            discard = (args.discard if args.discard is not None
+                       else models.lookup(res.model, "default_discard", lambda p: 0.0)(res.params))
             figs.update(plots.figures(res, outdir=args.outdir, fmt=args.format,
-                                      discard=_discard(res, args.discard),
-                                      meso=partner))
+                                      discard=discard,
+                                      partner=partners[0] if len(partners) == 1 else None))
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

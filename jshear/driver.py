@@ -1,269 +1,37 @@
 """`jshear.sweep`: run a model over parameter values x seeds, batched, chunked, resumable.
 
-The driver knows nothing of the physics. A model hands it a `Program`: a single-member
-`init_fn(key, param) -> state` and `record_fn(state, param) -> (state, records)` that
-advances one record interval. The driver
+The driver knows nothing of the physics, nor any model by name: it finds the model in
+`jshear.models`, which hands it a `jshear.program.Program`. The driver
 
-* flattens parameter values x seeds into members and vmaps both functions over them,
-  compiling each once (ahead of time, so compile time is measured apart);
-* scans `record_fn` over a chunk of whole time blocks, then on the host checks every
-  member's status, accumulates block sums, writes the chunk and a checkpoint of the
-  state to the store (HDF5, or an in-memory HDF5 for `out=None`), and ticks the
-  progress bar;
+* runs the Program's batched `record_fn` (vmapped over members by the model), compiled
+  once per chunk shape ahead of time so that compile time is measured apart;
+* scans it over a chunk of whole time blocks, then on the host checks every member's
+  status, accumulates block sums, writes the chunk and a checkpoint of the state to the
+  store (HDF5, or an in-memory HDF5 for `out=None`), and ticks the progress bar;
 * resumes from the store's checkpoint: an interrupted sweep loses at most the chunk in
   flight, and a resumed sweep equals an uninterrupted one (same keys, same order).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import inspect
-import math
+import os
+import shutil
 import time
-from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jshear import io as jio
+from jshear import options as joptions
 from jshear import status as jstatus
-from jshear._checks import check_choice, check_int
+from jshear._checks import check_int
+from jshear.program import Program, member_keys, member_params, overflowed, until_fits
 from jshear.result import Result
 
-
-@dataclasses.dataclass(frozen=True)
-class Program:
-    """What the sweep driver needs from a model (built by e.g. `jshear.meso.program`).
-
-    The functions work on the whole batch of M members (member m = parameter m // S,
-    seed m % S); a model written for one system gets them from `batched_fns`.
-
-    Attributes:
-      model: model name ("meso", "dem").
-      param_name: name of the sweep axis ("delta", "vw").
-      param_values: `[P]` values of the sweep axis.
-      seeds: the S seed numbers.
-      config: static configuration, JSON-serialisable; stored as HDF5 attributes.
-      init_fn: `(keys [M, 2], params [M], timing: dict) -> carry`; may compile and
-        time itself (adding to timing["compile_s"] and timing["<init phase>_s"]).
-      record_fn: `(carry, params) -> (carry, {name: [M, ...]})`, one record interval;
-        traceable (the driver scans and compiles it).
-      steps_per_record: model steps per record interval (for the work count).
-      n_warmup_records: record intervals run before recording (burn-in).
-      n_records: record intervals recorded.
-      record_names: records kept as block sums; series_names: also as full series.
-      n_blocks: time blocks (for block-averaged errors; chunks are whole blocks).
-      chunk_blocks: blocks per chunk of work.
-      base_seed: member keys are fold_in(PRNGKey(base_seed), seed number).
-      time_per_record: model time units per record interval.
-      work_per_step: work per member per step (sites, grains).
-      work_unit: its name, e.g. "site_updates", "particle_steps".
-      phases: names of the (init, warm-up, run) phases in `Result.timing`.
-      status_fn: optional `carry -> [M] int32` status bit masks (traceable).
-      time_fn: optional `carry -> [M]` model time (for error messages).
-      save_fn: `carry -> pytree of arrays` to checkpoint (default: the carry).
-      load_fn: `list of arrays -> carry`, the inverse of save_fn's leaves.
-      grow_fn: optional `carry -> carry` with more neighbour capacity; the driver calls
-        it on a NEIGHBOR_OVERFLOW status and reruns the chunk.
-      init_work: work done by `init_fn` per member, in `work_unit`s.
-      record_specs: {name: (per-member shape, numpy dtype)} of the records.
-      frame_fn: optional `carry -> {name: [M, ...]}`, a snapshot of every member, saved
-        after initialisation and after every chunk (`Result.frames`).
-      packing_fn: optional `carry -> (pytree, meta)` after initialisation: the prepared
-        initial states per seed and a JSON-able dict of what made them, kept in the
-        file's /packings for reuse (`jshear.dem.program(packings=...)`).
-      member_group: members run together (vmapped) in a chunk; groups run one after
-        another inside the same compiled chunk (`lax.map`). None: all members at once.
-        Every carry leaf must have the member axis first. Not part of the sweep's
-        identity: it changes the run time, not the physics (results agree to rounding).
-    """
-
-    model: str
-    param_name: str
-    param_values: np.ndarray
-    seeds: tuple
-    config: dict
-    init_fn: Callable
-    record_fn: Callable
-    steps_per_record: int
-    n_warmup_records: int
-    n_records: int
-    record_names: tuple
-    series_names: tuple
-    n_blocks: int
-    chunk_blocks: int
-    base_seed: int
-    time_per_record: float
-    work_per_step: int
-    work_unit: str
-    phases: tuple = ("init", "warmup", "run")
-    status_fn: Callable | None = None
-    time_fn: Callable | None = None
-    save_fn: Callable | None = None
-    load_fn: Callable | None = None
-    grow_fn: Callable | None = None
-    init_work: int = 0
-    record_specs: dict = dataclasses.field(default_factory=dict)
-    frame_fn: Callable | None = None
-    packing_fn: Callable | None = None
-    member_group: int | None = None
-
-    @property
-    def n_members(self) -> int:
-        return len(self.param_values) * len(self.seeds)
-
-    @property
-    def block_len(self) -> int:
-        return math.ceil(self.n_records / self.n_blocks)
-
-    @property
-    def chunk_len(self) -> int:
-        return self.block_len * self.chunk_blocks
-
-    @property
-    def n_chunks(self) -> int:
-        return math.ceil(self.n_blocks / self.chunk_blocks)
-
-    @property
-    def n_warmup_chunks(self) -> int:
-        return math.ceil(self.n_warmup_records / self.chunk_len)
-
-    def __post_init__(self):
-        check_int("n_blocks", self.n_blocks, minimum=1, maximum=self.n_records)
-        if self.member_group is not None:
-            check_int("member_group", self.member_group, minimum=1)
-        check_int("chunk_blocks", self.chunk_blocks, minimum=1, maximum=self.n_blocks)
-
-    def block_count(self) -> np.ndarray:
-        """Records in each block `[n_blocks]` (the last ones may be shorter)."""
-        start = np.arange(self.n_blocks) * self.block_len
-        return np.clip(self.n_records - start, 0, self.block_len)
-
-    def identity(self) -> dict:
-        """Everything that defines the results: a resumed sweep must match it."""
-        return dict(model=self.model, param_name=self.param_name,
-                    param_values=[float(v) for v in self.param_values],
-                    seeds=[int(s) for s in self.seeds], config=self.config)
-
-
-def batched_fns(init_one, record_one, status_one=None, time_one=None):
-    """Batched Program functions from single-member ones, by jax.vmap.
-
-    Returns:
-      dict with init_fn, record_fn, status_fn, time_fn, load_fn for `Program(**...)`.
-    """
-    init_v = jax.jit(jax.vmap(init_one))
-
-    def init_fn(keys, params, timing):
-        tc = time.perf_counter()
-        compiled = init_v.lower(keys, params).compile()
-        timing["compile_s"] = timing.get("compile_s", 0.0) + time.perf_counter() - tc
-        return compiled(keys, params)
-
-    shapes = {}
-
-    def load_fn(leaves, keys, params):
-        if "tree" not in shapes:
-            shapes["tree"] = jax.tree_util.tree_structure(jax.eval_shape(init_v, keys, params))
-        return jax.tree_util.tree_unflatten(shapes["tree"], [jnp.asarray(x) for x in leaves])
-
-    return dict(init_fn=init_fn, record_fn=jax.vmap(record_one),
-                status_fn=None if status_one is None else jax.vmap(status_one),
-                time_fn=None if time_one is None else jax.vmap(time_one), load_fn=load_fn)
-
-
-def check_seeds(seeds) -> tuple:
-    """`seeds` as a tuple of distinct non-negative ints: an int S means 0..S-1."""
-    if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, bool):
-        check_int("seeds", seeds, minimum=1)
-        return tuple(range(int(seeds)))
-    try:
-        seed_list = tuple(int(check_int("seeds[i]", s, minimum=0)) for s in seeds)
-    except TypeError:
-        raise ValueError(f"seeds must be an int >= 1 or a list of seed numbers, got {seeds!r}") from None
-    if not seed_list:
-        raise ValueError("seeds must be an int >= 1 or a non-empty list of seed numbers")
-    if len(set(seed_list)) != len(seed_list):
-        raise ValueError(f"seeds must be distinct, got {list(seed_list)}")
-    return seed_list
-
-
-def observable_names(observables) -> list:
-    """The observables asked for, as a list of names."""
-    return [observables] if isinstance(observables, str) else [str(n) for n in observables]
-
-
-def select_observables(observables, series, *, available, needs=None, needs_series=None,
-                       default_series=()):
-    """The records and series a model computes and stores for the requested observables.
-
-    Args:
-      observables: names asked for (each among `available`).
-      series: names to store as full series; None: `default_series` among the records.
-      needs: {observable: records it is made of} (default: the record of its own name).
-      needs_series: {observable: records it needs as full series} (e.g. avalanche sizes
-        need the stress series).
-
-    Returns:
-      (records, series): tuples of record names.
-    """
-    needs, needs_series = needs or {}, needs_series or {}
-    if isinstance(observables, str):
-        observables = (observables,)
-    names = tuple(observables)
-    if not names:
-        raise ValueError(f"observables must name at least one of {', '.join(available)}")
-    records = []
-    for name in names:
-        check_choice("observables", name, available)
-        for rec in needs.get(name, (name,)):
-            if rec not in records:
-                records.append(rec)
-    if series is None:
-        series = [s for s in default_series if s in records]
-    elif isinstance(series, str):
-        series = [series]
-    series = list(series)
-    for name in names:
-        for rec in needs_series.get(name, ()):
-            if rec not in series:
-                series.append(rec)
-    for name in series:
-        if name not in records:
-            raise ValueError(f"series {name!r} must be among the records of the observables "
-                             f"asked for: {', '.join(records)}")
-    return tuple(records), tuple(series)
-
-
-def member_keys(program: Program) -> jax.Array:
-    """`[M, 2]` uint32 keys; member m = (parameter m // S, seed m % S).
-
-    The key depends on the seed number only, so the same seed gives the same initial
-    state at every parameter value (common random numbers across the sweep axis).
-    """
-    base = jax.random.PRNGKey(program.base_seed)
-    keys = jnp.stack([jax.random.fold_in(base, s) for s in program.seeds])
-    return jnp.tile(keys, (len(program.param_values), 1))
-
-
-def member_params(program: Program, dtype) -> jax.Array:
-    return jnp.asarray(np.repeat(program.param_values, len(program.seeds)), dtype=dtype)
-
-
-def resolve_member_group(value) -> int | None:
-    """A model's `member_group` option as `Program.member_group`: "auto" (1 on a CPU,
-    all members at once elsewhere), "all" / None (all at once) or an int >= 1 (also
-    as a string, from the command line)."""
-    if isinstance(value, str) and value.strip().isdigit():
-        value = int(value)
-    if value == "auto":
-        return 1 if jax.default_backend() == "cpu" else None
-    if value == "all" or value is None:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"member_group must be 'auto', 'all' or an int >= 1; got {value!r}")
-    return int(value)
+# A chunk's records are held in memory at once (on the device and on the host):
+# refuse a sweep whose chunk would need more than this share of the available memory.
+CHUNK_MEMORY_SHARE = 0.25
 
 
 def _in_member_groups(chunk_fn, group: int | None, n_members: int):
@@ -308,12 +76,52 @@ def _masked_scan(step_fn, state, param, n_active, length):
     return jax.lax.scan(body, state, jnp.arange(length))
 
 
-class _Clock:
-    def __init__(self, timing: dict):
-        self.timing = timing
+def _add(timing: dict, key: str, value):
+    timing[key] = timing.get(key, 0) + value
 
-    def add(self, key: str, seconds: float):
-        self.timing[key] = self.timing.get(key, 0.0) + seconds
+
+def _human(n_bytes: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if n_bytes < 1024 or unit == "PiB":
+            return f"{n_bytes:.3g} {unit}"
+        n_bytes /= 1024
+    return f"{n_bytes:.3g} EiB"
+
+
+def _available_memory() -> int:
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return 1 << 62
+
+
+def check_sizes(program: Program, out):
+    """Refuse, before anything runs, a sweep whose records can't fit: one chunk's
+    records in memory, or the file (on disk, or in memory for out=None)."""
+    sizes = jio.record_bytes(program)
+    per_record = sum(int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+                     for shape, dtype in (program.record_specs[n] for n in program.record_names))
+    chunk = program.chunk_len * program.n_members * per_record
+    memory = _available_memory()
+    advice = ("record less often (sample_every), keep fewer series (series=[...]) or run "
+              "less time (duration / steps)")
+    if chunk > CHUNK_MEMORY_SHARE * memory:
+        raise ValueError(
+            f"the records of one chunk would need {_human(chunk)} ({program.chunk_len} "
+            f"records x {program.n_members} members x {per_record} bytes), more than "
+            f"{CHUNK_MEMORY_SHARE:.0%} of the {_human(memory)} of memory available: use more "
+            f"n_blocks (smaller chunks), or {advice}")
+    total = sum(sizes.values())
+    if out is None:
+        room, where = memory, "memory available (out=None keeps the file in memory)"
+    else:
+        folder = os.path.dirname(os.path.abspath(os.fspath(out)))
+        room, where = shutil.disk_usage(folder).free, f"free disk space in {folder!r}"
+    if total > room:
+        raise ValueError(
+            f"the sweep's records would need {_human(total)} (series {_human(sizes['series'])}, "
+            f"time axis {_human(sizes['time'])}, block sums {_human(sizes['blocks'])}), more "
+            f"than the {_human(room)} of {where}: {advice}")
 
 
 def run_program(program: Program, *, out=None, progress: bool = True, resume: bool = True,
@@ -321,12 +129,57 @@ def run_program(program: Program, *, out=None, progress: bool = True, resume: bo
     """Run a Program; see `sweep` for the arguments."""
     if max_chunks is not None:
         check_int("max_chunks", max_chunks, minimum=1)
+    jio.check_out(out)
+    check_sizes(program, out)
     dtype = jnp.dtype(program.config.get("dtype", "float32"))  # of the sweep axis values
-    with jio.SweepStore.open(out, program, resume=resume,
-                             overwrite=overwrite) as store:
+    with jio.SweepStore.open(out, program, resume=resume, overwrite=overwrite) as store:
         if not store.complete:
             _drive(program, store, progress=progress, max_chunks=max_chunks, dtype=dtype)
         return store.to_result()
+
+
+class _Chunks:
+    """The compiled chunk functions of a Program: warm-up and recording chunks, each
+    `(carry, params, n_active) -> (carry, records)` (records None in the warm-up), compiled
+    on first use and again after a capacity growth changes the carry's shapes."""
+
+    def __init__(self, program: Program, params, timing: dict):
+        self.program, self.params, self.timing = program, params, timing
+        length, group, M = program.chunk_len, program.options.member_group, program.n_members
+
+        def chunk_of(step_fn):
+            return _in_member_groups(
+                lambda carry, params, n_active: _masked_scan(step_fn, carry, params, n_active,
+                                                             length), group, M)
+        self.fns = {"run": chunk_of(program.record_fn),
+                    # Records unused: XLA drops them.
+                    "warmup": chunk_of(lambda c, p: (program.record_fn(c, p)[0], None))}
+        self.compiled = {}
+
+    def _compiled(self, name, carry):
+        if name not in self.compiled:
+            tc = time.perf_counter()
+            self.compiled[name] = jax.jit(self.fns[name]).lower(
+                carry, self.params, jnp.int32(self.program.chunk_len)).compile()
+            _add(self.timing, "compile_s", time.perf_counter() - tc)
+        return self.compiled[name]
+
+    def run(self, name: str, carry, n_active: int):
+        """One chunk; on neighbour overflow the capacity grows and the chunk reruns."""
+        program = self.program
+
+        def attempt(carry):
+            out = jax.block_until_ready(
+                self._compiled(name, carry)(carry, self.params, jnp.int32(n_active)))
+            over = (program.hooks.grow_fn is not None and program.status_fn is not None
+                    and overflowed(program.status_fn(out[0])))
+            return out, over
+
+        def grow(carry):
+            self.compiled.clear()  # shapes change: recompile
+            return program.hooks.grow_fn(carry)
+        out, _ = until_fits(attempt, grow, carry, timing=self.timing)
+        return out
 
 
 def _drive(program: Program, store, *, progress, max_chunks, dtype):
@@ -334,67 +187,28 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
 
     init_phase, warm_phase, run_phase = program.phases
     unit = program.work_unit
-    clock = _Clock(store.timing)
+    timing = store.timing
     keys = member_keys(program)
     params = member_params(program, dtype)
     M = program.n_members
     P, S = len(program.param_values), len(program.seeds)
     chunk_len = program.chunk_len
     work_per_record = program.steps_per_record * program.work_per_step * M
+    chunks = _Chunks(program, params, timing)
     t0 = time.perf_counter()
 
-    def chunk_of(step_fn):
-        return _in_member_groups(
-            lambda carry, params, n_active: _masked_scan(step_fn, carry, params, n_active,
-                                                         chunk_len),
-            program.member_group, M)
-
-    advance = chunk_of(program.record_fn)
-    # Records unused: XLA drops them.
-    warm_chunk = chunk_of(lambda c, p: (program.record_fn(c, p)[0], None))
-
-    def warm(carry, params, n_active):
-        return warm_chunk(carry, params, n_active)[0]
-
-    compiled = {}
-
-    def compiled_fn(name, fn, *args):
-        if name not in compiled:
-            tc = time.perf_counter()
-            compiled[name] = jax.jit(fn).lower(*args).compile()
-            clock.add("compile_s", time.perf_counter() - tc)
-        return compiled[name]
-
-    def run_chunk(name, fn, carry, n_active):
-        """Run one chunk; on neighbour overflow grow the capacity and rerun it."""
-        for _ in range(8):
-            out = compiled_fn(name, fn, carry, params, jnp.int32(chunk_len))(
-                carry, params, jnp.int32(n_active))
-            out = jax.block_until_ready(out)
-            new_carry = out[0] if isinstance(out, tuple) else out
-            if program.grow_fn is None or program.status_fn is None:
-                return out
-            codes = np.asarray(program.status_fn(new_carry))
-            if not np.any(codes & jstatus.NEIGHBOR_OVERFLOW):
-                return out
-            carry = program.grow_fn(carry)
-            clock.timing["neighbor_regrowths"] = clock.timing.get("neighbor_regrowths", 0) + 1
-            compiled.clear()  # shapes changed: recompile
-        return out
-
     if store.state is None:
-        ti, compile_before = time.perf_counter(), clock.timing.get("compile_s", 0.0)
-        carry = jax.block_until_ready(program.init_fn(keys, params, clock.timing))
-        compile_during = clock.timing.get("compile_s", 0.0) - compile_before
-        clock.add(f"{init_phase}_s", time.perf_counter() - ti - compile_during)
-        clock.timing[f"{init_phase}_{unit}"] = (clock.timing.get(f"{init_phase}_{unit}", 0)
-                                                + program.init_work * M)
+        ti, compile_before = time.perf_counter(), timing.get("compile_s", 0.0)
+        carry = jax.block_until_ready(program.init_fn(keys, params, timing))
+        compile_during = timing.get("compile_s", 0.0) - compile_before
+        _add(timing, f"{init_phase}_s", time.perf_counter() - ti - compile_during)
         _check_status(program, carry, "after initialisation")
         tw = time.perf_counter()
         _write_frame(program, store, 0, carry)
-        packings = None if program.packing_fn is None else program.packing_fn(carry)
-        store.commit_init(_saved(program, carry), packings=packings)
-        clock.add("io_s", time.perf_counter() - tw)
+        packing_fn = program.hooks.packing_fn
+        store.commit_init(program.save_fn(carry),
+                          packings=None if packing_fn is None else packing_fn(carry))
+        _add(timing, "io_s", time.perf_counter() - tw)
     else:
         carry = program.load_fn(store.state, keys, params)
 
@@ -410,68 +224,62 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
             k = store.warmup_chunks_done
             n_active = min(chunk_len, program.n_warmup_records - k * chunk_len)
             tr = time.perf_counter()
-            carry = run_chunk("warmup", warm, carry, n_active)
-            clock.add(f"{warm_phase}_s", time.perf_counter() - tr)
-            clock.timing[f"{warm_phase}_{unit}"] = (clock.timing.get(f"{warm_phase}_{unit}", 0)
-                                                    + n_active * work_per_record)
+            carry, _ = chunks.run("warmup", carry, n_active)
+            _add(timing, f"{warm_phase}_s", time.perf_counter() - tr)
+            _add(timing, f"{warm_phase}_{unit}", n_active * work_per_record)
             _check_status(program, carry, f"in warm-up chunk {k}")
             tw = time.perf_counter()
-            store.commit_warmup(k + 1, _saved(program, carry))
-            clock.add("io_s", time.perf_counter() - tw)
+            store.commit_warmup(k + 1, program.save_fn(carry))
+            _add(timing, "io_s", time.perf_counter() - tw)
             ran += 1
             bar.update(1)
 
+        edges = program.block_edges()
         while store.chunks_done < program.n_chunks:
             if max_chunks is not None and ran >= max_chunks:
                 return
             k = store.chunks_done
-            r0 = k * chunk_len
-            n_active = int(min(chunk_len, program.n_records - r0))
+            b0, b1 = program.chunk_blocks_of(k)
+            r0, r1 = program.chunk_records(k)
+            n_active = r1 - r0
             tr = time.perf_counter()
-            carry, records = run_chunk("run", advance, carry, n_active)
+            carry, records = chunks.run("run", carry, n_active)
             records = {name: np.moveaxis(np.asarray(rec), 0, 1)  # [M, chunk_len, ...]
                        for name, rec in jax.device_get(records).items()}
-            clock.add(f"{run_phase}_s", time.perf_counter() - tr)
-            clock.timing[f"{run_phase}_{unit}"] = (clock.timing.get(f"{run_phase}_{unit}", 0)
-                                                   + n_active * work_per_record)
+            _add(timing, f"{run_phase}_s", time.perf_counter() - tr)
+            _add(timing, f"{run_phase}_{unit}", n_active * work_per_record)
             _check_status(program, carry, f"in chunk {k}")
             _check_records(program, records, n_active, r0)
 
             tw = time.perf_counter()
-            b0 = k * program.chunk_blocks
-            nb = min(program.chunk_blocks, program.n_blocks - b0)
+            bounds = list(zip(edges[b0:b1] - r0, edges[b0 + 1:b1 + 1] - r0))  # in the chunk
             block_sums, series = {}, {}
             for name in program.record_names:
-                rec = records[name].reshape((P, S) + records[name].shape[1:])
-                valid = np.arange(rec.shape[2]) < n_active
-                masked = np.where(valid.reshape((1, 1, -1) + (1,) * (rec.ndim - 3)), rec, 0)
-                blocks = masked.reshape((P, S, program.chunk_blocks, program.block_len) + rec.shape[3:])
-                block_sums[name] = blocks.sum(axis=3, dtype=float)[:, :, :nb]
+                rec = records[name].reshape((P, S) + records[name].shape[1:])[:, :, :n_active]
+                block_sums[name] = np.stack([rec[:, :, a:b].sum(axis=2, dtype=float)
+                                             for a, b in bounds], axis=2)
                 if name in program.series_names:
-                    series[name] = rec[:, :, :n_active]
-            store.write_chunk(k, b0, block_sums, r0, series)
+                    series[name] = rec
+            store.write_chunk(b0, block_sums, r0, series)
             _write_frame(program, store, k + 1, carry)
-            store.commit_chunk(k + 1, _saved(program, carry))
-            clock.add("io_s", time.perf_counter() - tw)
+            store.commit_chunk(k + 1, program.save_fn(carry))
+            _add(timing, "io_s", time.perf_counter() - tw)
             ran += 1
             bar.update(1)
         store.finish()
     finally:
         bar.close()
-        clock.add("total_s", time.perf_counter() - t0)
+        _add(timing, "total_s", time.perf_counter() - t0)
         store.save_timing()
 
 
 def _write_frame(program: Program, store, index: int, carry):
-    if program.frame_fn is None:
+    frame_fn = program.hooks.frame_fn
+    if frame_fn is None:
         return
-    records = min(index * program.chunk_len, program.n_records)
+    records = 0 if index == 0 else program.chunk_records(index - 1)[1]
     t = (program.n_warmup_records + records) * program.time_per_record
-    store.write_frame(index, t, jax.device_get(program.frame_fn(carry)))
-
-
-def _saved(program: Program, carry):
-    return carry if program.save_fn is None else program.save_fn(carry)
+    store.write_frame(index, t, jax.device_get(frame_fn(carry)))
 
 
 def _member(program: Program, m: int) -> dict:
@@ -512,11 +320,8 @@ def _check_records(program: Program, records, n_active: int, r0: int):
                 member=_member(program, m), time=t)
 
 
-_DRIVER_OPTIONS = ("out", "progress", "resume", "overwrite", "max_chunks")
-
-
 def sweep(model: str, *, out=None, progress: bool = True, resume: bool = True,
-          overwrite: bool = False, max_chunks: int | None = None, **params) -> Result:
+          overwrite: bool = False, max_chunks: int | None = None, **kwargs) -> Result:
     """Run a model over a grid of parameter values x seeds.
 
     Examples:
@@ -525,7 +330,8 @@ def sweep(model: str, *, out=None, progress: bool = True, resume: bool = True,
       >>> res.mean("n_sb"), res.sem("n_sb")          # arrays [n_delta]
 
     Args:
-      model: "meso" (parameters: `jshear.meso.program`) or "dem" (`jshear.dem.program`).
+      model: a name in `jshear.models`: "meso" (parameters: `jshear.meso.MesoParams`) or
+        "dem" (`jshear.dem.DemParams`).
       out: HDF5 path written as the sweep goes; None keeps the result in memory.
       progress: show a tqdm progress bar over chunks.
       resume: if `out` holds an unfinished sweep with the same parameters, go on from
@@ -533,33 +339,14 @@ def sweep(model: str, *, out=None, progress: bool = True, resume: bool = True,
       overwrite: replace an `out` file written by a different sweep (else an error).
       max_chunks: run at most this many chunks in this call, then return the partial
         result (`result.complete` is False); a later call resumes. For time-limited jobs.
-      **params: the model's parameters, e.g. delta=[...], seeds=8, L=80.
+      **kwargs: the sweep axis (the model's `axis`: `delta=[...]`, `vw=[...]`), the
+        options every model shares (`jshear.options`: seeds (required), seed = 0 (base
+        seed), n_blocks = 20, chunk_blocks = 1, member_group (default the model's),
+        observables, series) and the model's own parameters.
 
     Returns:
       Result: `.data`, `.mean(name)`, `.sem(name)`, `.params`, `.timing`.
     """
-    programs = _programs()
-    if model not in programs:
-        raise ValueError(f"model must be one of {', '.join(map(repr, programs))}; got {model!r}")
-    builder = programs[model]
-    try:
-        inspect.signature(builder).bind(**params)
-    except TypeError as err:
-        allowed = [p for p in inspect.signature(builder).parameters]
-        raise ValueError(f"sweep({model!r}): {err}; its parameters are {', '.join(allowed)} "
-                         f"and the driver's {', '.join(_DRIVER_OPTIONS)}") from None
-    program = builder(**params)
+    program = joptions.build(model, **kwargs)
     return run_program(program, out=out, progress=progress, resume=resume,
                        overwrite=overwrite, max_chunks=max_chunks)
-
-
-def _programs() -> dict:
-    from jshear import meso
-    progs = {"meso": meso.program}
-    try:
-        from jshear import dem
-    except ImportError:
-        return progs
-    if hasattr(dem, "program"):
-        progs["dem"] = dem.program
-    return progs

@@ -1,6 +1,7 @@
-"""HDF5 storage of sweeps: written as the sweep goes, resumable, read back by `load`.
+"""The sweep file: its HDF5 layout, written as the sweep goes, read back by `load`.
 
-Layout of a sweep file (all arrays indexed [parameter, seed, ...]):
+Everything that reads or writes the layout is in this module. Layout of a sweep file
+(arrays indexed [parameter, seed, ...]):
 
     /                      attrs: format, format_version, jshear_version, model,
                            param_name, identity (JSON of everything that defines the
@@ -15,13 +16,17 @@ Layout of a sweep file (all arrays indexed [parameter, seed, ...]):
     /blocks/start_time     [B]   time at the start of each block
     /frames/<name>         [P, S, F, ...]  snapshots (frames=True): after initialisation
                            and after each chunk; /frames/time [F], attr frames_done
-    /packings/<i>          leaves of the prepared packings, one per seed (DEM); attrs
-                           seeds, meta (JSON of the parameters that made them)
-    /checkpoint/<i>        leaves of the batched state after the last finished chunk
+    /packings/<leaf>       the prepared packings, one per seed (DEM); attrs seeds, meta
+                           (JSON of the parameters that made them)
+    /checkpoint/<leaf>     the batched state after the last finished chunk
     /timing                attrs: wall seconds by phase and the work done
 
-A chunk's records are written at fixed positions before its checkpoint and counter are
-updated, so rerunning a chunk after an interruption rewrites the same values.
+Format versions: 2 stores the leaves of a saved state (checkpoint, packings) by key path
+(`jshear.program.leaf_names`: "pos", "xi", ...; group attr `leaves`); 1 stored them by
+leaf index ("0", "1", ...; group attr `n_leaves`). Both are read; a file of a newer
+format is refused with its version. A chunk's records are written at fixed positions
+before its checkpoint and counter are updated, so rerunning a chunk after an
+interruption rewrites the same values.
 """
 
 from __future__ import annotations
@@ -32,13 +37,13 @@ import os
 import h5py
 import numpy as np
 
+from jshear._version import __version__
+from jshear.program import leaf_names
+from jshear.result import Result
+
 FORMAT = "jshear-sweep"
-FORMAT_VERSION = 1
-
-
-def _version() -> str:
-    from jshear import __version__
-    return __version__
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 
 
 def _attr_value(value):
@@ -51,6 +56,34 @@ def _attr_value(value):
     if value is None:
         return "None"
     return value
+
+
+def record_bytes(program) -> dict:
+    """Bytes a sweep's records take in its file: {"time", "series", "blocks"}."""
+    P, S = len(program.param_values), len(program.seeds)
+    T, B = program.n_records, program.n_blocks
+
+    def size(name, dtype, n):
+        shape, _ = program.record_specs[name]
+        return P * S * n * int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+    series = sum(size(name, program.record_specs[name][1], T) for name in program.series_names)
+    blocks = sum(size(name, "f8", B) for name in program.record_names)
+    return dict(time=8 * T, series=series, blocks=blocks)
+
+
+def check_out(path):
+    """Refuse an `out` path whose folder does not exist, before anything runs."""
+    if path is None:
+        return None
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ValueError(f"out={path!r}: the folder {folder!r} does not exist; create it "
+                         f"first or choose another path")
+    if os.path.isdir(path):
+        raise ValueError(f"out={path!r} is a folder; give a file path such as "
+                         f"{os.path.join(path, 'sweep.h5')!r}")
+    return path
 
 
 class SweepStore:
@@ -69,10 +102,11 @@ class SweepStore:
             store = cls(f, program)
             store._create(identity)
             return store
-        path = os.fspath(path)
+        path = check_out(path)
         if os.path.exists(path):
-            existing = _read_identity(path)
+            existing, version = _read_identity(path)
             if existing == identity and resume:
+                _check_version(path, version)
                 return cls(h5py.File(path, "r+"), program)
             if not overwrite:
                 if existing is None:
@@ -96,12 +130,13 @@ class SweepStore:
 
     def _create(self, identity: str):
         f, prog = self.f, self.program
-        f.attrs.update(format=FORMAT, format_version=FORMAT_VERSION, jshear_version=_version(),
+        f.attrs.update(format=FORMAT, format_version=FORMAT_VERSION, jshear_version=__version__,
                        model=prog.model, param_name=prog.param_name, identity=identity,
                        complete=False, chunks_done=0, warmup_chunks_done=0,
                        time_per_record=prog.time_per_record,
                        steps_per_record=prog.steps_per_record,
-                       n_warmup_records=prog.n_warmup_records)
+                       n_warmup_records=prog.n_warmup_records,
+                       phases=np.asarray(prog.phases, dtype=h5py.string_dtype()))
         for key, value in prog.config.items():
             f.attrs[key] = _attr_value(value)
         f.attrs[prog.param_name] = np.asarray(prog.param_values)
@@ -110,9 +145,8 @@ class SweepStore:
         f[prog.param_name] = np.asarray(prog.param_values)
         f["seeds"] = np.asarray(prog.seeds)
         f["time"] = (prog.n_warmup_records + np.arange(1, T + 1)) * prog.time_per_record
-        count = prog.block_count()
-        f["blocks/count"] = count
-        f["blocks/start_time"] = (prog.n_warmup_records + np.arange(B) * prog.block_len) * prog.time_per_record
+        f["blocks/count"] = prog.block_count()
+        f["blocks/start_time"] = (prog.n_warmup_records + prog.block_edges()[:-1]) * prog.time_per_record
         for name in prog.record_names:
             shape, _ = prog.record_specs[name]
             f.create_dataset(f"blocks/{name}", shape=(P, S, B) + shape, dtype="f8",
@@ -140,10 +174,11 @@ class SweepStore:
 
     @property
     def state(self):
-        """Leaves of the checkpointed batched state, or None before the first one."""
+        """The checkpointed batched state's leaves (`read_leaves`), or None before the
+        first checkpoint."""
         if "checkpoint" not in self.f:
             return None
-        return _read_leaves(self.f["checkpoint"])
+        return read_leaves(self.f["checkpoint"])
 
     @property
     def timing(self) -> dict:
@@ -158,15 +193,15 @@ class SweepStore:
         self.f.flush()
 
     def _write_leaves(self, name: str, tree):
-        """The leaves of a pytree as datasets 0, 1, ... of a fresh group `name`."""
+        """The leaves of a pytree as datasets named by key path in a fresh group."""
         import jax
         if name in self.f:
             del self.f[name]
         group = self.f.create_group(name)
-        leaves = jax.tree_util.tree_leaves(tree)
-        for i, leaf in enumerate(leaves):
-            group.create_dataset(str(i), data=np.asarray(leaf))
-        group.attrs["n_leaves"] = len(leaves)
+        names = leaf_names(tree)
+        for leaf_name, leaf in zip(names, jax.tree_util.tree_leaves(tree)):
+            group.create_dataset(leaf_name, data=np.asarray(leaf))
+        group.attrs["leaves"] = np.asarray(names, dtype=h5py.string_dtype())
         return group
 
     def _write_checkpoint(self, state):
@@ -191,7 +226,9 @@ class SweepStore:
         self.f.attrs["warmup_chunks_done"] = done
         self.save_timing()
 
-    def write_chunk(self, k: int, b0: int, block_sums: dict, r0: int, series: dict):
+    def write_chunk(self, b0: int, block_sums: dict, r0: int, series: dict):
+        """Block sums `[P, S, nb, ...]` from block b0 and series `[P, S, n, ...]` from
+        record r0, at their fixed positions."""
         for name, sums in block_sums.items():
             self.f[f"blocks/{name}"][:, :, b0:b0 + sums.shape[2]] = sums
         for name, values in series.items():
@@ -227,27 +264,41 @@ class SweepStore:
         self.f.attrs["complete"] = True
         self.save_timing()
 
-    def to_result(self):
-        from jshear.result import Result
-        return Result.from_h5(self.f)
+    def to_result(self) -> Result:
+        return read_result(self.f)
 
 
-def _read_leaves(group) -> list:
-    return [group[str(i)][()] for i in range(int(group.attrs["n_leaves"]))]
+def read_leaves(group):
+    """A saved state's leaves: {key path: array} (format 2) or [array, ...] by leaf
+    index (format 1); `jshear.program.tree_from_saved` makes the pytree."""
+    if "leaves" in group.attrs:
+        return {str(name): group[str(name)][()] for name in group.attrs["leaves"]}
+    if "n_leaves" in group.attrs:
+        return [group[str(i)][()] for i in range(int(group.attrs["n_leaves"]))]
+    raise ValueError(f"{group.name} of {group.file.filename!r} lists no leaves: the file is "
+                     f"damaged or not a jshear sweep file")
 
 
 def _py(value):
     return value.item() if isinstance(value, np.generic) else value
 
 
+def _check_version(path, version):
+    if version not in READABLE_VERSIONS:
+        raise ValueError(f"{path!r} is a jshear sweep file of format version {version}; this "
+                         f"jshear ({__version__}) reads format versions "
+                         f"{', '.join(map(str, READABLE_VERSIONS))}: update jshear to read it")
+
+
 def _read_identity(path: str):
+    """(identity JSON, format version) of a sweep file, or (None, None) for any other file."""
     try:
         with h5py.File(path, "r") as f:
             if f.attrs.get("format") != FORMAT:
-                return None
-            return str(f.attrs["identity"])
+                return None, None
+            return str(f.attrs["identity"]), int(f.attrs.get("format_version", 1))
     except OSError:
-        return None
+        return None, None
 
 
 def _describe_difference(old: dict, new: dict) -> str:
@@ -260,30 +311,93 @@ def _describe_difference(old: dict, new: dict) -> str:
     return "; ".join(diffs[:5]) or "format"
 
 
+def _open_sweep_file(path, what: str = "sweep file"):
+    """An open (read-only) jshear sweep file, or a clear error: missing, not HDF5, not a
+    jshear sweep file, or a format this jshear can't read."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no such {what}: {path!r}")
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        raise ValueError(f"{path!r} is not a jshear sweep file (not an HDF5 file)") from None
+    if f.attrs.get("format") != FORMAT:
+        f.close()
+        raise ValueError(f"{path!r} is not a jshear sweep file (no format={FORMAT!r} attribute)")
+    try:
+        _check_version(path, int(f.attrs.get("format_version", 1)))
+    except ValueError:
+        f.close()
+        raise
+    return f
+
+
 def read_packings(path):
     """The packings a sweep file keeps: (leaves, seeds, meta), or an error saying why."""
     path = os.fspath(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"packings: no such sweep file: {path!r}")
-    with h5py.File(path, "r") as f:
-        if f.attrs.get("format") != FORMAT or "packings" not in f:
+    with _open_sweep_file(path) as f:
+        if "packings" not in f:
             raise ValueError(f"packings: {path!r} holds no prepared packings (a DEM sweep "
                              f"file written by jshear has them once its preparation ran)")
         group = f["packings"]
-        return _read_leaves(group), [int(s) for s in group.attrs["seeds"]], json.loads(str(group.attrs["meta"]))
+        return (read_leaves(group), [int(s) for s in group.attrs["seeds"]],
+                json.loads(str(group.attrs["meta"])))
 
 
-def load(path):
+def read_result(f: h5py.File) -> Result:
+    """The Result of an open sweep file (any readable format version)."""
+    attrs = dict(f.attrs)
+    identity = json.loads(str(attrs["identity"]))
+    param_name = str(attrs["param_name"])
+    params = dict(identity["config"])
+    params[param_name] = identity["param_values"]
+    params["seeds"] = identity["seeds"]
+    data = {"time": f["time"][()]}
+    frames = {}
+    if "frames" in f:
+        done = int(f["frames"].attrs.get("frames_done", 0))
+        frames = {name: f[f"frames/{name}"][:, :, :done] if name != "time"
+                  else f["frames/time"][:done] for name in f["frames"]}
+    if "series" in f:
+        for name in f["series"]:
+            data[name] = f[f"series/{name}"][()]
+    blocks = {name: f[f"blocks/{name}"][()] for name in f["blocks"]
+              if name not in ("count", "start_time")}
+    count = f["blocks/count"][()]
+    done_blocks = int(attrs["chunks_done"]) * int(params.get("chunk_blocks", 1))
+    n_recorded = int(count[:done_blocks].sum())
+    if not bool(attrs["complete"]):
+        count = count.copy()
+        count[done_blocks:] = 0
+    return Result(model=str(attrs["model"]), param_name=param_name,
+                  param_values=f[param_name][()], seeds=f["seeds"][()], params=params,
+                  data=data, blocks=blocks, block_count=count,
+                  block_start=f["blocks/start_time"][()],
+                  timing={k: _py(v) for k, v in f["timing"].attrs.items()},
+                  complete=bool(attrs["complete"]), chunks_done=int(attrs["chunks_done"]),
+                  time_per_record=float(attrs["time_per_record"]), n_recorded=n_recorded,
+                  frames=frames,
+                  warmup_time=int(attrs.get("n_warmup_records", 0)) * float(attrs["time_per_record"]),
+                  phases=[str(p) for p in attrs["phases"]] if "phases" in attrs else None)
+
+
+def load(path) -> Result:
     """Read a sweep file written by `jshear.sweep(..., out=path)` into a Result.
 
     A file of an unfinished sweep loads too (`result.complete` is False); its unfinished
     records are NaN in the block sums and zeros in the series past `result.n_recorded`.
+    Files of format versions 1 and 2 load.
     """
-    from jshear.result import Result
-    path = os.fspath(path)
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no such sweep file: {path!r}")
-    with h5py.File(path, "r") as f:
-        if f.attrs.get("format") != FORMAT:
-            raise ValueError(f"{path!r} is not a jshear sweep file (no format={FORMAT!r} attribute)")
-        return Result.from_h5(f)
+    with _open_sweep_file(path) as f:
+        return read_result(f)
+
+
+def as_result(source) -> Result:
+    """A Result as it is, or loaded from a sweep file path."""
+    if isinstance(source, Result):
+        return source
+    if isinstance(source, (str, os.PathLike)):
+        return load(source)
+    raise TypeError(f"expected a jshear Result or a sweep file path, got {type(source).__name__}")

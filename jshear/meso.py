@@ -24,16 +24,22 @@ A whole study goes through `jshear.sweep("meso", delta=[...], seeds=8)`.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax_md import dataclasses
+from jax_md import dataclasses as jmd_dataclasses
 
 from jshear import observables
+from jshear import params as jparams
 from jshear import random as jrandom
-from jshear._checks import check_choice, check_int, check_dtype
+from jshear._checks import check_choice, check_dtype, check_int
+from jshear.models import ObservableSpec
+from jshear.options import build as build_program
+from jshear.params import normalise, param
+from jshear.program import Program, batched_fns
 
 BOUNDARIES = ("open", "periodic")
 MEASURES = ("mean", "onset", "peak")
@@ -43,7 +49,7 @@ RNGS = ("philox", "threefry")
 _MEASURE_FACTOR = {"mean": 0.5, "onset": 0.0, "peak": 1.0}
 
 
-@dataclasses.dataclass
+@jmd_dataclasses.dataclass
 class MesoState:
     """State of one lattice.
 
@@ -59,7 +65,7 @@ class MesoState:
     step: jax.Array
 
 
-@dataclasses.dataclass
+@jmd_dataclasses.dataclass
 class MesoRecord:
     """What one step records.
 
@@ -191,40 +197,45 @@ def simulate(key, delta, *, steps: int, burn_in: int = 0, size: int = 80, **mode
     return run(key, jnp.asarray(delta))
 
 
-def program(*, delta, seeds, L: int = 80, steps: int = 20000, burn_in: int = 2000,
-            r: int = 1, boundary: str = "open", measure: str = "mean", merge_gap: int = 0,
-            dtype: str = "float32", rng: str = "philox", observables=OBSERVABLES, series=None,
-            n_blocks: int = 20, chunk_blocks: int = 1, seed: int = 0):
-    """The mesoscopic model as a sweep program (see `jshear.sweep`).
+@dataclasses.dataclass(frozen=True)
+class MesoParams:
+    """Parameters of the mesoscopic model (validated on construction).
 
-    Args:
-      delta: Delta values, the sweep axis (>= 0, finite).
-      seeds: number of seeds per Delta (>= 1) or a list of seed numbers.
+    Attributes:
       L: lattice size (>= 3). steps: total steps per lattice, burn-in included.
       burn_in: steps dropped before recording (0 <= burn_in < steps).
       r, boundary, measure, merge_gap, dtype, rng: see `lattice_model`.
-      observables: what to compute and store (block averages), among "stress",
-        "n_failed", "n_sb" and "avalanche_sizes" (which stores the stress series).
-      series: records whose full time series `[parameter, seed, step]` is stored too;
-        None: the stress series where stress is computed. Memory: 4 bytes each.
-      n_blocks: time blocks for block averaging (and checkpoints: chunks are whole
-        blocks). chunk_blocks: blocks per chunk of work.
-      seed: base seed; member keys are fold_in(key(seed), seed number).
     """
-    from jshear.driver import Program, observable_names as _names, batched_fns, check_seeds, select_observables  # local: sweep imports the models
 
-    validate(L, r, boundary, measure, merge_gap)
-    deltas = check_delta(delta)
-    seed_list = check_seeds(seeds)
-    check_int("steps", steps, minimum=2)
-    check_int("burn_in", burn_in, minimum=0)
-    if steps <= burn_in:
-        raise ValueError(f"steps must be > burn_in, got steps={steps}, burn_in={burn_in}")
-    records, series = select_observables(
-        observables, series, available=OBSERVABLES, needs={"avalanche_sizes": ("stress",)},
-        needs_series={"avalanche_sizes": ("stress",)}, default_series=("stress",))
-    model = lattice_model(L, radius=r, boundary=boundary, measure=measure,
-                          merge_gap=merge_gap, dtype=dtype, rng=rng)
+    L: int = param(80, "lattice size (sites)")
+    steps: int = param(20000, "total steps per lattice, burn-in included")
+    burn_in: int = param(2000, "steps dropped before recording")
+    r: int = param(1, "sites refreshed on each side of a failed site")
+    boundary: str = param("open", "lattice ends", choices=BOUNDARIES)
+    measure: str = param("mean", "recorded stress: onset + Delta/2, onset or peak",
+                         choices=MEASURES)
+    merge_gap: int = param(0, "failed sites separated by at most this many intact sites "
+                              "count as one band")
+    dtype: str = param("float32", "float dtype", choices=("float32", "float64"))
+    rng: str = param("philox", "generator of the fresh numbers", choices=RNGS)
+
+    def __post_init__(self):
+        validate(self.L, self.r, self.boundary, self.measure, self.merge_gap)
+        check_int("steps", self.steps, minimum=2)
+        check_int("burn_in", self.burn_in, minimum=0)
+        if self.steps <= self.burn_in:
+            raise ValueError(f"steps must be > burn_in, got steps={self.steps}, "
+                             f"burn_in={self.burn_in}")
+        check_choice("rng", self.rng, RNGS)
+        normalise(self, dtype=check_dtype(self.dtype).name)
+
+
+def build(deltas, params: MesoParams, options):
+    """The mesoscopic model as a sweep Program (`Model.build`)."""
+    records = options.records
+    model = lattice_model(params.L, radius=params.r, boundary=params.boundary,
+                          measure=params.measure, merge_gap=params.merge_gap,
+                          dtype=params.dtype, rng=params.rng)
 
     def init_one(key, delta):
         del delta
@@ -234,17 +245,60 @@ def program(*, delta, seeds, L: int = 80, steps: int = 20000, burn_in: int = 200
         state, rec = model.step_fn(state, delta)
         return state, {name: getattr(rec, name) for name in records}
 
-    config = dict(L=L, steps=steps, burn_in=burn_in, r=r, boundary=boundary,
-                  measure=measure, merge_gap=merge_gap, dtype=str(np.dtype(dtype)), rng=rng,
-                  n_blocks=n_blocks, chunk_blocks=chunk_blocks, seed=seed,
-                  observables=_names(observables), records=list(records), series=list(series))
     return Program(
-        model="meso", param_name="delta", param_values=deltas, seeds=seed_list,
-        config=config, **batched_fns(init_one, record_one),
-        steps_per_record=1, n_warmup_records=burn_in, n_records=steps - burn_in,
-        record_names=records, series_names=series, n_blocks=n_blocks,
-        chunk_blocks=chunk_blocks, base_seed=seed, time_per_record=1.0,
-        work_per_step=L, work_unit="site_updates", phases=("init", "burn_in", "run"),
-        record_specs={name: ((), np.dtype(dtype) if name == "stress" else np.int32)
-                             for name in records},
+        model="meso", param_name="delta", param_values=deltas, options=options,
+        config=dict(jparams.stored(params), **options.stored()),
+        **batched_fns(init_one, record_one),
+        steps_per_record=1, n_warmup_records=params.burn_in,
+        n_records=params.steps - params.burn_in, time_per_record=1.0,
+        work_per_step=params.L, work_unit="site_updates", phases=MODEL.phases,
+        record_specs={name: ((), np.dtype(params.dtype) if name == "stress" else np.int32)
+                      for name in records},
     )
+
+
+class _MesoModel:
+    """The mesoscopic model's entry in `jshear.models` (see `jshear.models.Model`)."""
+
+    name = "meso"
+    title = "mesoscopic model"
+    axis = "delta"
+    axis_label = r"$\Delta$"
+    params_type = MesoParams
+    # The paper's Fig. 4b/4d range, denser where n_sb and the stress turn.
+    cli_axis = (0.001, 0.01, 0.03, 0.06, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9,
+                1.0, 1.2)
+    cli_seeds = 8
+    member_group = "all"
+    observables = ObservableSpec(available=OBSERVABLES, needs={"avalanche_sizes": ("stress",)},
+                                 needs_series={"avalanche_sizes": ("stress",)},
+                                 default_series=("stress",))
+    phases = ("init", "burn_in", "run")
+    length_param = "steps"
+    figures = {"n_sb": "meso_fig4b_nsb", "stress": "meso_fig4d_stress",
+               "avalanches": "meso_fig5_avalanches"}
+    compare_with = None
+
+    @staticmethod
+    def check_axis(values):
+        return check_delta(values)
+
+    @staticmethod
+    def build(values, params, options):
+        return build(values, params, options)
+
+    @staticmethod
+    def default_discard(params):
+        return 0.0  # the burn-in is already dropped
+
+
+MODEL = _MesoModel()
+
+
+def program(**kwargs):
+    """The mesoscopic model as a sweep Program, from the keyword arguments of
+    `jshear.sweep("meso", ...)`: `delta` (the sweep axis, >= 0), `seeds`, the shared
+    options (`jshear.options`: seed, n_blocks, chunk_blocks, observables among "stress",
+    "n_failed", "n_sb", "avalanche_sizes" (which stores the stress series), series) and
+    the fields of `MesoParams`."""
+    return build_program(MODEL, **kwargs)

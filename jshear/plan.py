@@ -7,7 +7,9 @@ import math
 
 import numpy as np
 
+from jshear import models
 from jshear._checks import check_float, check_int
+from jshear.io import as_result
 
 
 def plan(pilot, name: str = "stress", *, target_sem: float, discard: float = 0.0,
@@ -35,7 +37,6 @@ def plan(pilot, name: str = "stress", *, target_sem: float, discard: float = 0.0
       `jshear.sweep` with the pilot's other parameters), "estimated_wall_s",
       "pilot_sem" `[P]`, "predicted_sem" `[P]`, and "assumptions".
     """
-    from jshear.result import as_result
     res = as_result(pilot)
     if not res.complete:
         raise ValueError("plan needs a finished pilot sweep (result.complete is False)")
@@ -46,14 +47,15 @@ def plan(pilot, name: str = "stress", *, target_sem: float, discard: float = 0.0
         raise ValueError(f"the pilot's error of {name!r} is not finite at every parameter value "
                          f"(one seed and one block?); run the pilot with seeds >= 2")
     P, S_p = len(res.param_values), len(res.seeds)
-    dem = res.model == "dem"
-    # Recorded time per member in the pilot, and the part of a run that isn't recorded.
-    if dem:
-        length_name, total = "duration", float(res.params["duration"])
-        unrecorded = discard
-    else:
-        length_name, total = "steps", float(res.params["steps"])
-        unrecorded = float(res.params["burn_in"]) + discard
+    length_name = models.lookup(res.model, "length_param")
+    if length_name is None:
+        raise ValueError(f"plan needs the model {res.model!r} (its run-length parameter)")
+    # The run length counts the warm-up (the model's burn-in; the DEM has none, its
+    # preparation is apart), in the records' time units.
+    warmup = res.warmup_time
+    total = float(res.params[length_name])
+    unrecorded = warmup + discard
+    integer = isinstance(res.params[length_name], int)
     recorded_p = total - unrecorded
     if recorded_p <= 0:
         raise ValueError(f"discard={discard} leaves nothing of the pilot's {length_name}")
@@ -62,23 +64,24 @@ def plan(pilot, name: str = "stress", *, target_sem: float, discard: float = 0.0
     if seeds is not None and duration is not None:
         raise ValueError("give seeds or duration to plan the other, not both")
     if duration is not None:
-        length = check_float(length_name if dem else "duration (steps)", duration,
+        length = check_float(length_name if not integer else "duration (steps)", duration,
                              minimum=unrecorded, min_open=True)
         n_seeds = max(2, math.ceil(need / (length - unrecorded)))
     else:
         n_seeds = S_p if seeds is None else check_int("seeds", seeds, minimum=2)
         length = unrecorded + need / n_seeds
-        length = math.ceil(length) if not dem else float(f"{length:.3g}")
+        length = math.ceil(length) if integer else float(f"{length:.3g}")
     predicted = sem * np.sqrt(S_p * recorded_p / (n_seeds * (length - unrecorded)))
 
     t = res.timing
-    run_key = "shear_s" if dem else "run_s"
-    per_member_time = t.get(run_key, 0.0) / (P * S_p * (total - (0 if dem else res.params["burn_in"])))
-    prep_per_seed = t.get("prepare_s", 0.0) / S_p if dem else 0.0
-    wall = (per_member_time * P * n_seeds * length + prep_per_seed * n_seeds
+    init_phase, _, run_phase = res.phases
+    per_member_time = t.get(f"{run_phase}_s", 0.0) / (P * S_p * (total - warmup))
+    init_per_seed = t.get(f"{init_phase}_s", 0.0) / S_p
+    wall = (per_member_time * P * n_seeds * length + init_per_seed * n_seeds
             + t.get("compile_s", 0.0))
     kwargs = {"seeds": n_seeds, length_name: length}
     return {"seeds": n_seeds, length_name: length, "sweep_kwargs": kwargs,
             "estimated_wall_s": wall, "pilot_sem": sem, "predicted_sem": predicted,
             "assumptions": ("error ~ 1/sqrt(seeds x recorded time) from the pilot's worst "
                             "parameter value; cost at the pilot's batch size on this machine")}
+

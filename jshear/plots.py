@@ -10,11 +10,11 @@ import os
 
 import numpy as np
 
-from jshear import observables
+from jshear import models, observables
+from jshear.io import as_result
 
 
 def _result(source):
-    from jshear.result import as_result
     return as_result(source)
 
 
@@ -25,7 +25,8 @@ def _axes(ax):
     return ax
 
 
-_LABELS = {"delta": r"$\Delta$", "vw": r"$v_w$"}
+def _axis_label(res) -> str:
+    return models.axis_label(res.model, res.param_name)
 
 
 def mean_vs_param(source, name: str, *, ax=None, discard: float = 0.0, label=None,
@@ -37,7 +38,7 @@ def mean_vs_param(source, name: str, *, ax=None, discard: float = 0.0, label=Non
     x = res.param_values
     ax.errorbar(x, stats["mean"], yerr=np.nan_to_num(stats["sem"]), marker="o", ms=4,
                 capsize=2, label=label, **plot_kw)
-    ax.set_xlabel(_LABELS.get(res.param_name, res.param_name))
+    ax.set_xlabel(_axis_label(res))
     ax.set_ylabel(ylabel or name)
     if logx or (logx is None and np.all(x > 0) and x.max() / x.min() > 50):
         ax.set_xscale("log")
@@ -74,7 +75,7 @@ def avalanche_distribution(source, *, ax=None, level=None, kind: str = "below",
     for p in select:
         centers, density, _ = observables.log_binned_pdf(sizes[p], bins_per_decade=bins_per_decade)
         nz = density > 0
-        label = f"{_LABELS.get(res.param_name, res.param_name)} = {res.param_values[p]:g}"
+        label = f"{_axis_label(res)} = {res.param_values[p]:g}"
         ax.loglog(centers[nz], density[nz], marker="o", ms=3, label=label)
     ax.set_xlabel("s")
     ax.set_ylabel("P(s)")
@@ -89,7 +90,7 @@ def _param_index(res, value):
 
 
 def _param_label(res, p):
-    return f"{_LABELS.get(res.param_name, res.param_name)} = {res.param_values[p]:g}"
+    return f"{_axis_label(res)} = {res.param_values[p]:g}"
 
 
 def transients(source, *, axes=None, names=("ekin", "stress"), against: str = "strain",
@@ -280,35 +281,29 @@ def animation(source, *, vw=None, seed: int = 0, color_by: str = "vx", path=None
 
 
 def compare(dem, meso, *, discard: float = 0.0, meso_discard: float = 0.0):
-    """Side-by-side panels of the DEM (left) and the mesoscopic model (right): n_sb
-    (Fig. 4a with 4b), stress (4c with 4d), P(s) (2 with 5).
+    """Side-by-side panels of two models' results, e.g. the DEM (left) and the
+    mesoscopic model (right): n_sb (Fig. 4a with 4b), stress (4c with 4d), P(s) (2 with 5).
 
     Returns:
       dict name -> Figure ("compare_fig4_nsb", "compare_fig4_stress",
       "compare_avalanches").
     """
     import matplotlib.pyplot as plt
-    dem, meso = _result(dem), _result(meso)
+    left, right = _result(dem), _result(meso)
     figs = {}
     for name, fn in (("compare_fig4_nsb", shear_bands), ("compare_fig4_stress", stress),
                      ("compare_avalanches", avalanche_distribution)):
         fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5), constrained_layout=True)
-        fn(dem, ax=a, discard=discard)
-        fn(meso, ax=b, discard=meso_discard)
-        a.set_title("DEM: " + a.get_title())
-        b.set_title("mesoscopic model: " + b.get_title())
+        fn(left, ax=a, discard=discard)
+        fn(right, ax=b, discard=meso_discard)
+        a.set_title(f"{_model_title(left)}: " + a.get_title())
+        b.set_title(f"{_model_title(right)}: " + b.get_title())
         figs[name] = fig
     return figs
 
 
-_FIGURE_NAMES = {
-    "meso": {"n_sb": "meso_fig4b_nsb", "stress": "meso_fig4d_stress",
-             "avalanches": "meso_fig5_avalanches"},
-    "dem": {"n_sb": "dem_fig4a_nsb", "stress": "dem_fig4c_stress",
-            "avalanches": "dem_fig2_avalanches", "transients": "dem_fig1_transients",
-            "profiles": "dem_fig3_profiles", "ekin": "dem_fig6_ekin",
-            "snapshot": "dem_snapshot"},
-}
+def _model_title(res) -> str:
+    return models.lookup(res.model, "title", res.model)
 
 
 def profiles_figure(source, *, discard: float = 0.0):
@@ -322,50 +317,53 @@ def profiles_figure(source, *, discard: float = 0.0):
     return fig
 
 
-def figures(source, outdir=None, fmt: str = "png", discard: float = 0.0, meso=None,
-            meso_discard: float = 0.0):
-    """The paper's figures that a result supports. Meso: n_sb and stress against Delta
-    (Fig. 4b/4d), P(s) (Fig. 5). DEM: transients (Fig. 1), P(s) (Fig. 2), velocity
-    profiles (Fig. 3), n_sb and stress against v_w (Fig. 4a/4c), E_kin / v_w^2 (Fig. 6),
-    and a snapshot of the last frame where frames were saved.
+def figures(source, outdir=None, fmt: str = "png", discard: float = 0.0, partner=None,
+            partner_discard: float = 0.0):
+    """The paper's figures that a result supports: those its model lists
+    (`Model.figures`, kind -> file name) for which the result holds the data. Kinds:
+    n_sb and stress against the parameter (Fig. 4), P(s) (Figs. 2, 5), transients
+    (Fig. 1), velocity profiles (Fig. 3), E_kin / v_w^2 (Fig. 6), a snapshot of the last
+    frame.
 
     Args:
       source: a Result or a sweep file path.
       outdir: save each figure there as `<name>.<fmt>` when given.
       discard: transient (time units) left out of the averages.
-      meso: with a DEM source, a mesoscopic result (or file) for the side-by-side
-        panels (`compare`); meso_discard its transient.
+      partner: a result (or file) of the model this one's is compared with
+        (`Model.compare_with`, e.g. the DEM with the mesoscopic model), for the
+        side-by-side panels (`compare`); partner_discard its transient.
 
     Returns:
       dict figure name -> matplotlib Figure.
     """
     import matplotlib.pyplot as plt
     res = _result(source)
-    names = _FIGURE_NAMES.get(res.model, _FIGURE_NAMES["meso"])
+    names = models.lookup(res.model, "figures", None) or {
+        "n_sb": f"{res.model}_nsb", "stress": f"{res.model}_stress",
+        "avalanches": f"{res.model}_avalanches"}
     panels = []
-    if "n_sb" in res.blocks:
+    if "n_sb" in names and "n_sb" in res.blocks:
         panels.append(("n_sb", shear_bands))
-    if "stress" in res.blocks:
+    if "stress" in names and "stress" in res.blocks:
         panels.append(("stress", stress))
-    if "stress" in res.data:
+    if "avalanches" in names and "stress" in res.data:
         panels.append(("avalanches", avalanche_distribution))
-    if res.model == "dem" and "ekin" in res.blocks:
+    if "ekin" in names and "ekin" in res.blocks:
         panels.append(("ekin", ekin_scaling))
     figs = {}
     for key, fn in panels:
         fig, ax = plt.subplots(figsize=(4.5, 3.5), constrained_layout=True)
         fn(res, ax=ax, discard=discard)
         figs[names[key]] = fig
-    if res.model == "dem":
-        series = [n for n in ("ekin", "stress") if n in res.data]
-        if series and "gap" in res.blocks:
-            figs[names["transients"]] = transients(res, names=series)[0].figure
-        if "velocity_profile" in res.data and "gap" in res.blocks:
-            figs[names["profiles"]] = profiles_figure(res, discard=discard)
-        if res.frames:
-            figs[names["snapshot"]] = snapshot(res, vw=res.param_values.min()).figure
-        if meso is not None:
-            figs.update(compare(res, meso, discard=discard, meso_discard=meso_discard))
+    series = [n for n in ("ekin", "stress") if n in res.data]
+    if "transients" in names and series and "gap" in res.blocks:
+        figs[names["transients"]] = transients(res, names=series)[0].figure
+    if "profiles" in names and "velocity_profile" in res.data and "gap" in res.blocks:
+        figs[names["profiles"]] = profiles_figure(res, discard=discard)
+    if "snapshot" in names and res.frames:
+        figs[names["snapshot"]] = snapshot(res, vw=res.param_values.min()).figure
+    if partner is not None:
+        figs.update(compare(res, partner, discard=discard, meso_discard=partner_discard))
     if outdir is not None:
         os.makedirs(outdir, exist_ok=True)
         for name, fig in figs.items():

@@ -2,29 +2,16 @@
 
 from __future__ import annotations
 
-import json
-import os
-
 import numpy as np
 
-from jshear import observables
-
-
-def as_result(source) -> "Result":
-    """A Result as it is, or loaded from a sweep file path."""
-    from jshear.io import load
-    if isinstance(source, Result):
-        return source
-    if isinstance(source, (str, os.PathLike)):
-        return load(source)
-    raise TypeError(f"expected a jshear Result or a sweep file path, got {type(source).__name__}")
+from jshear import models, observables
 
 
 class Result:
     """What `jshear.sweep` and `jshear.load` return.
 
     Attributes:
-      model: "meso" or "dem".
+      model: the model's name in `jshear.models` ("meso", "dem").
       param_name: the sweep axis ("delta", "vw"); `param_values` its `[P]` values, also
         reachable as `result.<param_name>` (e.g. `result.delta`).
       seeds: `[S]` seed numbers.
@@ -40,11 +27,13 @@ class Result:
       complete: False for a sweep stopped early (see `max_chunks`).
       frames: dict of snapshots (DEM with frames=True): "time" `[F]` and `[P, S, F, ...]`
         arrays "pos" (bulk then wall grains), "radius", "vel", "omega" (bulk grains).
+      warmup_time: model time run before the records (a burn-in), not recorded.
+      phases: names of the (init, warm-up, run) phases of `timing`.
     """
 
     def __init__(self, *, model, param_name, param_values, seeds, params, data, blocks,
                  block_count, block_start, timing, complete, chunks_done, time_per_record,
-                 n_recorded, frames=None):
+                 n_recorded, frames=None, warmup_time=0.0, phases=None):
         self.model = model
         self.param_name = param_name
         self.param_values = np.asarray(param_values)
@@ -60,44 +49,11 @@ class Result:
         self.time_per_record = time_per_record
         self.n_recorded = n_recorded
         self.frames = frames or {}
+        self.warmup_time = float(warmup_time)
+        self.phases = tuple(phases or models.lookup(model, "phases", ("init", "warmup", "run")))
         if "avalanche_sizes" in params.get("observables", ()) and "stress" in data:
             # Pooled over seeds, level = each member's mean (`avalanche_sizes` for others).
             data["avalanche_sizes"] = self.avalanche_sizes()
-
-    @classmethod
-    def from_h5(cls, f) -> "Result":
-        attrs = dict(f.attrs)
-        identity = json.loads(str(attrs["identity"]))
-        param_name = str(attrs["param_name"])
-        params = dict(identity["config"])
-        params[param_name] = identity["param_values"]
-        params["seeds"] = identity["seeds"]
-        data = {"time": f["time"][()]}
-        frames = {}
-        if "frames" in f:
-            done = int(f["frames"].attrs.get("frames_done", 0))
-            frames = {name: f[f"frames/{name}"][:, :, :done] if name != "time"
-                      else f["frames/time"][:done] for name in f["frames"]}
-        if "series" in f:
-            for name in f["series"]:
-                data[name] = f[f"series/{name}"][()]
-        blocks = {name: f[f"blocks/{name}"][()] for name in f["blocks"]
-                  if name not in ("count", "start_time")}
-        count = f["blocks/count"][()]
-        done_blocks = int(attrs["chunks_done"]) * int(params.get("chunk_blocks", 1))
-        n_recorded = int(count[:done_blocks].sum())
-        if not bool(attrs["complete"]):
-            count = count.copy()
-            count[done_blocks:] = 0
-        return cls(model=str(attrs["model"]), param_name=param_name,
-                   param_values=f[param_name][()], seeds=f["seeds"][()], params=params,
-                   data=data, blocks=blocks, block_count=count,
-                   block_start=f["blocks/start_time"][()],
-                   timing={k: (v.item() if isinstance(v, np.generic) else v)
-                           for k, v in f["timing"].attrs.items()},
-                   complete=bool(attrs["complete"]), chunks_done=int(attrs["chunks_done"]),
-                   time_per_record=float(attrs["time_per_record"]), n_recorded=n_recorded,
-                   frames=frames)
 
     def __getattr__(self, name):
         if name != "param_name" and name == self.__dict__.get("param_name"):
@@ -227,24 +183,19 @@ class Result:
             out.append(np.concatenate(sizes) if pooled else sizes)
         return out
 
-    # -- DEM helpers -----------------------------------------------------------------
+    # -- the model's extras ---------------------------------------------------------
+    def _extra(self, name: str):
+        fn = models.lookup(self.model, name)
+        if fn is None:
+            raise ValueError(f"{name} is not defined for results of the {self.model!r} model")
+        return fn
+
     def profile_z(self) -> np.ndarray:
-        """Centres `[n_bins]` of the velocity-profile bins, in d above the bottom wall's
-        grain centre line, from the time- and seed-mean gap (the bins divide the space
-        between the walls' inner surfaces and follow the top wall)."""
-        if "n_profile_bins" not in self.params:
-            raise ValueError("this result has no velocity profile")
-        n_bins = int(self.params["n_profile_bins"])
-        rw = 0.5 * float(self.params["wall_grain_diameter"])
-        gap = float(np.nanmean(self.mean("gap"))) if "gap" in self.blocks else None
-        if gap is None:
-            raise ValueError("profile_z needs the gap record (observables=[..., 'gap'])")
-        return rw + (np.arange(n_bins) + 0.5) / n_bins * (gap - 2 * rw)
+        """Centres `[n_bins]` of the velocity-profile bins (the model's definition; the
+        DEM: `jshear.dem.model.profile_z`)."""
+        return self._extra("profile_z")(self)
 
     def strain(self) -> np.ndarray:
-        """Shear strain `[P, T]` at each record time: 2 v_w t / gap, with the time- and
-        seed-mean gap of each v_w."""
-        if self.param_name != "vw":
-            raise ValueError("strain is defined for DEM sweeps (parameter vw)")
-        gap = self.mean("gap")
-        return 2 * self.param_values[:, None] * self.data["time"][None, :] / gap[:, None]
+        """Shear strain `[P, T]` at each record time (the model's definition; the DEM:
+        `jshear.dem.model.strain`)."""
+        return self._extra("strain")(self)

@@ -9,17 +9,15 @@ from __future__ import annotations
 
 OK = 0
 NON_FINITE = 1 << 0          # a position, velocity or force became NaN/inf
-EXCESS_OVERLAP = 1 << 1      # an overlap above the allowed fraction of a radius
+EXCESS_OVERLAP = 1 << 1      # an overlap above max_overlap (0.2 d in the shear scene)
 ESCAPED = 1 << 2             # a grain left the space between the walls
-NEIGHBOR_OVERFLOW = 1 << 3   # the neighbour list ran out of capacity
-CONTACT_OVERFLOW = 1 << 4    # the per-grain contact-history slots ran out
+NEIGHBOR_OVERFLOW = 1 << 3   # the neighbour rows or the pair list ran out of capacity
 
 _CAUSES = {
     NON_FINITE: "non-finite value (NaN or inf) in the state",
     EXCESS_OVERLAP: "overlap above the allowed threshold (time step too large or stiffness too low?)",
     ESCAPED: "a grain escaped the walls",
     NEIGHBOR_OVERFLOW: "neighbour-list overflow",
-    CONTACT_OVERFLOW: "contact-history capacity overflow",
 }
 
 

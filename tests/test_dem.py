@@ -170,9 +170,9 @@ def test_pair_list_overflow_grows_the_rows():
     the run is the one of wide rows (never a dropped pair)."""
     (run_narrow, carry_narrow), _, _ = _gas(seed=4, max_neighbors=4)
     (run_wide, carry_wide), _, _ = _gas(seed=4, max_neighbors=10)
-    assert carry_narrow[0].partner.shape[-2] > 4
-    assert int(carry_narrow[0].status[0]) == 0
-    n_pairs = int(np.sum(carry_narrow[0].partner[0] < 36)) // 2
+    assert carry_narrow.state.partner.shape[-2] > 4
+    assert int(carry_narrow.state.status[0]) == 0
+    n_pairs = int(np.sum(carry_narrow.state.partner[0] < 36)) // 2
     assert n_pairs == 72
     _, narrow = run_narrow(carry_narrow, 300)
     _, wide = run_wide(carry_wide, 300)
@@ -293,7 +293,6 @@ def _history_per_slot(partner, xi_pair, n_total):
 def test_packings_with_history_per_slot_load_to_the_same_run(tmp_path, dem_small_file):
     """Packings (and checkpoints) written before the history was kept per pair hold it per
     row slot; they load to exactly the run of the same packings in today's layout."""
-    import dataclasses
     import shutil
 
     import h5py
@@ -301,9 +300,8 @@ def test_packings_with_history_per_slot_load_to_the_same_run(tmp_path, dem_small
     shutil.copy(dem_small_file, old)
     with h5py.File(old, "r+") as f:
         group = f["packings"]
-        fields = [f.name for f in dataclasses.fields(dem.DemState)]  # the leaves' order
-        i_partner, i_xi = fields.index("partner"), fields.index("xi")
-        partner, xi = group[str(i_partner)][()], group[str(i_xi)][()]
+        i_xi = "xi"  # leaves by key path (sweep file format 2)
+        partner, xi = group["partner"][()], group[i_xi][()]
         n = partner.shape[-1]
         n_total = int(partner.max())
         assert xi.ndim == 3 and np.count_nonzero(xi) > 0  # [seeds, 2, P], some history
@@ -412,10 +410,10 @@ def test_frictionless_carries_no_history_or_rotation():
     compiled without FMA, `XLA_FLAGS=--xla_cpu_max_isa=AVX`, they are bitwise equal.)"""
     (run_lean, carry_lean), _, _ = _gas(seed=3, mu=0.0)
     (run_full, carry_full), _, _ = _gas(seed=3, mu=0.0, friction=True)
-    state = carry_lean[0]
+    state = carry_lean.state
     assert state.xi.shape[1] == 0 and state.omega.shape[-1] == 0
     assert state.torque.shape[-1] == 0 and state.inertia.shape[-1] == 0
-    assert carry_full[0].xi.shape[1] == 2
+    assert carry_full.state.xi.shape[1] == 2
     _, lean = run_lean(carry_lean, 2000)
     _, full = run_full(carry_full, 2000)
     np.testing.assert_allclose(np.asarray(lean["pos"]), np.asarray(full["pos"]), rtol=0,

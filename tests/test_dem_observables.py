@@ -181,7 +181,7 @@ def frames_sweep(dem_small):
 def test_figures_from_a_dem_sweep(frames_sweep, tmp_path):
     meso = jshear.sweep("meso", delta=[0.01, 0.5], seeds=2, L=20, steps=600, burn_in=100,
                         progress=False)
-    figs = plots.figures(frames_sweep, outdir=tmp_path, meso=meso)
+    figs = plots.figures(frames_sweep, outdir=tmp_path, partner=meso)
     for name in ("dem_fig1_transients", "dem_fig2_avalanches", "dem_fig3_profiles",
                  "dem_fig4a_nsb", "dem_fig4c_stress", "dem_fig6_ekin", "dem_snapshot",
                  "compare_fig4_nsb", "compare_fig4_stress", "compare_avalanches"):

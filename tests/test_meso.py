@@ -8,6 +8,7 @@ from conftest import TOL
 
 import jshear
 from jshear import meso
+from jshear.program import member_keys
 from reference import meso_numpy
 
 
@@ -89,7 +90,7 @@ def test_vmap_equals_loop_over_members(dtype):
               series=("stress", "n_failed", "n_sb"), n_blocks=6, chunk_blocks=2)
     res = jshear.sweep("meso", progress=False, **kw)
     program = meso.program(**kw)
-    keys = jshear.driver.member_keys(program)
+    keys = member_keys(program)
     S = len(program.seeds)
     for m in range(program.n_members):
         p, s = divmod(m, S)

@@ -1,0 +1,38 @@
+"""2D DEM plane shear between rough walls (paper section 2, SPEC "DEM scene").
+
+Bulk discs (diameters uniform in [1 - p, 1 + p], p = `polydispersity`) between two rough
+walls made of one row of glued grains of diameter `wall_grain_diameter` at random x,
+periodic in x (length `lx`). The bottom wall moves at +v_w in x and is fixed in z; the
+top wall moves at -v_w in x and is one rigid body in z under the grains' force and the
+external load -pressure * lx. Contacts (grain-grain and grain-wall grain) follow
+`jshear.contact` (LAMMPS gran/hooke/history with limit_damping). Velocity Verlet as
+LAMMPS's nve/sphere (discs: I = m r^2 / 2).
+
+One module per concept:
+* `config`: `DemParams` (the parameters, validated in one place) and the static
+  `SystemConfig`, `SceneConfig`, `ProfileConfig` derived from them;
+* `state`: `DemState` (one system) and `DemCarry` (state and contacts of a batch);
+* `geometry`: the periodic box, minimum image, wrap, particle positions;
+* `pairs`: neighbour rows, the pair list, history remap, capacity growth;
+* `step`: kick, drift, the contact step, status, `batched_steps`;
+* `scene`: deposition, walls, compression and relaxation;
+* `records`: what a record interval measures (window averages, profile, bands), frames;
+* `packings`: prepared packings and saved states read back;
+* `model`: the sweep model (`build`, `program`, `MODEL`);
+* `free`: free grains (no walls), for collision tests and LAMMPS checks;
+* `system`: `system(cfg)`, the functions of one system with the config bound.
+"""
+
+from jshear.dem.config import (DemParams, ProfileConfig, SceneConfig, SystemConfig,
+                               carries_friction, grain_area, n_wall_grains)
+from jshear.dem.free import free_grains
+from jshear.dem.model import MODEL, build, program
+from jshear.dem.pairs import Lists, attach_list, pair_capacity, regrow
+from jshear.dem.records import OBSERVABLES, STEP_RECORDS
+from jshear.dem.state import DemCarry, DemState
+from jshear.dem.system import System, system
+
+__all__ = ["DemParams", "SystemConfig", "SceneConfig", "ProfileConfig", "DemState", "DemCarry",
+           "Lists", "System", "system", "program", "build", "MODEL", "free_grains",
+           "attach_list", "regrow", "pair_capacity", "carries_friction", "grain_area",
+           "n_wall_grains", "OBSERVABLES", "STEP_RECORDS"]

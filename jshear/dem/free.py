@@ -1,0 +1,79 @@
+"""Free grains: the DEM engine without walls, for collision tests and LAMMPS checks."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax_md import dataclasses
+
+from jshear._checks import check_dtype, check_int
+from jshear.contact import ContactLaw
+from jshear.dem.config import SystemConfig, carries_friction
+from jshear.dem.pairs import attach_list, pair_capacity, slot_history
+from jshear.dem.state import DemState
+from jshear.dem.step import batched_steps, force_kick
+
+
+def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None,
+                density: float = 1.0, max_neighbors: int = 8, skin: float = 0.3,
+                dtype: str = "float64", friction: bool | None = None):
+    """Discs in a periodic box with the DEM engine's contact law and integrator, no walls.
+
+    Args:
+      pos, vel: `[n, 2]`; radius: `[n]`; omega: `[n]` (default 0).
+      law: ContactLaw. dt: time step. box: (lx, lz) of the periodic box.
+      friction: carry history and rotation (None: where law.mu > 0; see SystemConfig).
+
+    Returns:
+      (run_fn, carry): `run_fn(carry, steps) -> (carry, trajectory)`, trajectory a dict of
+      `[steps, n, ...]` arrays "pos", "vel", "omega", "force", "torque" after each step,
+      and "xi" `[steps, 2, max_neighbors, n]` with "partner" `[steps, max_neighbors, n]`;
+      carry a `DemCarry` of one member.
+    """
+    dtype = check_dtype(dtype).name
+    pos = np.asarray(pos, dtype)
+    n = pos.shape[0]
+    radius = jnp.asarray(radius, dtype)
+    mass = density * jnp.pi * radius**2
+    cfg = SystemConfig(n_grains=n, n_wall=0, lx=float(box[0]), box_z=float(box[1]), law=law,
+                       dt=dt, skin=skin, max_neighbors=max_neighbors,
+                       max_radius=float(np.max(np.asarray(radius))), dtype=dtype,
+                       max_overlap=1.0, friction=friction)
+    n_rot = n if carries_friction(cfg) else 0
+    if omega is not None and n_rot == 0 and np.any(np.asarray(omega) != 0):
+        raise ValueError("omega: a frictionless system (mu = 0) carries no rotation; pass "
+                         "friction=True to spin grains that can't exchange torque")
+    state = DemState(
+        pos=jnp.asarray(pos), vel=jnp.asarray(vel, dtype),
+        omega=(jnp.zeros(n_rot, dtype) if omega is None or n_rot == 0
+               else jnp.asarray(omega, dtype)),
+        force=jnp.zeros((n, 2), dtype), torque=jnp.zeros(n_rot, dtype), radius=radius,
+        mass=mass, inertia=(0.5 * mass * radius**2)[:n_rot], wall_x0=jnp.zeros((2, 0), dtype),
+        wall_offset=jnp.zeros(2, dtype), top_z=jnp.zeros((), dtype),
+        top_vz=jnp.zeros((), dtype), wall_force=jnp.zeros((2, 2), dtype),
+        partner=jnp.full((max_neighbors, n), n, jnp.int32),
+        xi=jnp.zeros((2 if n_rot else 0, pair_capacity(max_neighbors, n)), dtype),
+        time=jnp.zeros((), dtype),
+        status=jnp.zeros((), jnp.int32))
+    states = jax.tree_util.tree_map(lambda x: x[None], state)
+    carry = attach_list(cfg, states, max_neighbors)
+    # Forces of the initial positions, as LAMMPS's setup, before the first step.
+    zero = jnp.zeros((1,), dtype)
+    first, _ = jax.jit(jax.vmap(lambda s, v, ls: force_kick(cfg, s, v, 0.0, ls)))(
+        carry.state, zero, carry.contacts)
+    carry = dataclasses.replace(carry, state=dataclasses.replace(
+        carry.state, force=first.force, torque=first.torque))
+
+    def trajectory(states, _):
+        s = jax.tree_util.tree_map(lambda x: x[0], states)
+        return dict(pos=s.pos, vel=s.vel, omega=s.omega, force=s.force, torque=s.torque,
+                    xi=slot_history(cfg, s), partner=s.partner)
+
+    _run = jax.jit(lambda carry, steps: batched_steps(cfg, carry, zero, 0.0, steps, trajectory),
+                   static_argnums=1)
+
+    def run_fn(carry, steps: int):
+        return _run(carry, check_int("steps", steps, minimum=1))
+
+    return run_fn, carry

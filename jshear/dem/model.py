@@ -1,0 +1,230 @@
+"""The DEM shear scene as a sweep model: preparation (deposition, compression by the top
+wall at the pressure, relaxation), then shear, recorded every `sample_every`."""
+
+from __future__ import annotations
+
+import functools
+import time
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax_md import dataclasses
+
+from jshear import params as jparams
+from jshear.dem import packings as jpackings
+from jshear.dem.config import DemParams, SystemConfig
+from jshear.dem.pairs import attach_list, grown, regrow
+from jshear.dem.records import (DEFAULT_SERIES, NEEDS, NEEDS_SERIES, OBSERVABLES, frame_fn,
+                                record_shapes, records_fn)
+from jshear.dem.scene import relax_fn, scene_fn
+from jshear.models import ObservableSpec
+from jshear.options import build as build_program
+from jshear.program import Hooks, Program, overflowed, until_fits
+
+
+def check_vw(vw) -> np.ndarray:
+    arr = np.atleast_1d(np.asarray(vw, dtype=float))
+    if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise ValueError(f"vw must be finite wall speeds >= 0 (allowed range [0, inf)), got {vw!r}")
+    return arr
+
+
+def _check_options(params: DemParams, options):
+    if params.n_records < options.n_blocks:
+        raise ValueError(f"duration must hold at least n_blocks = {options.n_blocks} samples of "
+                         f"{params.sample_every:.4g}; got duration = {params.duration}")
+    if "n_sb" in options.records and params.steps_per_record < 2:
+        raise ValueError(f"sample_every must be >= 2 dt = {2 * params.dt:.4g} for n_sb (its "
+                         f"plastic-event test compares the two halves of a window), got "
+                         f"{params.sample_every:.4g}")
+
+
+def _tile(x, P):
+    return jnp.tile(x, (P,) + (1,) * (x.ndim - 1))
+
+
+def _prepare(cfg: SystemConfig, params: DemParams, states, timing: dict):
+    """Compress and relax the deposited packings; rows that overflow grow and the
+    preparation is redone (`until_fits`)."""
+    relax = jax.jit(relax_fn(params.scene(), cfg))
+    widths = [params.max_neighbors]
+
+    def attempt(width):
+        carry = attach_list(cfg, states, width, timing)
+        widths.append(carry.state.partner.shape[-2])  # attach_list may have grown it
+        tc = time.perf_counter()
+        relax_c = relax.lower(carry).compile()
+        timing["compile_s"] = timing.get("compile_s", 0.0) + time.perf_counter() - tc
+        out, done, steps = jax.block_until_ready(relax_c(carry))
+        timing["prepare_particle_steps"] = (timing.get("prepare_particle_steps", 0)
+                                            + int(steps) * cfg.n_grains * states.pos.shape[0])
+        return (out, done, steps), overflowed(out.state.status)
+
+    (carry, done, steps), _ = until_fits(attempt, lambda _: grown(widths[-1]),
+                                         params.max_neighbors, timing=timing)
+    return carry, done, steps
+
+
+def build(vws, params: DemParams, options) -> Program:
+    """The DEM shear scene as a sweep Program (`Model.build`)."""
+    _check_options(params, options)
+    cfg = params.system()
+    seeds, P, S = options.seeds, len(vws), len(options.seeds)
+    records = options.records
+    init_scene = jax.jit(jax.vmap(scene_fn(params.scene(), cfg)))
+    # Preparation always compresses at the pressure; shear may hold the top wall fixed.
+    cfg_shear = cfg._replace(fixed_top=True) if params.walls == "fixed" else cfg
+    record_fn = records_fn(cfg_shear, params.steps_per_record, records, params.profile(),
+                           params.density)
+    packing_meta = dict(jparams.packing_fields(params), seed=options.base_seed)
+    # Recorded with a packing, not required to match: a packing may be sheared at
+    # another dt or dtype (its floats are then rounded to this dtype).
+    packing_info = dict(prepared_dt=params.dt, prepared_dtype=params.dtype,
+                        prepared_skin=params.skin)
+    if params.packings is not None:
+        jpackings.check_file(params.packings, packing_meta, seeds)
+
+    @functools.lru_cache(maxsize=None)
+    def template():
+        return jax.eval_shape(init_scene, jax.ShapeDtypeStruct((1, 2), jnp.uint32))
+
+    def shear_start(states):
+        if params.walls == "fixed":  # the wall is held where the preparation left it
+            return dataclasses.replace(states, top_vz=jnp.zeros_like(states.top_vz))
+        return states
+
+    def tiled(carry):
+        # Member m = (vw m // S, seed m % S): the S packings, shared by every vw.
+        return jax.tree_util.tree_map(lambda x: _tile(x, P),
+                                      dataclasses.replace(carry, state=shear_start(carry.state)))
+
+    def init_fn(keys, vw, timing):
+        if params.packings is not None:
+            states = jpackings.read(cfg, params.packings, template(), seeds)
+            timing["prepare_time_units"] = 0.0
+            # A list of this sweep's width (at least the packing's occupancy).
+            return tiled(attach_list(cfg, states, params.max_neighbors, timing))
+        carry, done, steps = _prepare(cfg, params, init_scene(keys[:S]), timing)
+        if not np.all(np.asarray(done)):
+            bad = [seeds[i] for i in np.flatnonzero(~np.asarray(done))]
+            warnings.warn(f"DEM preparation: seeds {bad} did not relax to E_kin/grain < "
+                          f"{params.relax_ekin:g} within relax_time_max = "
+                          f"{params.relax_time_max:g}", RuntimeWarning, stacklevel=4)
+        timing["prepare_time_units"] = float(int(steps) * params.dt)
+        # The time at the start of shear is 0 for every member.
+        carry = dataclasses.replace(carry, state=dataclasses.replace(
+            carry.state, time=jnp.zeros_like(carry.state.time)))
+        return tiled(carry)
+
+    def load_fn(saved, keys, vw):
+        states = jpackings.states_from_saved(cfg, template(), saved)
+        return attach_list(cfg, states, states.partner.shape[-2])
+
+    def packing_fn(carry):
+        return (jax.tree_util.tree_map(lambda x: x[:S], carry.state),
+                dict(packing_meta, **packing_info))
+
+    config = dict(jparams.stored(params), **params.derived(), **options.stored(),
+                  weights={"n_sb": "plastic_events"} if "n_sb" in records else {})
+    prof = params.profile()
+    return Program(
+        model="dem", param_name="vw", param_values=vws, options=options, config=config,
+        init_fn=init_fn, record_fn=record_fn, load_fn=load_fn,
+        save_fn=lambda carry: carry.state,
+        record_specs={name: (shape, np.dtype(params.dtype))
+                      for name, shape in record_shapes(records, prof).items()},
+        steps_per_record=params.steps_per_record, n_warmup_records=0,
+        n_records=params.n_records, time_per_record=params.sample_every,
+        work_per_step=params.n_grains, work_unit="particle_steps",
+        phases=MODEL.phases,
+        status_fn=lambda carry: carry.state.status, time_fn=lambda carry: carry.state.time,
+        hooks=Hooks(grow_fn=functools.partial(regrow, cfg),
+                    frame_fn=frame_fn(cfg) if params.frames else None,
+                    packing_fn=packing_fn),
+    )
+
+
+def profile_z(result) -> np.ndarray:
+    """Centres `[n_bins]` of the velocity-profile bins, in d above the bottom wall's
+    grain centre line, from the time- and seed-mean gap (the bins divide the space
+    between the walls' inner surfaces and follow the top wall)."""
+    if "n_profile_bins" not in result.params:
+        raise ValueError("this result has no velocity profile")
+    if "gap" not in result.blocks:
+        raise ValueError("profile_z needs the gap record (observables=[..., 'gap'])")
+    n_bins = int(result.params["n_profile_bins"])
+    rw = 0.5 * float(result.params["wall_grain_diameter"])
+    gap = float(np.nanmean(result.mean("gap")))
+    return rw + (np.arange(n_bins) + 0.5) / n_bins * (gap - 2 * rw)
+
+
+def strain(result) -> np.ndarray:
+    """Shear strain `[P, T]` at each record time: 2 v_w t / gap, with the time- and
+    seed-mean gap of each v_w."""
+    gap = result.mean("gap")
+    return 2 * result.param_values[:, None] * result.data["time"][None, :] / gap[:, None]
+
+
+class _DemModel:
+    """The DEM's entry in `jshear.models` (see `jshear.models.Model`)."""
+
+    name = "dem"
+    title = "DEM"
+    axis = "vw"
+    axis_label = r"$v_w$"
+    params_type = DemParams
+    cli_axis = (0.1, 0.3, 1.0, 3.0)
+    cli_seeds = 2
+    # One member at a time on a CPU keeps its arrays in cache: 2x the throughput of 8
+    # vmapped members of 800 grains on one core (benchmarks/RESULTS.md).
+    member_group = "auto"
+    observables = ObservableSpec(available=OBSERVABLES, needs=NEEDS, needs_series=NEEDS_SERIES,
+                                 default_series=DEFAULT_SERIES)
+    phases = ("prepare", "warmup", "shear")
+    length_param = "duration"
+    figures = {"n_sb": "dem_fig4a_nsb", "stress": "dem_fig4c_stress",
+               "avalanches": "dem_fig2_avalanches", "transients": "dem_fig1_transients",
+               "profiles": "dem_fig3_profiles", "ekin": "dem_fig6_ekin",
+               "snapshot": "dem_snapshot"}
+    compare_with = "meso"
+
+    @staticmethod
+    def check_axis(values):
+        return check_vw(values)
+
+    @staticmethod
+    def build(values, params, options):
+        return build(values, params, options)
+
+    @staticmethod
+    def default_discard(params):
+        return 0.25 * float(params["duration"])  # the start-up transient
+
+    profile_z = staticmethod(profile_z)
+    strain = staticmethod(strain)
+
+
+MODEL = _DemModel()
+
+
+def program(**kwargs) -> Program:
+    """The DEM shear scene as a sweep Program, from the keyword arguments of
+    `jshear.sweep("dem", ...)`: `vw` (the sweep axis: wall speeds >= 0, bottom wall +vw
+    and top wall -vw in x), `seeds` (each seed is its own packing, prepared once and
+    sheared at every vw), the shared options (`jshear.options`: seed, n_blocks,
+    chunk_blocks, member_group, observables, series) and the fields of `DemParams`.
+
+    observables: what to compute and store (each as block sums, for means with errors):
+    stress (mean of both walls), stress_top, stress_bottom (shear force / (lx P)),
+    normal_stress (sigma_zz from the walls), ekin, ekin_rot (bulk kinetic energies), gap
+    (wall centre lines), inertial_number (2 v_w / gap * d / sqrt(P / rho), d = 1),
+    velocity_profile (mean v_x per z bin, `[n_bins]`), n_sb (shear bands per window with
+    a plastic event; stores n_sb and plastic_events), avalanche_sizes (stores the stress
+    series). Nothing else is computed. series: None keeps those of stress, ekin,
+    ekin_rot, gap, inertial_number, velocity_profile, n_sb, plastic_events that are
+    computed (velocity_profile costs n_bins floats per sample: drop it at paper scale).
+    member_group: "auto" (default): 1 on a CPU, all members on a GPU.
+    """
+    return build_program(MODEL, **kwargs)

@@ -1,0 +1,87 @@
+"""What a DEM sweep records per interval: window averages of the step observables, the
+binned velocity profile and the shear-band count (paper sections 2.2, 3.2); and frames."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from jshear import observables
+from jshear.dem.config import ProfileConfig, SystemConfig
+from jshear.dem.geometry import positions
+from jshear.dem.step import batched_steps
+
+STEP_RECORDS = ("stress", "stress_top", "stress_bottom", "normal_stress", "ekin", "ekin_rot",
+                "gap")
+OBSERVABLES = STEP_RECORDS + ("inertial_number", "velocity_profile", "n_sb", "avalanche_sizes")
+DEFAULT_SERIES = ("stress", "ekin", "ekin_rot", "gap", "inertial_number", "velocity_profile",
+                  "n_sb", "plastic_events")
+NEEDS = {"n_sb": ("n_sb", "plastic_events"), "avalanche_sizes": ("stress",)}
+NEEDS_SERIES = {"avalanche_sizes": ("stress",)}
+
+
+def record_shapes(names, prof: ProfileConfig) -> dict:
+    """Per-member shape of each record."""
+    return {name: (prof.n_bins,) if name == "velocity_profile" else () for name in names}
+
+
+def records_fn(cfg: SystemConfig, n_sub: int, names, prof: ProfileConfig, density: float):
+    """`(carry, vw [M]) -> (carry, records)`: a record interval of n_sub batched steps,
+    observables averaged over them.
+
+    The velocity profile is accumulated at every step, as binned sums (never the
+    positions): its window value is sum(v_x) / sum(count) per bin over the interval's
+    grain-steps (an empty bin reads 0). n_sb counts the bands of the window's profile
+    (`observables.shear_band_count`) when the window holds a plastic event, and 0
+    otherwise; `plastic_events` (1 or 0) records which, so that the mean of n_sb over
+    the windows with an event is sum(n_sb) / sum(plastic_events) (`Result.stats`).
+    """
+    dtype = jnp.dtype(cfg.dtype)
+    profile = "velocity_profile" in names or "n_sb" in names
+    step_names = [k for k in names if k in STEP_RECORDS]
+    for extra in (["gap"] if "inertial_number" in names else []) + (["stress"] if "n_sb" in names else []):
+        if extra not in step_names:
+            step_names.append(extra)
+    z_lo = cfg.z_bottom + cfg.wall_radius
+    bins = jax.vmap(observables.profile_sums, (0, 0, None, 0, None))
+    inertial_scale = 2.0 / math.sqrt(cfg.pressure / density)  # gamma_dot = 2 v_w / gap, d = 1
+
+    def record_fn(carry, vw):
+        def step_record(st, obs):
+            out = {k: obs[k] for k in step_names}
+            if profile:
+                out["vx_sum"], out["count"] = bins(st.pos[..., 1], st.vel[..., 0], z_lo,
+                                                   st.top_z - cfg.wall_radius, prof.n_bins)
+            return out
+        carry, obs = batched_steps(cfg, carry, vw, 0.0, n_sub, step_record)
+        rec = {k: jnp.mean(obs[k], axis=0) for k in names if k in STEP_RECORDS}
+        if "inertial_number" in names:
+            rec["inertial_number"] = jnp.mean(inertial_scale * vw / obs["gap"], axis=0)
+        if profile:
+            v_profile = obs["vx_sum"].sum(axis=0) / jnp.maximum(obs["count"].sum(axis=0), 1.0)
+            if "velocity_profile" in names:
+                rec["velocity_profile"] = v_profile
+            if "n_sb" in names:
+                bands = jax.vmap(observables.shear_band_count, (0, None, None))(
+                    v_profile, prof.span_bins, prof.cap)
+                event = observables.window_drop(obs["stress"]) > prof.plastic_drop
+                rec["n_sb"] = jnp.where(event, bands, 0).astype(dtype)
+                rec["plastic_events"] = event.astype(dtype)
+        return carry, rec
+    return record_fn
+
+
+def frame_fn(cfg: SystemConfig):
+    """`carry -> frame`: positions (bulk then wall grains), radii, bulk velocities and
+    spins of a batch."""
+    def frame(carry):
+        states = carry.state
+        pos = jax.vmap(lambda s: positions(cfg, s))(states)
+        n_wall_total = pos.shape[1] - states.radius.shape[1]
+        rw = jnp.full(states.radius.shape[:1] + (n_wall_total,), cfg.wall_radius,
+                      states.radius.dtype)
+        return dict(pos=pos, radius=jnp.concatenate([states.radius, rw], axis=1),
+                    vel=states.vel, omega=states.omega)
+    return frame
