@@ -89,7 +89,8 @@ def _sweep_kwargs(args, model) -> dict:
     return kwargs
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of every registered model."""
     parser = argparse.ArgumentParser(prog="python -m jshear", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p_sweep = sub.add_parser("sweep", help="run a sweep and write an HDF5 file")
@@ -115,7 +116,11 @@ def main(argv=None) -> int:
     p_plot.add_argument("--discard", type=float, default=None,
                         help="transient (time units) left out of the averages "
                              "(default: the model's, e.g. the DEM's first quarter)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
 
     if args.command == "sweep":
         import jshear

@@ -183,7 +183,9 @@ class Program:
     @property
     def chunk_len(self) -> int:
         """Record intervals per compiled chunk (static): the longest chunk's."""
-        return max(np.subtract(*self.chunk_records(k)[::-1]) for k in range(self.n_chunks))
+        edges = self.block_edges()
+        bounds = np.append(edges[::self.options.chunk_blocks], edges[-1])
+        return int(np.max(np.diff(bounds)[:self.n_chunks]))
 
     @property
     def n_warmup_chunks(self) -> int:

@@ -177,6 +177,9 @@ class Result:
             sizes = []
             for s in range(len(self.seeds)):
                 series = np.asarray(self.data[name][p, s, keep], dtype=float)
+                if series.size == 0:  # a partial sweep that has recorded nothing yet
+                    sizes.append(np.zeros(0))
+                    continue
                 lvl = series.mean() if level is None else float(level)
                 sizes.append(observables.avalanche_sizes(series, lvl, kind=kind,
                                                          dt=self.time_per_record))
