@@ -255,8 +255,11 @@ def test_dem_resume_equals_uninterrupted(tmp_path, small_sweep, dem_small_file):
     kw = dict(SMALL, vw=[0.1, 1.0], seeds=2, out=path, packings=dem_small_file)
     part = jshear.sweep("dem", max_chunks=1, **kw)
     assert not part.complete
-    full = jshear.sweep("dem", **kw)
-    np.testing.assert_allclose(full.data["stress"], small_sweep.data["stress"], rtol=1e-9,
+    resumed = jshear.sweep("dem", **kw)
+    uninterrupted = jshear.sweep("dem", **dict(kw, out=tmp_path / "whole.h5"))
+    for name in ("stress", "gap", "ekin", "velocity_profile"):
+        np.testing.assert_array_equal(resumed.data[name], uninterrupted.data[name])
+    np.testing.assert_allclose(resumed.data["stress"], small_sweep.data["stress"], rtol=1e-9,
                                atol=1e-12)
 
 

@@ -40,9 +40,6 @@ class Lists:
     Attributes:
       candidates: jax-md Dense NeighborList over bulk and wall grains (cutoff
         2 r_max + skin), batched `[M, ...]`: the candidates the rows are cut from.
-      wall_pair: `[M, K]` int32 the pairs of a bulk grain and a wall grain, as indices
-        into the pair list, ordered by (grain, partner) (padding P);
-        K = (W // 2) * 2 n_wall.
       pair_slot: `[M, P]` int32 each pair's own slot s * n + i, the slot of the pair
         (i, j) in the row of its lower index i < j (bulk-wall pairs: the bulk grain's),
         ascending (padding W * n): the law runs once per pair, on these slots.
@@ -54,7 +51,6 @@ class Lists:
     """
 
     candidates: partition.NeighborList
-    wall_pair: jax.Array
     pair_slot: jax.Array
     slot_pair: jax.Array
     pair_i: jax.Array
@@ -66,11 +62,6 @@ def pair_capacity(width: int, n: int) -> int:
     """Pairs listed per member for rows of `width` slots over n grains: 0.4 W n (dense
     sheared packings fill ~0.34 W n)."""
     return int(math.ceil(0.4 * width * n))
-
-
-def wall_capacity(cfg: SystemConfig, width: int) -> int:
-    """Wall pairs listed per member: half a row's slots for every wall grain."""
-    return (width // 2) * 2 * cfg.n_wall
 
 
 def grown(width: int) -> int:
@@ -122,12 +113,12 @@ def reach_rows(cfg: SystemConfig, state, pos_all, cand):
 
 
 def pair_lists(cfg: SystemConfig, partner):
-    """The pair list of one member's rows `[W, n]`: `Lists.pair_slot`,
-    `Lists.slot_pair` and `Lists.wall_pair`, and whether all of it fits (every pair
-    listed and found from both sides, every wall pair listed)."""
+    """The pair list of one member's rows `[W, n]`: `Lists.pair_slot` and
+    `Lists.slot_pair`, and whether all of it fits (every pair listed and found from both
+    sides)."""
     n, nt = cfg.n_grains, n_total(cfg)
     width = partner.shape[0]
-    capacity, k = pair_capacity(width, n), wall_capacity(cfg, width)
+    capacity = pair_capacity(width, n)
     flat = partner.reshape(-1)
     grain = jnp.tile(jnp.arange(n), width)
     own = (flat > grain) & (flat < nt)
@@ -141,21 +132,15 @@ def pair_lists(cfg: SystemConfig, partner):
     back_slot = jnp.argmax(match, axis=0) * n + j
     found = jnp.any(match, axis=0)
     slot_pair = jnp.where(own, rank, jnp.where(back & found, rank[back_slot], pad))
-    # Pairs with a wall grain (always their bulk grain's own slot), by (i, j).
-    is_wall = (flat >= n) & (flat < nt)
-    order = jnp.lexsort((flat, grain, ~is_wall))[:k]  # wall slots first
-    wall_pair = jnp.where(is_wall[order], rank[order], pad)
-    fits = ((jnp.sum(own) <= capacity) & jnp.all(found | ~back)
-            & (jnp.sum(is_wall) <= k))
-    return (pair_slot.astype(jnp.int32), slot_pair.reshape(width, n).astype(jnp.int32),
-            wall_pair.astype(jnp.int32), fits)
+    fits = (jnp.sum(own) <= capacity) & jnp.all(found | ~back)
+    return pair_slot.astype(jnp.int32), slot_pair.reshape(width, n).astype(jnp.int32), fits
 
 
 def remap_history(cfg: SystemConfig, old_partner, old_xi, partner, pair_slot):
     """One member's history `[2, P_old]` of the pairs of `old_partner`, moved to the
     pairs `pair_slot` of the new rows `partner` by partner id (exact: a pair keeps
     its lower index, so it is found in that grain's old row or nowhere)."""
-    _, old_slot_pair, _, _ = pair_lists(cfg, old_partner)
+    _, old_slot_pair, _ = pair_lists(cfg, old_partner)
     valid, i, j = pair_grains(cfg, partner, pair_slot)
     match = old_partner[:, i] == j[None, :]                        # [W_old, P]
     found = valid & jnp.any(match, axis=0)
@@ -172,7 +157,7 @@ def row_sign(cfg: SystemConfig, partner):
 def slot_history(cfg: SystemConfig, state):
     """One member's history per row slot `[2, W, n]` (from the row grain's side:
     the reaction's sign for the higher index), from the per-pair history."""
-    _, slot_pair, _, _ = pair_lists(cfg, state.partner)
+    _, slot_pair, _ = pair_lists(cfg, state.partner)
     return row_sign(cfg, state.partner) * padded(state.xi)[:, slot_pair]
 
 
@@ -180,7 +165,7 @@ def pair_history(cfg: SystemConfig, partner, xi_slots):
     """`[2, P]` the per-pair history of a per-slot one `[2, W, n]` (the layout of
     packings written before the history was kept per pair)."""
     n = cfg.n_grains
-    pair_slot, _, _, _ = pair_lists(cfg, partner)
+    pair_slot, _, _ = pair_lists(cfg, partner)
     valid = pair_slot < partner.shape[0] * n
     flat = xi_slots.reshape(xi_slots.shape[0], partner.shape[0] * n)
     return jnp.where(valid, flat[:, jnp.where(valid, pair_slot, 0)], 0.0)  # own slots
@@ -209,7 +194,7 @@ def rebuild(cfg: SystemConfig, carry: DemCarry, width: int | None = None) -> Dem
         rows = jnp.pad(rows, ((0, 0), (0, 0), (0, width - rows.shape[-1])),
                        constant_values=nt)
     partner = jnp.swapaxes(rows[..., :width], -1, -2).astype(jnp.int32)
-    pair_slot, slot_pair, wall_pair, pairs_fit = jax.vmap(lambda p: pair_lists(cfg, p))(partner)
+    pair_slot, slot_pair, pairs_fit = jax.vmap(lambda p: pair_lists(cfg, p))(partner)
     xi = jax.vmap(lambda op, ox, p, ps: remap_history(cfg, op, ox, p, ps))(
         states.partner, states.xi, partner, pair_slot)
 
@@ -221,7 +206,7 @@ def rebuild(cfg: SystemConfig, carry: DemCarry, width: int | None = None) -> Dem
                 | jnp.any(count > width, axis=-1) | ~pairs_fit)
     code = states.status | jnp.where(overflow, jstatus.NEIGHBOR_OVERFLOW, 0).astype(jnp.int32)
     return DemCarry(dataclasses.replace(states, partner=partner, xi=xi, status=code),
-                    Lists(nbrs, wall_pair, pair_slot, slot_pair, pair_i, pair_j, meff))
+                    Lists(nbrs, pair_slot, slot_pair, pair_i, pair_j, meff))
 
 
 def allocate(cfg: SystemConfig, states, width: int) -> Lists:
@@ -240,8 +225,8 @@ def allocate(cfg: SystemConfig, states, width: int) -> Lists:
     m = states.pos.shape[0]
     batched = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (m,) + x.shape), template)
     pairs = jnp.zeros((m, pair_capacity(width, n)), jnp.int32)
-    return Lists(batched, jnp.zeros((m, wall_capacity(cfg, width)), jnp.int32), pairs,
-                 jnp.zeros((m, width, n), jnp.int32), pairs, pairs, jnp.zeros(pairs.shape, dtype))
+    return Lists(batched, pairs, jnp.zeros((m, width, n), jnp.int32), pairs, pairs,
+                 jnp.zeros(pairs.shape, dtype))
 
 
 @functools.lru_cache(maxsize=None)

@@ -103,14 +103,13 @@ def contact_step(cfg: SystemConfig, state, vw, lists):
       `[0]`), wall_force `[2, 2]` the grains' force on the bottom and top walls, xi the
       new history, excess_overlap: whether an overlap exceeds cfg.max_overlap).
     """
-    friction, n, nw = carries_friction(cfg), cfg.n_grains, cfg.n_wall
+    friction, n = carries_friction(cfg), cfg.n_grains
     partner = state.partner
     valid = lists.pair_slot < partner.shape[0] * n
-    j = lists.pair_j
     tables = partner_tables(cfg, state, vw)
     xi_x, xi_z = (state.xi[0], state.xi[1]) if friction else (None, None)
     fx, fz, lever, xi_x, xi_z, overlap, _ = pair_terms(
-        cfg, state, lists.pair_i, j, valid, tables, xi_x, xi_z, lists.pair_meff)
+        cfg, state, lists.pair_i, lists.pair_j, valid, tables, xi_x, xi_z, lists.pair_meff)
 
     # (padded's copy also keeps XLA from fusing the law into the gathers below,
     # which would run it once per slot, and several times: 3x slower, measured)
@@ -122,18 +121,31 @@ def contact_step(cfg: SystemConfig, state, vw, lists):
         torque = -state.radius * row_sum(per_slot(lever))
     else:
         xi, torque = state.xi, state.torque
-    force = jnp.stack([row_sum(sign * per_slot(fx)), row_sum(sign * per_slot(fz))], axis=-1)
-    if nw:
-        # The walls' reaction: minus the force on the grains of their pairs (padding
-        # reads a zero).
-        on_bottom = padded(j)[lists.wall_pair] < n + nw
-        on_wall = jnp.stack([on_bottom, ~on_bottom])  # [bottom, top] x pairs
-        wfx, wfz = padded(fx)[lists.wall_pair], padded(fz)[lists.wall_pair]
-        wall_force = -jnp.stack([jnp.sum(jnp.where(on_wall, wfx, 0.0), axis=1),
-                                 jnp.sum(jnp.where(on_wall, wfz, 0.0), axis=1)], axis=-1)
+    slot_fx, slot_fz = sign * per_slot(fx), sign * per_slot(fz)
+    force = jnp.stack([row_sum(slot_fx), row_sum(slot_fz)], axis=-1)
+    if cfg.n_wall:
+        # The walls' reaction: minus the force on the bulk grains from each wall's
+        # grains, summed per grain over its row in partner order (exact zeros in the
+        # other slots), then over the grains: every term keeps its position whenever the
+        # list was rebuilt. (A sum over a list of the wall pairs grouped the terms by
+        # their place in it, which a rebuild shifts: a resumed run, whose list is fresh,
+        # drifted from the uninterrupted one by rounding, then by chaos.)
+        wall_force = -jnp.stack([wall_sums(cfg, partner, slot_fx),
+                                 wall_sums(cfg, partner, slot_fz)], axis=-1)
     else:
         wall_force = state.wall_force
     return force, torque, wall_force, xi, jnp.any(overlap > cfg.max_overlap)
+
+
+def wall_sums(cfg: SystemConfig, partner, slot_values):
+    """`[2]` the sums of a per-slot quantity `[W, n]` over the slots whose partner is a
+    grain of the bottom and of the top wall: per grain in slot order, then over grains
+    (positions fixed by grain index, so the sum does not depend on the list's slots)."""
+    n, nw = cfg.n_grains, cfg.n_wall
+    on_bottom = (partner >= n) & (partner < n + nw)
+    on_top = (partner >= n + nw) & (partner < n + 2 * nw)
+    return jnp.stack([jnp.sum(row_sum(jnp.where(on, slot_values, 0.0)))
+                      for on in (on_bottom, on_top)])
 
 
 def kinetic_energy(state):
