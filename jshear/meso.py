@@ -36,7 +36,7 @@ from jshear import observables
 from jshear import params as jparams
 from jshear import random as jrandom
 from jshear._checks import check_choice, check_dtype, check_int
-from jshear.models import ObservableSpec
+from jshear.models import ModelSpec, ObservableSpec
 from jshear.options import build as build_program
 from jshear.params import normalise, param
 from jshear.program import Program, batched_fns
@@ -257,42 +257,22 @@ def build(deltas, params: MesoParams, options):
     )
 
 
-class _MesoModel:
-    """The mesoscopic model's entry in `jshear.models` (see `jshear.models.Model`)."""
-
-    name = "meso"
-    title = "mesoscopic model"
-    axis = "delta"
-    axis_label = r"$\Delta$"
-    params_type = MesoParams
+MODEL = ModelSpec(
+    name="meso", title="mesoscopic model", axis="delta", axis_label=r"$\Delta$",
+    params_type=MesoParams,
     # The paper's Fig. 4b/4d range, denser where n_sb and the stress turn.
-    cli_axis = (0.001, 0.01, 0.03, 0.06, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9,
-                1.0, 1.2)
-    cli_seeds = 8
-    member_group = "all"
-    observables = ObservableSpec(available=OBSERVABLES, needs={"avalanche_sizes": ("stress",)},
-                                 needs_series={"avalanche_sizes": ("stress",)},
-                                 default_series=("stress",))
-    phases = ("init", "burn_in", "run")
-    length_param = "steps"
-    figures = {"n_sb": "meso_fig4b_nsb", "stress": "meso_fig4d_stress",
-               "avalanches": "meso_fig5_avalanches"}
-    compare_with = None
-
-    @staticmethod
-    def check_axis(values):
-        return check_delta(values)
-
-    @staticmethod
-    def build(values, params, options):
-        return build(values, params, options)
-
-    @staticmethod
-    def default_discard(params):
-        return 0.0  # the burn-in is already dropped
-
-
-MODEL = _MesoModel()
+    cli_axis=(0.001, 0.01, 0.03, 0.06, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0,
+              1.2),
+    cli_seeds=8, member_group="all",
+    observables=ObservableSpec(available=OBSERVABLES, needs={"avalanche_sizes": ("stress",)},
+                               needs_series={"avalanche_sizes": ("stress",)},
+                               default_series=("stress",)),
+    phases=("init", "burn_in", "run"), length_param="steps",
+    figures={"n_sb": "meso_fig4b_nsb", "stress": "meso_fig4d_stress",
+             "avalanches": "meso_fig5_avalanches"},
+    check_axis=check_delta, build=build,
+    default_discard=lambda params: 0.0,  # the burn-in is already dropped
+)
 
 
 def program(**kwargs):

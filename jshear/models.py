@@ -85,6 +85,37 @@ class Model(Protocol):
     def default_discard(self, params: dict) -> float: ...
 
 
+@dataclasses.dataclass(frozen=True)
+class ModelSpec:
+    """A `Model` made of data and functions (how jshear's own models are declared); the
+    fields are those of the protocol. `extras` holds the optional result extras by name
+    (e.g. {"profile_z": fn}), reached as attributes."""
+
+    name: str
+    title: str
+    axis: str
+    axis_label: str
+    params_type: type
+    cli_axis: tuple
+    cli_seeds: int
+    member_group: object
+    observables: ObservableSpec
+    phases: tuple
+    length_param: str
+    figures: dict
+    check_axis: Callable
+    build: Callable
+    default_discard: Callable
+    compare_with: str | None = None
+    extras: dict = dataclasses.field(default_factory=dict)
+
+    def __getattr__(self, name):
+        extras = self.__dict__.get("extras", {})
+        if name in extras:
+            return extras[name]
+        raise AttributeError(f"model {self.__dict__.get('name')!r} has no {name!r}")
+
+
 def register(name: str, model) -> None:
     """Register a model under `name`: the object, or "module:attribute" to import lazily."""
     if not isinstance(name, str) or not name:

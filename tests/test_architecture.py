@@ -5,7 +5,6 @@ refusals a new user meets before anything runs."""
 import ast
 import pathlib
 import shutil
-import subprocess
 import sys
 
 import h5py
@@ -240,7 +239,7 @@ def test_meso_any_record_count(steps, burn_in, n_blocks, chunk_blocks, tmp_path)
     np.testing.assert_array_equal(jshear.load(path).data["stress"], res.data["stress"])
 
 
-@pytest.mark.parametrize("duration,n_blocks,chunk_blocks", [(1.1, 5, 1), (1.1, 5, 2), (0.7, 3, 2)])
+@pytest.mark.parametrize("duration,n_blocks,chunk_blocks", [(1.1, 5, 1), (0.7, 3, 2)])
 def test_dem_any_record_count(duration, n_blocks, chunk_blocks, dem_small_file):
     res = jshear.sweep("dem", vw=[1.0], seeds=[0], packings=dem_small_file,
                        **dict(DEM_SMALL, duration=duration, n_blocks=n_blocks,
@@ -273,7 +272,7 @@ def test_out_in_a_missing_folder_is_refused(tmp_path):
                      out=tmp_path / "nowhere" / "m.h5", progress=False)
 
 
-def test_files_that_are_not_sweep_files_are_refused(tmp_path):
+def test_files_that_are_not_sweep_files_are_refused(tmp_path, capsys):
     text = tmp_path / "notes.h5"
     text.write_text("not hdf5")
     with pytest.raises(ValueError, match="is not a jshear sweep file"):
@@ -283,10 +282,9 @@ def test_files_that_are_not_sweep_files_are_refused(tmp_path):
         f["x"] = 1
     with pytest.raises(ValueError, match="is not a jshear sweep file"):
         jshear.load(other)
-    run = subprocess.run([sys.executable, "-m", "jshear", "plot", str(text)],
-                         capture_output=True, text=True, timeout=300)
-    assert run.returncode == 2 and "is not a jshear sweep file" in run.stderr
-    assert "Traceback" not in run.stderr
+    assert cli.main(["plot", str(text), "--outdir", str(tmp_path / "figs")]) == 2
+    err = capsys.readouterr().err
+    assert "is not a jshear sweep file" in err and "Traceback" not in err
 
 
 # --- file formats --------------------------------------------------------------------

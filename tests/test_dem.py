@@ -230,12 +230,20 @@ def test_shear_sweep_records_and_physics(small_sweep):
     assert not np.allclose(res.data["gap"][0, 0], res.data["gap"][0, 1])
 
 
-def test_vmap_equals_loop_and_seed_reproducible(small_sweep):
+def test_vmap_equals_loop_and_seed_reproducible(small_sweep, dem_small_file):
     single = jshear.sweep("dem", vw=[1.0], seeds=[1], **SMALL)
     np.testing.assert_allclose(single.data["stress"][0, 0], small_sweep.data["stress"][1, 1],
                                rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(single.data["gap"][0, 0], small_sweep.data["gap"][1, 1],
                                rtol=1e-12)
+    # All four members vmapped in one group against members run alone (a loop).
+    kw = dict(SMALL, packings=dem_small_file, duration=1.0, n_blocks=2)
+    vmapped = jshear.sweep("dem", vw=[0.1, 1.0], seeds=2, member_group="all", **kw)
+    for p, s in ((0, 1), (1, 0)):
+        alone = jshear.sweep("dem", vw=[[0.1, 1.0][p]], seeds=[s], **kw)
+        for name in ("stress", "gap", "ekin"):
+            np.testing.assert_allclose(alone.data[name][0, 0], vmapped.data[name][p, s],
+                                       rtol=1e-9, atol=1e-12, err_msg=name)
 
 
 def test_member_groups_equal_one_vmapped_batch(dem_small_file):

@@ -201,15 +201,31 @@ def test_derived_quantities(frames_sweep):
     strain = res.strain()
     assert strain.shape == (2, len(res.data["time"]))
     assert strain[1, -1] == pytest.approx(2 * 1.0 * res.data["time"][-1] / res.mean("gap")[1])
-    # n_sb: the mean over windows with a plastic event, within [0, bins].
+    # n_sb of every window with a plastic event: the paper's rule (plain numpy) on that
+    # window's stored profile.
     nsb = res.mean("n_sb")
-    assert np.all(nsb >= 0) and np.all(nsb <= res.params["n_profile_bins"])
     events = res.data["plastic_events"]
+    span, cap = res.params["span_bins"], res.params["band_cap"]
+    windows = np.argwhere(events == 1)
+    assert len(windows) > 20
+    counted = [res.data["n_sb"][tuple(w)] for w in windows]
+    expected = [_bands_numpy(res.data["velocity_profile"][tuple(w)], span, cap) for w in windows]
+    np.testing.assert_array_equal(counted, expected)
     assert set(np.unique(events)) <= {0.0, 1.0}
     assert np.all(res.data["n_sb"][events == 0] == 0)
     # Each seed's mean over its event windows, then the mean over seeds.
     per_seed = res.data["n_sb"].sum(axis=2) / events.sum(axis=2)
     np.testing.assert_allclose(nsb, per_seed.mean(axis=1), rtol=1e-12)
+
+
+def test_inertial_number_with_other_pressure_and_density():
+    """I = 2 v_w / gap * d / sqrt(P / rho): at P = 4, rho = 2 the scale is 1 / sqrt(2),
+    which P = rho = 1 can't show."""
+    res = jshear.sweep("dem", vw=[0.5], seeds=1, duration=0.4, sample_every=0.1, n_blocks=2,
+                       pressure=4.0, density=2.0, observables=["inertial_number", "gap"],
+                       **TINY)
+    expected = 2 * 0.5 / res.data["gap"] / np.sqrt(4.0 / 2.0)
+    np.testing.assert_allclose(res.data["inertial_number"], expected, rtol=1e-4)
 
 
 def _steepest_share(profiles, span):

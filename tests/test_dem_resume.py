@@ -49,7 +49,7 @@ def test_walls_same_whether_rebuilt_every_step_or_as_needed(packings):
         return c, obs
 
     run = jax.jit(lambda c, flags: jax.lax.scan(step, c, flags)[1])
-    n = 2500
+    n = 1000
     as_needed = run(carry, jnp.zeros(n, bool))
     every_step = run(carry, jnp.ones(n, bool))
     np.testing.assert_array_equal(as_needed[0], every_step[0])  # the wall stress

@@ -17,7 +17,7 @@ import numpy as np
 
 from jshear import params as jparams
 from jshear._checks import check_float, check_int
-from jshear.models import ObservableSpec
+from jshear.models import ModelSpec, ObservableSpec
 from jshear.params import normalise, param
 from jshear.program import Hooks, Program, batched_fns
 
@@ -70,32 +70,9 @@ def _build(values, params: ToyParams, options):
         hooks=Hooks(grow_fn=lambda carry: grown.append(1) or carry))
 
 
-class _Toy:
-    name = "toy"
-    title = "toy AR(1)"
-    axis = "a"
-    axis_label = "a"
-    params_type = ToyParams
-    cli_axis = (0.0, 0.5)
-    cli_seeds = 2
-    member_group = "all"
-    observables = ObservableSpec(available=("x", "x2"), default_series=("x",))
-    phases = ("init", "burn_in", "run")
-    length_param = "steps"
-    figures = {}
-    compare_with = None
-
-    @staticmethod
-    def check_axis(values):
-        return _check_axis(values)
-
-    @staticmethod
-    def build(values, params, options):
-        return _build(values, params, options)
-
-    @staticmethod
-    def default_discard(params):
-        return 0.0
-
-
-MODEL = _Toy()
+MODEL = ModelSpec(
+    name="toy", title="toy AR(1)", axis="a", axis_label="a", params_type=ToyParams,
+    cli_axis=(0.0, 0.5), cli_seeds=2, member_group="all",
+    observables=ObservableSpec(available=("x", "x2"), default_series=("x",)),
+    phases=("init", "burn_in", "run"), length_param="steps", figures={},
+    check_axis=_check_axis, build=_build, default_discard=lambda params: 0.0)

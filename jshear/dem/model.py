@@ -19,7 +19,7 @@ from jshear.dem.pairs import attach_list, grown, regrow
 from jshear.dem.records import (DEFAULT_SERIES, NEEDS, NEEDS_SERIES, OBSERVABLES, frame_fn,
                                 record_shapes, records_fn)
 from jshear.dem.scene import relax_fn, scene_fn
-from jshear.models import ObservableSpec
+from jshear.models import ModelSpec, ObservableSpec
 from jshear.options import build as build_program
 from jshear.program import Hooks, Program, overflowed, until_fits
 
@@ -167,46 +167,27 @@ def strain(result) -> np.ndarray:
     return 2 * result.param_values[:, None] * result.data["time"][None, :] / gap[:, None]
 
 
-class _DemModel:
-    """The DEM's entry in `jshear.models` (see `jshear.models.Model`)."""
+def default_discard(params: dict) -> float:
+    """The start-up transient left out of plotted averages: the first quarter."""
+    return 0.25 * float(params["duration"])
 
-    name = "dem"
-    title = "DEM"
-    axis = "vw"
-    axis_label = r"$v_w$"
-    params_type = DemParams
-    cli_axis = (0.1, 0.3, 1.0, 3.0)
-    cli_seeds = 2
+
+MODEL = ModelSpec(
+    name="dem", title="DEM", axis="vw", axis_label=r"$v_w$", params_type=DemParams,
+    cli_axis=(0.1, 0.3, 1.0, 3.0), cli_seeds=2,
     # One member at a time on a CPU keeps its arrays in cache: 2x the throughput of 8
     # vmapped members of 800 grains on one core (benchmarks/RESULTS.md).
-    member_group = "auto"
-    observables = ObservableSpec(available=OBSERVABLES, needs=NEEDS, needs_series=NEEDS_SERIES,
-                                 default_series=DEFAULT_SERIES)
-    phases = ("prepare", "warmup", "shear")
-    length_param = "duration"
-    figures = {"n_sb": "dem_fig4a_nsb", "stress": "dem_fig4c_stress",
-               "avalanches": "dem_fig2_avalanches", "transients": "dem_fig1_transients",
-               "profiles": "dem_fig3_profiles", "ekin": "dem_fig6_ekin",
-               "snapshot": "dem_snapshot"}
-    compare_with = "meso"
-
-    @staticmethod
-    def check_axis(values):
-        return check_vw(values)
-
-    @staticmethod
-    def build(values, params, options):
-        return build(values, params, options)
-
-    @staticmethod
-    def default_discard(params):
-        return 0.25 * float(params["duration"])  # the start-up transient
-
-    profile_z = staticmethod(profile_z)
-    strain = staticmethod(strain)
-
-
-MODEL = _DemModel()
+    member_group="auto",
+    observables=ObservableSpec(available=OBSERVABLES, needs=NEEDS, needs_series=NEEDS_SERIES,
+                               default_series=DEFAULT_SERIES),
+    phases=("prepare", "warmup", "shear"), length_param="duration",
+    figures={"n_sb": "dem_fig4a_nsb", "stress": "dem_fig4c_stress",
+             "avalanches": "dem_fig2_avalanches", "transients": "dem_fig1_transients",
+             "profiles": "dem_fig3_profiles", "ekin": "dem_fig6_ekin",
+             "snapshot": "dem_snapshot"},
+    check_axis=check_vw, build=build, default_discard=default_discard, compare_with="meso",
+    extras={"profile_z": profile_z, "strain": strain},
+)
 
 
 def program(**kwargs) -> Program:
