@@ -13,6 +13,11 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from jshear._version import __version__  # noqa: E402
+from jshear import compilation as _compilation  # noqa: E402
+
+# jax's persistent compilation cache, so that a new process reuses what an earlier one
+# compiled (unless the user configured one, or JSHEAR_COMPILATION_CACHE=off).
+_compilation.enable_disk_cache()
 from jshear import models, observables, status  # noqa: E402
 from jshear.driver import sweep  # noqa: E402
 from jshear.io import load  # noqa: E402

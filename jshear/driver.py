@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jshear import compilation
 from jshear import io as jio
 from jshear import options as joptions
 from jshear import status as jstatus
@@ -158,10 +159,12 @@ class _Chunks:
 
     def _compiled(self, name, carry):
         if name not in self.compiled:
-            tc = time.perf_counter()
-            self.compiled[name] = jax.jit(self.fns[name]).lower(
-                carry, self.params, jnp.int32(self.program.chunk_len)).compile()
-            _add(self.timing, "compile_s", time.perf_counter() - tc)
+            program = self.program
+            key = None if program.static_key is None else (
+                program.static_key, name, program.chunk_len, program.options.member_group,
+                program.n_members, compilation.shapes_of(carry, self.params))
+            self.compiled[name] = compilation.cached(key, lambda: jax.jit(self.fns[name]).lower(
+                carry, self.params, jnp.int32(program.chunk_len)).compile())
         return self.compiled[name]
 
     def run(self, name: str, carry, n_active: int):
@@ -198,19 +201,17 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
     t0 = time.perf_counter()
 
     if store.state is None:
-        ti, compile_before = time.perf_counter(), timing.get("compile_s", 0.0)
-        carry = jax.block_until_ready(program.init_fn(keys, params, timing))
-        compile_during = timing.get("compile_s", 0.0) - compile_before
-        _add(timing, f"{init_phase}_s", time.perf_counter() - ti - compile_during)
+        with compilation.Stopwatch(timing, init_phase):
+            carry = jax.block_until_ready(program.init_fn(keys, params, timing))
         _check_status(program, carry, "after initialisation")
-        tw = time.perf_counter()
-        _write_frame(program, store, 0, carry)
-        packing_fn = program.hooks.packing_fn
-        store.commit_init(program.save_fn(carry),
-                          packings=None if packing_fn is None else packing_fn(carry))
-        _add(timing, "io_s", time.perf_counter() - tw)
+        with compilation.Stopwatch(timing, "io"):
+            _write_frame(program, store, 0, carry)
+            packing_fn = program.hooks.packing_fn
+            store.commit_init(program.save_fn(carry),
+                              packings=None if packing_fn is None else packing_fn(carry))
     else:
-        carry = program.load_fn(store.state, keys, params)
+        with compilation.Stopwatch(timing, "load"):
+            carry = program.load_fn(store.state, keys, params)
 
     total = program.n_warmup_chunks + program.n_chunks
     done = store.warmup_chunks_done + store.chunks_done
@@ -223,47 +224,31 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
                 return
             k = store.warmup_chunks_done
             n_active = min(chunk_len, program.n_warmup_records - k * chunk_len)
-            tr = time.perf_counter()
-            carry, _ = chunks.run("warmup", carry, n_active)
-            _add(timing, f"{warm_phase}_s", time.perf_counter() - tr)
+            with compilation.Stopwatch(timing, warm_phase):
+                carry, _ = chunks.run("warmup", carry, n_active)
             _add(timing, f"{warm_phase}_{unit}", n_active * work_per_record)
             _check_status(program, carry, f"in warm-up chunk {k}")
-            tw = time.perf_counter()
-            store.commit_warmup(k + 1, program.save_fn(carry))
-            _add(timing, "io_s", time.perf_counter() - tw)
+            with compilation.Stopwatch(timing, "io"):
+                store.commit_warmup(k + 1, program.save_fn(carry))
             ran += 1
             bar.update(1)
 
-        edges = program.block_edges()
         while store.chunks_done < program.n_chunks:
             if max_chunks is not None and ran >= max_chunks:
                 return
             k = store.chunks_done
-            b0, b1 = program.chunk_blocks_of(k)
             r0, r1 = program.chunk_records(k)
             n_active = r1 - r0
-            tr = time.perf_counter()
-            carry, records = chunks.run("run", carry, n_active)
-            records = {name: np.moveaxis(np.asarray(rec), 0, 1)  # [M, chunk_len, ...]
-                       for name, rec in jax.device_get(records).items()}
-            _add(timing, f"{run_phase}_s", time.perf_counter() - tr)
+            with compilation.Stopwatch(timing, run_phase):
+                carry, records = chunks.run("run", carry, n_active)
+                records = {name: np.moveaxis(np.asarray(rec), 0, 1)  # [M, chunk_len, ...]
+                           for name, rec in jax.device_get(records).items()}
             _add(timing, f"{run_phase}_{unit}", n_active * work_per_record)
             _check_status(program, carry, f"in chunk {k}")
             _check_records(program, records, n_active, r0)
 
-            tw = time.perf_counter()
-            bounds = list(zip(edges[b0:b1] - r0, edges[b0 + 1:b1 + 1] - r0))  # in the chunk
-            block_sums, series = {}, {}
-            for name in program.record_names:
-                rec = records[name].reshape((P, S) + records[name].shape[1:])[:, :, :n_active]
-                block_sums[name] = np.stack([rec[:, :, a:b].sum(axis=2, dtype=float)
-                                             for a, b in bounds], axis=2)
-                if name in program.series_names:
-                    series[name] = rec
-            store.write_chunk(b0, block_sums, r0, series)
-            _write_frame(program, store, k + 1, carry)
-            store.commit_chunk(k + 1, program.save_fn(carry))
-            _add(timing, "io_s", time.perf_counter() - tw)
+            with compilation.Stopwatch(timing, "io"):
+                _store_chunk(program, store, k, records, carry)
             ran += 1
             bar.update(1)
         store.finish()
@@ -271,6 +256,25 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
         bar.close()
         _add(timing, "total_s", time.perf_counter() - t0)
         store.save_timing()
+
+
+def _store_chunk(program: Program, store, k: int, records: dict, carry):
+    """Chunk k's block sums and series, its frame and the checkpoint after it."""
+    P, S = len(program.param_values), len(program.seeds)
+    b0, b1 = program.chunk_blocks_of(k)
+    r0, r1 = program.chunk_records(k)
+    edges = program.block_edges()
+    bounds = list(zip(edges[b0:b1] - r0, edges[b0 + 1:b1 + 1] - r0))  # in the chunk
+    block_sums, series = {}, {}
+    for name in program.record_names:
+        rec = records[name].reshape((P, S) + records[name].shape[1:])[:, :, :r1 - r0]
+        block_sums[name] = np.stack([rec[:, :, a:b].sum(axis=2, dtype=float)
+                                     for a, b in bounds], axis=2)
+        if name in program.series_names:
+            series[name] = rec
+    store.write_chunk(b0, block_sums, r0, series)
+    _write_frame(program, store, k + 1, carry)
+    store.commit_chunk(k + 1, program.save_fn(carry))
 
 
 def _write_frame(program: Program, store, index: int, carry):

@@ -237,6 +237,9 @@ def build(deltas, params: MesoParams, options):
                           measure=params.measure, merge_gap=params.merge_gap,
                           dtype=params.dtype, rng=params.rng)
 
+    static_key = ("meso", params.L, params.r, params.boundary, params.measure,
+                  params.merge_gap, params.dtype, params.rng, records)
+
     def init_one(key, delta):
         del delta
         return model.init_fn(key)
@@ -248,7 +251,7 @@ def build(deltas, params: MesoParams, options):
     return Program(
         model="meso", param_name="delta", param_values=deltas, options=options,
         config=dict(jparams.stored(params), **options.stored()),
-        **batched_fns(init_one, record_one),
+        **batched_fns(init_one, record_one, key=static_key), static_key=static_key,
         steps_per_record=1, n_warmup_records=params.burn_in,
         n_records=params.steps - params.burn_in, time_per_record=1.0,
         work_per_step=params.L, work_unit="site_updates", phases=MODEL.phases,

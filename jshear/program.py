@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from typing import Any, Callable
 
 import jax
@@ -19,6 +18,7 @@ import numpy as np
 
 from jshear import status as jstatus
 from jshear._checks import check_int
+from jshear.compilation import cached, shapes_of
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,8 +86,8 @@ class Program:
       options: the shared `SweepOptions` (seeds, blocks, grouping, records, series).
       config: the model's parameters and derived constants, JSON-serialisable; stored in
         the file (with the options) and part of the sweep's identity.
-      init_fn: `(keys [M, 2], params [M], timing: dict) -> carry`; may compile and time
-        itself (adding to timing["compile_s"] and timing["<init phase>_s"]).
+      init_fn: `(keys [M, 2], params [M], timing: dict) -> carry`; may add counts of its
+        own work to timing (the driver times it, compilation apart).
       record_fn: `(carry, params) -> (carry, {name: [M, ...]})`, one record interval;
         traceable (the driver scans and compiles it).
       load_fn: `(saved, keys, params) -> carry` from a checkpoint's saved leaves (see
@@ -101,6 +101,10 @@ class Program:
       status_fn: optional `carry -> [M] int32` status bit masks (traceable).
       time_fn: optional `carry -> [M]` model time (for error messages).
       hooks: optional model-specific `Hooks`.
+      static_key: hashable, everything `record_fn` depends on besides the shapes of its
+        arguments (its static configuration), under which the driver keeps the compiled
+        chunks for the life of the process (`jshear.compilation.cached`); None: compile
+        for every sweep.
     """
 
     model: str
@@ -123,6 +127,7 @@ class Program:
     status_fn: Callable | None = None
     time_fn: Callable | None = None
     hooks: Hooks = NO_HOOKS
+    static_key: Any = None
 
     def __post_init__(self):
         check_int("n_records", self.n_records, minimum=1)
@@ -198,8 +203,12 @@ class Program:
                     seeds=[int(s) for s in self.seeds], config=self.config)
 
 
-def batched_fns(init_one, record_one, status_one=None, time_one=None) -> dict:
+def batched_fns(init_one, record_one, status_one=None, time_one=None, key=None) -> dict:
     """Batched Program functions from single-member ones, by jax.vmap.
+
+    Args:
+      key: the static configuration the functions depend on (hashable; see
+        `Program.static_key`): the compiled init is kept under it. None: not kept.
 
     Returns:
       dict with init_fn, record_fn, status_fn, time_fn, load_fn, save_fn for `Program`.
@@ -207,9 +216,9 @@ def batched_fns(init_one, record_one, status_one=None, time_one=None) -> dict:
     init_v = jax.jit(jax.vmap(init_one))
 
     def init_fn(keys, params, timing):
-        tc = time.perf_counter()
-        compiled = init_v.lower(keys, params).compile()
-        timing["compile_s"] = timing.get("compile_s", 0.0) + time.perf_counter() - tc
+        del timing
+        compiled = cached(None if key is None else (key, "init", shapes_of(keys, params)),
+                          lambda: init_v.lower(keys, params).compile())
         return compiled(keys, params)
 
     def load_fn(saved, keys, params):

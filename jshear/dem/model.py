@@ -4,7 +4,6 @@ wall at the pressure, relaxation), then shear, recorded every `sample_every`."""
 from __future__ import annotations
 
 import functools
-import time
 import warnings
 
 import jax
@@ -14,7 +13,7 @@ from jax_md import dataclasses
 
 from jshear import params as jparams
 from jshear.dem import packings as jpackings
-from jshear.dem.config import DemParams, SystemConfig
+from jshear.dem.config import DemParams, SceneConfig, SystemConfig
 from jshear.dem.pairs import attach_list, grown, regrow
 from jshear.dem.records import (DEFAULT_SERIES, NEEDS, NEEDS_SERIES, OBSERVABLES, frame_fn,
                                 record_shapes, records_fn)
@@ -45,19 +44,26 @@ def _tile(x, P):
     return jnp.tile(x, (P,) + (1,) * (x.ndim - 1))
 
 
+@functools.lru_cache(maxsize=None)
+def _jit_scene(sc: SceneConfig, cfg: SystemConfig):
+    return jax.jit(jax.vmap(scene_fn(sc, cfg)))
+
+
+@functools.lru_cache(maxsize=None)
+def _jit_relax(sc: SceneConfig, cfg: SystemConfig):
+    return jax.jit(relax_fn(sc, cfg))
+
+
 def _prepare(cfg: SystemConfig, params: DemParams, states, timing: dict):
     """Compress and relax the deposited packings; rows that overflow grow and the
     preparation is redone (`until_fits`)."""
-    relax = jax.jit(relax_fn(params.scene(), cfg))
+    relax = _jit_relax(params.scene(), cfg)
     widths = [params.max_neighbors]
 
     def attempt(width):
         carry = attach_list(cfg, states, width, timing)
         widths.append(carry.state.partner.shape[-2])  # attach_list may have grown it
-        tc = time.perf_counter()
-        relax_c = relax.lower(carry).compile()
-        timing["compile_s"] = timing.get("compile_s", 0.0) + time.perf_counter() - tc
-        out, done, steps = jax.block_until_ready(relax_c(carry))
+        out, done, steps = jax.block_until_ready(relax(carry))
         timing["prepare_particle_steps"] = (timing.get("prepare_particle_steps", 0)
                                             + int(steps) * cfg.n_grains * states.pos.shape[0])
         return (out, done, steps), overflowed(out.state.status)
@@ -73,7 +79,7 @@ def build(vws, params: DemParams, options) -> Program:
     cfg = params.system()
     seeds, P, S = options.seeds, len(vws), len(options.seeds)
     records = options.records
-    init_scene = jax.jit(jax.vmap(scene_fn(params.scene(), cfg)))
+    init_scene = _jit_scene(params.scene(), cfg)
     # Preparation always compresses at the pressure; shear may hold the top wall fixed.
     cfg_shear = cfg._replace(fixed_top=True) if params.walls == "fixed" else cfg
     record_fn = records_fn(cfg_shear, params.steps_per_record, records, params.profile(),
@@ -140,6 +146,7 @@ def build(vws, params: DemParams, options) -> Program:
         work_per_step=params.n_grains, work_unit="particle_steps",
         phases=MODEL.phases,
         status_fn=lambda carry: carry.state.status, time_fn=lambda carry: carry.state.time,
+        static_key=("dem", cfg_shear, params.steps_per_record, records, prof, params.density),
         hooks=Hooks(grow_fn=functools.partial(regrow, cfg),
                     frame_fn=frame_fn(cfg) if params.frames else None,
                     packing_fn=packing_fn),

@@ -215,18 +215,37 @@ def allocate(cfg: SystemConfig, states, width: int) -> Lists:
     within r_i + r_j + skin, a narrower set): twice that. `rebuild(cfg, carry, width)`
     then makes the rows and the pair lists."""
     n, dtype = cfg.n_grains, jnp.dtype(cfg.dtype)
-    pos0 = np.asarray(jax.vmap(lambda s: positions(cfg, s))(states))[0]
-    nb_fn = neighbor_fn(cfg)
-    probe = nb_fn.allocate(jnp.asarray(pos0))
-    occupancy = probe.idx.shape[1]
-    # The cell list gets the same extra capacity, for the denser packings to come.
-    extra = max(0, 2 * width - occupancy)
-    template = nb_fn.allocate(jnp.asarray(pos0), extra_capacity=extra)
+    template = _candidates(cfg, states, width)
     m = states.pos.shape[0]
     batched = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (m,) + x.shape), template)
     pairs = jnp.zeros((m, pair_capacity(width, n)), jnp.int32)
     return Lists(batched, pairs, jnp.zeros((m, width, n), jnp.int32), pairs, pairs,
                  jnp.zeros(pairs.shape, dtype))
+
+
+_TEMPLATES: dict = {}
+
+
+def _candidates(cfg: SystemConfig, states, width: int) -> partition.NeighborList:
+    """A jax-md candidate list for rows of `width`, one per (config, width) for the life of
+    the process: the first packing sizes it, later ones reuse it (`rebuild` fills it from
+    their positions and flags an overflow, on which the rows grow). One list, one pytree
+    structure (jax-md makes its update functions anew at every allocation, and sizes the
+    cell list by the packing at hand): compiled programs are reused across sweeps, seeds
+    and resumes. The rows are sorted, so the results don't depend on the capacities."""
+    key = (cfg, width)
+    if key not in _TEMPLATES:
+        pos0 = jnp.asarray(np.asarray(jax.vmap(lambda s: positions(cfg, s))(states))[0])
+        nb_fn = neighbor_fn(cfg)
+        occupancy = nb_fn.allocate(pos0).idx.shape[1]
+        # The cell list gets the same extra capacity, for the denser packings to come,
+        # rounded up to a multiple of 8 (more room is safe).
+        nbrs = nb_fn.allocate(pos0, extra_capacity=max(0, 2 * width - occupancy))
+        capacity = nbrs.cell_list_capacity
+        if capacity is not None:
+            capacity = -(-capacity // 8) * 8
+        _TEMPLATES[key] = dataclasses.replace(nbrs, cell_list_capacity=capacity)
+    return _TEMPLATES[key]
 
 
 @functools.lru_cache(maxsize=None)

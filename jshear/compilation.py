@@ -1,0 +1,97 @@
+"""Compile time, counted apart from the work, and compiled programs kept for reuse.
+
+Every jax compilation in the process (tracing, lowering, XLA's compile) reports its
+duration through `jax.monitoring`; `Stopwatch` subtracts what was spent compiling while it
+ran, so that a sweep's phase times are their own work and `timing["compile_s"]` holds the
+rest. `cached(key, build)` keeps a compiled program for the life of the process: a second
+sweep with the same static configuration (other seeds, parameter values, out file) compiles
+nothing. Across processes, jax's persistent compilation cache serves (`enable_disk_cache`).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import jax
+
+_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+           "/jax/core/compile/jaxpr_to_mlir_module_duration",
+           "/jax/core/compile/backend_compile_duration")
+_totals = {"seconds": 0.0, "compilations": 0}
+_programs: dict = {}
+
+
+def _listen(event: str, duration: float, **_):
+    if event in _EVENTS:
+        _totals["seconds"] += duration
+        if event == _EVENTS[-1]:
+            _totals["compilations"] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_listen)
+
+
+def totals() -> tuple:
+    """(seconds spent compiling, XLA compilations) in this process so far."""
+    return _totals["seconds"], _totals["compilations"]
+
+
+class Stopwatch:
+    """Times a phase into `timing`: `<phase>_s` gets the wall time less the compile time
+    spent inside it, `compile_s` that compile time, `compilations` their count."""
+
+    def __init__(self, timing: dict, phase: str):
+        self.timing, self.phase = timing, phase
+
+    def __enter__(self):
+        self.t0, (self.c0, self.n0) = time.perf_counter(), totals()
+        return self
+
+    def __exit__(self, *exc):
+        seconds, count = totals()
+        compiling = seconds - self.c0
+        t = self.timing
+        t[f"{self.phase}_s"] = t.get(f"{self.phase}_s", 0.0) + time.perf_counter() - self.t0 - compiling
+        t["compile_s"] = t.get("compile_s", 0.0) + compiling
+        t["compilations"] = t.get("compilations", 0) + count - self.n0
+
+
+def cached(key, build):
+    """The program `build()` makes, kept under `key` for the life of the process (None:
+    not kept). The key must hold everything the program depends on: its static
+    configuration and the shapes and dtypes of its arguments."""
+    if key is None:
+        return build()
+    if key not in _programs:
+        _programs[key] = build()
+    return _programs[key]
+
+
+def shapes_of(*trees) -> tuple:
+    """A hashable description of the structure, shapes and dtypes of pytrees."""
+    out = []
+    for tree in trees:
+        leaves, treedef = jax.tree_util.tree_flatten(tree)
+        out.append((str(treedef), tuple((tuple(x.shape), str(x.dtype)) for x in leaves)))
+    return tuple(out)
+
+
+def enable_disk_cache() -> str | None:
+    """Turn on jax's persistent compilation cache for new processes, unless the user set
+    one up or opted out: the folder is $JSHEAR_COMPILATION_CACHE (the word "off" turns it
+    off), else $XDG_CACHE_HOME/jshear/jax (~/.cache/jshear/jax). Returns the folder."""
+    choice = os.environ.get("JSHEAR_COMPILATION_CACHE", "")
+    if choice.lower() in ("off", "0", "false", "no"):
+        return None
+    if jax.config.jax_compilation_cache_dir:  # the user's own setting stands
+        return jax.config.jax_compilation_cache_dir
+    folder = choice or os.path.join(os.environ.get("XDG_CACHE_HOME")
+                                    or os.path.join(os.path.expanduser("~"), ".cache"),
+                                    "jshear", "jax")
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", folder)
+    return folder
