@@ -40,7 +40,7 @@ class ObservableSpec:
 
 
 class Model(Protocol):
-    """What a model gives jshear.
+    """What a model gives jshear (`ModelSpec` declares one as data).
 
     Attributes:
       name: its registry key. title: its name in figure titles. axis: the sweep axis parameter ("vw"); axis_label its
@@ -63,20 +63,6 @@ class Model(Protocol):
     Optional result extras, called by `Result` (e.g. `Result.profile_z()`):
       profile_z(result), strain(result).
     """
-
-    name: str
-    title: str
-    axis: str
-    axis_label: str
-    params_type: type
-    cli_axis: tuple
-    cli_seeds: int
-    member_group: object
-    observables: ObservableSpec
-    phases: tuple
-    length_param: str
-    figures: dict
-    compare_with: str | None
 
     def check_axis(self, values) -> np.ndarray: ...
 
