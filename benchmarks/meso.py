@@ -1,10 +1,15 @@
 """Benchmark of the mesoscopic model: site-updates per second, jshear against numpy.
 
-Runs, in one process on the same cores:
-  * jshear: 1024 lattices of L = 128, one compiled vmapped lax.scan (compile excluded),
-    and the same through `jshear.sweep` (its own timing, I/O included);
-  * the plain batched-numpy reference (tests/reference/meso_numpy.py) with numpy's
-    generator, on the same 1024 x 128 batch.
+Runs on one core (the script re-runs itself under `taskset -c 0` with XLA's one-thread
+flags), in one process:
+  * jshear: 1024 lattices of L = 128, one compiled vmapped lax.scan (compile excluded);
+    the same with the generator alone and without the cluster count (where the step's
+    time goes); and `jshear.sweep` twice with the same static configuration: its run
+    phase, and the whole call (compilation, I/O and checks included);
+  * the speed reference: the fastest plain numpy we could write for the rule
+    (`benchmarks/meso_lean.py`, how it was tuned is in its docstring), numpy's PCG64,
+    the same batch and records (stress, n_failed, n_sb);
+  * the plain reference of the tests (tests/reference/meso_numpy.py), for the record.
 Then the error of the mean stress at Delta = 0.1 against wall time as seeds x steps grow.
 Writes a markdown section to benchmarks/RESULTS.md (between markers) and prints it.
 
@@ -43,14 +48,26 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, jax {jax.__version__} on {jax.devices()[0].platform}"
 
 
-def bench_jshear(M, L, steps, delta):
+ONE_CORE_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+def bench_jshear(M, L, steps, delta, part="step"):
+    """Site-updates/s of a compiled vmapped scan: the whole step ("step"), the step
+    without the cluster count ("no_clusters"), or the generator alone ("rng")."""
+    from jshear import random as jrandom
     model = meso.lattice_model(L)
 
     def run_one(key, d):
         state = model.init_fn(key)
+
         def body(s, _):
+            if part == "rng":
+                u = jrandom.uniform(s.key, s.step, L)
+                return meso.MesoState(mu=s.mu + u, key=s.key, step=s.step + 1), u[0]
             s, rec = model.step_fn(s, d)
-            return s, (rec.stress, rec.n_sb)
+            if part == "no_clusters":
+                return s, (rec.stress, rec.n_failed)
+            return s, (rec.stress, rec.n_failed, rec.n_sb)
         return jax.lax.scan(body, state, length=steps)[1]
 
     keys = jax.random.split(jax.random.PRNGKey(0), M)
@@ -61,6 +78,22 @@ def bench_jshear(M, L, steps, delta):
     for _ in range(3):
         t = time.perf_counter()
         jax.block_until_ready(fn(keys, deltas))
+        best = min(best, time.perf_counter() - t)
+    return M * L * steps / best
+
+
+def bench_numpy_lean(M, L, steps, delta):
+    from meso_lean import LeanMeso
+    rng = np.random.default_rng(0)
+    best = np.inf
+    for _ in range(3):
+        lean = LeanMeso(rng.random((M, L), dtype=np.float32), np.full(M, delta), rng)
+        stress = np.empty((steps, M), np.float32)
+        n_failed = np.empty((steps, M), np.int64)
+        n_sb = np.empty((steps, M), np.int64)
+        t = time.perf_counter()
+        for i in range(steps):
+            stress[i], n_failed[i], n_sb[i] = lean.step()
         best = min(best, time.perf_counter() - t)
     return M * L * steps / best
 
@@ -80,10 +113,16 @@ def bench_numpy(M, L, steps, delta):
 
 
 def bench_sweep(M, L, steps, delta):
-    res = jshear.sweep("meso", delta=[delta], seeds=M, L=L, steps=steps + 1, burn_in=1,
-                       n_blocks=10, progress=False)
-    t = res.timing
-    return t["run_site_updates"] / t["run_s"], t
+    """(run-phase rate, whole-call rate) of a first and a second identical sweep call."""
+    out = []
+    for seed in (0, 1):  # the second: other seeds' numbers, the same configuration
+        t0 = time.perf_counter()
+        res = jshear.sweep("meso", delta=[delta], seeds=M, seed=seed, L=L, steps=steps + 1,
+                           burn_in=1, n_blocks=10, progress=False)
+        wall = time.perf_counter() - t0
+        t = res.timing
+        out.append((t["run_site_updates"] / t["run_s"], M * L * steps / wall, t))
+    return out
 
 
 def error_vs_time(quick):
@@ -106,25 +145,47 @@ def main():
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
+    if os.environ.get("JSHEAR_BENCH_PINNED") != "1":  # one core, as the reference
+        import subprocess
+        env = dict(os.environ, JSHEAR_BENCH_PINNED="1", XLA_FLAGS=ONE_CORE_XLA)
+        sys.exit(subprocess.call(["taskset", "-c", "0", sys.executable,
+                                  os.path.abspath(__file__)] + sys.argv[1:], env=env))
     M, L, delta = 1024, 128, 0.1
     j = bench_jshear(M, L, args.steps, delta)
-    n = bench_numpy(M, L, max(100, args.steps // 4), delta)
-    s, _ = bench_sweep(M, L, args.steps, delta)
+    j_rng = bench_jshear(M, L, args.steps, delta, part="rng")
+    j_nc = bench_jshear(M, L, args.steps, delta, part="no_clusters")
+    n = bench_numpy_lean(M, L, args.steps, delta)
+    n_test = bench_numpy(M, L, max(100, args.steps // 4), delta)
+    (s_run1, s_call1, t1), (s_run2, s_call2, t2) = bench_sweep(M, L, args.steps, delta)
     rows = error_vs_time(args.quick)
     lines = [
         "<!-- meso:start -->",
         "## Mesoscopic model (`python benchmarks/meso.py`)",
         "",
-        f"Machine: {machine()}. Batch of {M} lattices, L = {L}, Delta = {delta}, float32.",
+        f"Machine: {machine()}; one core (`taskset -c 0`, XLA one-thread flags) for every "
+        f"row. Batch of {M} lattices, L = {L}, Delta = {delta}, float32, {args.steps} steps, "
+        "records stress, n_failed, n_sb.",
         "",
-        "| implementation | site-updates / s | ratio to numpy |",
+        "| implementation | site-updates / s | ratio to the lean numpy |",
         "|---|---|---|",
         f"| jshear, compiled vmapped scan | {j:.3g} | {j / n:.2f} |",
-        f"| jshear.sweep (I/O, records, checks included) | {s:.3g} | {s / n:.2f} |",
-        f"| plain batched numpy (tests/reference/meso_numpy.py) | {n:.3g} | 1.00 |",
+        f"| ... without the cluster count (n_sb) | {j_nc:.3g} | {j_nc / n:.2f} |",
+        f"| ... the generator alone (Philox, L numbers a lattice a step) | {j_rng:.3g} | "
+        f"{j_rng / n:.2f} |",
+        f"| jshear.sweep, first call: run phase | {s_run1:.3g} | {s_run1 / n:.2f} |",
+        f"| jshear.sweep, first call: whole call (compile {t1['compile_s']:.2f} s, "
+        f"{t1['compilations']} compilations) | {s_call1:.3g} | {s_call1 / n:.2f} |",
+        f"| jshear.sweep, second call: run phase | {s_run2:.3g} | {s_run2 / n:.2f} |",
+        f"| jshear.sweep, second call: whole call (compile {t2['compile_s']:.2f} s, "
+        f"{t2['compilations']} compilations) | {s_call2:.3g} | {s_call2 / n:.2f} |",
+        f"| lean batched numpy, PCG64 (`benchmarks/meso_lean.py`) | {n:.3g} | 1.00 |",
+        f"| plain numpy of the tests (tests/reference/meso_numpy.py) | {n_test:.3g} | "
+        f"{n_test / n:.2f} |",
         "",
-        "Goal: jshear >= 3x the batched numpy reference: "
-        + ("**met**." if j >= 3 * n else f"**not met** ({j / n:.2f}x)."),
+        "Goal (issue 16): the compiled run phase >= 3x the lean numpy, the whole sweep call "
+        "(second call) >= 2x: "
+        + ("**met**." if j >= 3 * n and s_call2 >= 2 * n
+           else f"**not met** ({j / n:.2f}x and {s_call2 / n:.2f}x)."),
         "",
         "Error of the mean stress at Delta = 0.1 (L = 80) against wall time "
         "(compile + run + I/O, burn-in 10 %):",

@@ -10,6 +10,7 @@ nothing. Across processes, jax's persistent compilation cache serves (`enable_di
 
 from __future__ import annotations
 
+import collections
 import os
 import time
 
@@ -19,7 +20,10 @@ _EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
            "/jax/core/compile/jaxpr_to_mlir_module_duration",
            "/jax/core/compile/backend_compile_duration")
 _totals = {"seconds": 0.0, "compilations": 0}
-_programs: dict = {}
+# Compiled programs kept, the most recently used last; the oldest go beyond this many
+# (a notebook that tries many configurations does not hold them all).
+MAX_PROGRAMS = 64
+_programs: collections.OrderedDict = collections.OrderedDict()
 
 
 def _listen(event: str, duration: float, **_):
@@ -58,13 +62,17 @@ class Stopwatch:
 
 
 def cached(key, build):
-    """The program `build()` makes, kept under `key` for the life of the process (None:
-    not kept). The key must hold everything the program depends on: its static
+    """The program `build()` makes, kept under `key` in this process (None: not kept; the
+    `MAX_PROGRAMS` most recently used are kept). The key must hold everything the program depends on: its static
     configuration and the shapes and dtypes of its arguments."""
     if key is None:
         return build()
-    if key not in _programs:
+    if key in _programs:
+        _programs.move_to_end(key)
+    else:
         _programs[key] = build()
+        while len(_programs) > MAX_PROGRAMS:
+            _programs.popitem(last=False)
     return _programs[key]
 
 

@@ -152,3 +152,28 @@ def test_bad_input_is_refused(kwargs, match):
 def test_unknown_model():
     with pytest.raises(ValueError, match="model must be one of"):
         jshear.sweep("lattice", delta=[0.1], seeds=1)
+
+
+def test_lean_numpy_benchmark_reference_matches_the_plain_reference():
+    """benchmarks/meso_lean.py, the speed reference, gives the plain reference's records
+    (tests/reference/meso_numpy.py) on the same numbers, step by step."""
+    import importlib.util
+    import pathlib
+    path = pathlib.Path(__file__).parent.parent / "benchmarks" / "meso_lean.py"
+    spec = importlib.util.spec_from_file_location("meso_lean", path)
+    lean_mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(lean_mod)
+    rng = np.random.default_rng(3)
+    B, L, T = 16, 24, 300
+    mu = rng.random((B, L), dtype=np.float32)
+    delta = np.linspace(0.0, 1.2, B).astype(np.float32)
+    lean = lean_mod.LeanMeso(mu, delta)
+    ref_mu = mu.copy()
+    for _ in range(T):
+        fresh = rng.random((B, L), dtype=np.float32)
+        stress, n_failed, n_sb = lean.step(fresh)
+        ref_mu, ref_stress, ref_failed, ref_sb = meso_numpy.step(ref_mu, delta, fresh)
+        np.testing.assert_array_equal(stress, ref_stress)
+        np.testing.assert_array_equal(n_failed, ref_failed)
+        np.testing.assert_array_equal(n_sb, ref_sb)
+        np.testing.assert_array_equal(lean.mu, ref_mu)

@@ -374,4 +374,4 @@ def _check_resolution(dtype: str, kn: float, pressure: float, coordinate: float)
     if lost > 0.01:
         warnings.warn(f"dtype={dtype!r}: position rounding ({eps * coordinate:.2g}) is "
                       f"{lost:.0%} of the contact overlap under the pressure "
-                      f"({overlap:.2g}); float64 resolves it", RuntimeWarning, stacklevel=5)
+                      f"({overlap:.2g}); float64 resolves it", RuntimeWarning, stacklevel=6)
