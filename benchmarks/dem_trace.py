@@ -28,7 +28,7 @@ sys.path.insert(0, HERE)
 
 from dem import ONE_CORE_XLA, SCENES  # noqa: E402
 
-SOURCES = ("dem.py", "contact.py", "observables.py")
+SOURCES = ("step.py", "pairs.py", "records.py", "geometry.py", "contact.py", "observables.py")
 
 
 def source_lines(hlo: str):

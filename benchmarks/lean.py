@@ -29,7 +29,7 @@ def _state_bytes(prog, packings):
     """Bytes of one member's carried DEM state (neighbour list excluded)."""
     timing = {}
     keys = jax.numpy.zeros((len(prog.seeds) * len(prog.param_values), 2), jax.numpy.uint32)
-    states, _ = prog.init_fn(keys, None, timing)
+    states = prog.init_fn(keys, None, timing).state
     leaves = jax.tree_util.tree_leaves(states)
     return sum(x.nbytes for x in leaves) // states.pos.shape[0]
 
