@@ -20,13 +20,13 @@ from jshear import compilation as _compilation  # noqa: E402
 _compilation.enable_disk_cache()
 from jshear import models, observables, status  # noqa: E402
 from jshear.driver import sweep  # noqa: E402
-from jshear.io import load  # noqa: E402
+from jshear.io import load, merge  # noqa: E402
 from jshear.plan import plan  # noqa: E402
 from jshear.program import Program  # noqa: E402
 from jshear.result import Result  # noqa: E402
 from jshear.status import SimulationError  # noqa: E402
 
-__all__ = ["sweep", "plan", "load", "Result", "Program", "SimulationError", "models",
+__all__ = ["sweep", "plan", "load", "merge", "Result", "Program", "SimulationError", "models",
            "observables", "status", "__version__"]
 
 

@@ -75,13 +75,15 @@ def _add_shared(parser, model):
     parser.add_argument("--observables", nargs="+", default=None,
                         help=f"{h['observables']}: {' '.join(model.observables.available)}")
     parser.add_argument("--series", nargs="*", default=None, help=h["series"])
+    parser.add_argument("--part", default=None, metavar="K/N", help=h["part"])
 
 
 def _sweep_kwargs(args, model) -> dict:
     kwargs = {model.axis: getattr(args, model.axis)}
     seeds = args.seeds
     kwargs["seeds"] = seeds[0] if len(seeds) == 1 else seeds
-    for name in ("seed", "n_blocks", "chunk_blocks", "member_group", "observables", "series"):
+    for name in ("seed", "n_blocks", "chunk_blocks", "member_group", "observables", "series",
+                 "part"):
         if getattr(args, name) is not None:
             kwargs[name] = getattr(args, name)
     for field in jparams.fields(model.params_type):
@@ -107,6 +109,11 @@ def build_parser() -> argparse.ArgumentParser:
         _add_shared(mp, model)
         for field in jparams.fields(model.params_type):
             _add_param(mp, field)
+    p_merge = sub.add_parser("merge", help="join the files of the parts of a sweep "
+                             "(run with --part K/N) into one sweep file")
+    p_merge.add_argument("files", nargs="+")
+    p_merge.add_argument("--out", required=True)
+    p_merge.add_argument("--overwrite", action="store_true")
     p_plot = sub.add_parser("plot", help="draw the figures of sweep files (files of models "
                             "that pair, e.g. a DEM and a meso file, also give the side-by-side "
                             "panels)")
@@ -140,6 +147,17 @@ def main(argv=None) -> int:
                 print(f"{name}: {rows}")
         t = res.timing
         print("timing: " + ", ".join(f"{k}={v:.3g}" for k, v in sorted(t.items())))
+        print(f"wrote {args.out}")
+        return 0
+
+    if args.command == "merge":
+        from jshear.io import merge
+        try:
+            res = merge(args.files, args.out, overwrite=args.overwrite)
+        except (ValueError, FileNotFoundError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        print(res)
         print(f"wrote {args.out}")
         return 0
 

@@ -141,6 +141,9 @@ class SweepStore:
             f.attrs[key] = _attr_value(value)
         f.attrs[prog.param_name] = np.asarray(prog.param_values)
         f.attrs["seeds"] = np.asarray(prog.seeds)
+        if prog.options.part is not None:  # one part of a larger sweep (`jshear.merge`)
+            f.attrs["part"] = np.asarray(prog.options.part)
+            f.attrs["sweep_seeds"] = np.asarray(prog.options.sweep_seeds)
         P, S, T, B = len(prog.param_values), len(prog.seeds), prog.n_records, prog.n_blocks
         f[prog.param_name] = np.asarray(prog.param_values)
         f["seeds"] = np.asarray(prog.seeds)
@@ -401,3 +404,116 @@ def as_result(source) -> Result:
     if isinstance(source, (str, os.PathLike)):
         return load(source)
     raise TypeError(f"expected a jshear Result or a sweep file path, got {type(source).__name__}")
+
+
+# -- parts of a sweep ------------------------------------------------------------------
+_SEED_AXIS = {"series": 1, "blocks": 1, "frames": 1}
+
+
+def _part_of(path):
+    """(identity without seeds, part (K, N), sweep seeds, seeds, complete) of a part file."""
+    with _open_sweep_file(path) as f:
+        if "part" not in f.attrs:
+            raise ValueError(f"{path!r} is not a part of a sweep (it was not run with part='K/N')")
+        identity = json.loads(str(f.attrs["identity"]))
+        seeds = identity.pop("seeds")
+        return (identity, tuple(int(v) for v in f.attrs["part"]),
+                tuple(int(s) for s in f.attrs["sweep_seeds"]), seeds, bool(f.attrs["complete"]))
+
+
+def merge(paths, out, *, overwrite: bool = False) -> Result:
+    """Join the files of the N parts of a sweep (`sweep(..., part="K/N")`) into one sweep
+    file, equal to the one a single sweep of all seeds writes: records, block sums,
+    frames and packings side by side along the seed axis, timing summed. The merged file
+    is complete and loads as any other; it keeps no checkpoint (there is nothing left to
+    run).
+
+    Raises:
+      ValueError: parts of different sweeps, a part missing or given twice, or a part not
+        finished (naming the files and the parts).
+    """
+    paths = [os.fspath(p) for p in paths]
+    if not paths:
+        raise ValueError("merge needs the part files of one sweep")
+    out = check_out(out)
+    if os.path.exists(out) and not overwrite:
+        raise ValueError(f"out={out!r} exists; choose another path or pass overwrite=True")
+    parts = [(p, _part_of(p)) for p in paths]
+    first = paths[0]
+    identity, (_, n), sweep_seeds, _, _ = parts[0][1]
+    for p, (ident, (k, n_p), all_seeds, _, _) in parts:
+        if ident != identity or n_p != n or all_seeds != sweep_seeds:
+            why = _describe_difference(dict(identity, seeds=list(sweep_seeds)),
+                                       dict(ident, seeds=list(all_seeds)))
+            raise ValueError(f"{p!r} is a part of another sweep than {first!r} ({why}; parts "
+                             f"{n_p} and {n})")
+    by_k, seeds_of = {}, {}
+    for p, (_, (k, _), _, part_seeds, complete) in parts:
+        if k in by_k:
+            raise ValueError(f"part {k}/{n} is given twice: {by_k[k]!r} and {p!r}")
+        if not complete:
+            raise ValueError(f"part {k}/{n} in {p!r} is not finished: run its command again "
+                             f"to resume it, then merge")
+        by_k[k], seeds_of[k] = p, part_seeds
+    missing = [k for k in range(1, n + 1) if k not in by_k]
+    if missing:
+        raise ValueError(f"parts {', '.join(f'{k}/{n}' for k in missing)} are missing (given: "
+                         f"{', '.join(f'{k}/{n}' for k in sorted(by_k))})")
+    ordered = [by_k[k] for k in range(1, n + 1)]
+    seeds = [s for k in range(1, n + 1) for s in seeds_of[k]]
+    if tuple(seeds) != sweep_seeds:
+        raise ValueError(f"the parts hold seeds {seeds}, not the sweep's {list(sweep_seeds)}")
+    files = [h5py.File(p, "r") for p in ordered]
+    try:
+        with h5py.File(out, "w") as g:
+            _write_merged(files, g, dict(identity, seeds=list(sweep_seeds)))
+    finally:
+        for f in files:
+            f.close()
+    return load(out)
+
+
+def _write_merged(files, g, identity: dict):
+    f0 = files[0]
+    for key, value in f0.attrs.items():
+        if key not in ("part", "sweep_seeds"):
+            g.attrs[key] = value
+    g.attrs["identity"] = json.dumps(identity, sort_keys=True)
+    g.attrs["seeds"] = np.asarray(identity["seeds"])
+    g.attrs["complete"] = True
+    for name in (str(f0.attrs["param_name"]), "time"):
+        g[name] = f0[name][()]
+    g["seeds"] = np.asarray(identity["seeds"])
+    for group in ("series", "blocks", "frames"):
+        if group not in f0:
+            continue
+        out = g.create_group(group)
+        for key, value in f0[group].attrs.items():
+            out.attrs[key] = value
+        for name in f0[group]:
+            if name in ("count", "start_time", "time"):  # the same in every part
+                out[name] = f0[f"{group}/{name}"][()]
+            else:
+                out[name] = np.concatenate([f[f"{group}/{name}"][()] for f in files],
+                                           axis=_SEED_AXIS[group])
+    if "packings" in f0:
+        leaves = [read_leaves(f["packings"]) for f in files]
+        names = list(leaves[0])
+        shapes_agree = all(isinstance(lv, dict) and
+                           all(lv[k].shape[1:] == leaves[0][k].shape[1:] for k in names)
+                           for lv in leaves)
+        if shapes_agree:  # (parts whose rows grew differently keep their own packings)
+            pk = g.create_group("packings")
+            for k in names:
+                pk.create_dataset(k, data=np.concatenate([lv[k] for lv in leaves]))
+            pk.attrs["leaves"] = np.asarray(names, dtype=h5py.string_dtype())
+            pk.attrs["seeds"] = np.asarray(identity["seeds"])
+            pk.attrs["meta"] = f0["packings"].attrs["meta"]
+    timing = g.create_group("timing")
+    totals = {}
+    for f in files:  # seconds and work add up; a time span is the longest part's
+        for key, value in f["timing"].attrs.items():
+            value = _py(value)
+            totals[key] = (max(totals.get(key, value), value) if key.endswith("_time_units")
+                           else totals.get(key, 0) + value)
+    timing.attrs.update(totals)

@@ -17,7 +17,7 @@ from jshear._checks import check_choice, check_int
 from jshear.program import SweepOptions
 
 SHARED = dict(seeds=None, seed=0, n_blocks=20, chunk_blocks=1, member_group=None,
-              observables=None, series=None)
+              observables=None, series=None, part=None)
 SHARED_HELP = dict(
     seeds="seeds per parameter value (an int S: 0..S-1) or a list of seed numbers",
     seed="base seed: member keys are fold_in(PRNGKey(seed), seed number)",
@@ -26,6 +26,8 @@ SHARED_HELP = dict(
     member_group="members run together in a compiled chunk: 'auto', 'all' or an int >= 1",
     observables="what to compute and store (default: all of the model's)",
     series="records kept as full time series (default: the model's)",
+    part="K/N: run only the K-th of N parts of the sweep (its seeds split into N groups); "
+         "`jshear merge` joins the parts' files",
 )
 
 
@@ -98,10 +100,36 @@ def resolve_member_group(value) -> int | None:
     return int(value)
 
 
+def parse_part(part, n_seeds: int) -> tuple:
+    """`part` ("K/N" or (K, N)) as (K, N) with 1 <= K <= N <= n_seeds, else a ValueError."""
+    try:
+        k, n = (part.split("/") if isinstance(part, str) else part)
+        k, n = int(k), int(n)
+    except (ValueError, TypeError):
+        raise ValueError(f"part must be 'K/N' (the K-th of N parts, 1 <= K <= N), got "
+                         f"{part!r}") from None
+    if not 1 <= k <= n:
+        raise ValueError(f"part must be 'K/N' with 1 <= K <= N, got {part!r}")
+    if n > n_seeds:
+        raise ValueError(f"part {part!r}: the sweep has {n_seeds} seeds, so at most "
+                         f"{n_seeds} parts (parts split the seeds)")
+    return k, n
+
+
+def part_seeds(seeds: tuple, part: tuple) -> tuple:
+    """The seeds of part (K, N): the K-th of N contiguous groups, as even as they go."""
+    k, n = part
+    return tuple(int(s) for s in np.array_split(np.asarray(seeds), n)[k - 1])
+
+
 def resolve(model, *, seeds, seed=0, n_blocks=20, chunk_blocks=1, member_group=None,
-            observables=None, series=None) -> SweepOptions:
+            observables=None, series=None, part=None) -> SweepOptions:
     """The shared options of a sweep of `model`, validated (each error names its option)."""
-    seed_list = check_seeds(seeds)
+    sweep_seeds = check_seeds(seeds)
+    seed_list = sweep_seeds
+    if part is not None:
+        part = parse_part(part, len(sweep_seeds))
+        seed_list = part_seeds(sweep_seeds, part)
     check_int("seed", seed, minimum=0)
     check_int("n_blocks", n_blocks, minimum=1)
     check_int("chunk_blocks", chunk_blocks, minimum=1, maximum=n_blocks)
@@ -112,7 +140,8 @@ def resolve(model, *, seeds, seed=0, n_blocks=20, chunk_blocks=1, member_group=N
     return SweepOptions(seeds=seed_list, base_seed=int(seed), n_blocks=int(n_blocks),
                         chunk_blocks=int(chunk_blocks), member_group=group,
                         observables=tuple(observable_names(observables)), records=records,
-                        series=series)
+                        series=series, part=part,
+                        sweep_seeds=sweep_seeds if part is not None else ())
 
 
 def split(model, kwargs: dict):

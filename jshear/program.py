@@ -36,6 +36,8 @@ class SweepOptions:
       observables: the observables asked for (names).
       records: records kept as block sums (what the observables are made of).
       series: records also kept as full series.
+      part: (K, N) when this sweep is the K-th of N parts of a larger one (`--part K/N`,
+        merged by `jshear.merge`); sweep_seeds then the seeds of the whole sweep.
     """
 
     seeds: tuple
@@ -46,6 +48,8 @@ class SweepOptions:
     observables: tuple
     records: tuple
     series: tuple
+    part: tuple | None = None
+    sweep_seeds: tuple = ()
 
     def stored(self) -> dict:
         """The options as stored in a sweep file's config (member_group is not)."""

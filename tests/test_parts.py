@@ -1,0 +1,102 @@
+"""Job arrays without a Python scheduler: a sweep run as N parts (`part="K/N"`, one
+process or machine each) and merged (`jshear merge`) is the single sweep, bit for bit."""
+
+import h5py
+import numpy as np
+import pytest
+from conftest import DEM_SMALL
+
+import jshear
+from jshear import cli
+
+MESO = dict(delta=[0.05, 0.4], seeds=5, L=16, steps=400, burn_in=40, n_blocks=4,
+            progress=False)
+
+
+def _assert_same(a, b):
+    assert sorted(a.blocks) == sorted(b.blocks) and sorted(a.data) == sorted(b.data)
+    for name in a.blocks:
+        np.testing.assert_array_equal(a.blocks[name], b.blocks[name], err_msg=name)
+    for name in a.data:
+        if name != "avalanche_sizes":
+            np.testing.assert_array_equal(a.data[name], b.data[name], err_msg=name)
+    np.testing.assert_array_equal(a.seeds, b.seeds)
+    assert a.params == b.params and a.complete and b.complete
+
+
+def test_meso_parts_merge_to_the_single_sweep(tmp_path):
+    whole = jshear.sweep("meso", out=tmp_path / "whole.h5", **MESO)
+    paths = [tmp_path / f"part-{k}.h5" for k in (1, 2, 3)]
+    for k, path in zip((3, 1, 2), [paths[2], paths[0], paths[1]]):  # any order
+        part = jshear.sweep("meso", part=f"{k}/3", out=path, **MESO)
+        assert len(part.seeds) in (1, 2)
+    merged = jshear.merge([paths[1], paths[2], paths[0]], tmp_path / "merged.h5")
+    _assert_same(merged, whole)
+    # The merged file is a finished sweep: the same call loads it, runs nothing.
+    again = jshear.sweep("meso", out=tmp_path / "merged.h5", **MESO)
+    _assert_same(again, whole)
+
+
+def test_dem_parts_merge_to_the_single_sweep(tmp_path, dem_small_file):
+    kw = dict(DEM_SMALL, vw=[0.1, 1.0], seeds=2, packings=dem_small_file, duration=1.0,
+              n_blocks=2, frames=True)
+    whole = jshear.sweep("dem", **kw)
+    for k in (1, 2):
+        assert cli.main(["sweep", "dem", "--vw", "0.1", "1.0", "--seeds", "2", "--part",
+                         f"{k}/2", "--packings", str(dem_small_file), "--n-grains", "60",
+                         "--lx", "8", "--duration", "1.0", "--n-blocks", "2", "--frames",
+                         "true", "--no-progress", "--out", str(tmp_path / f"p{k}.h5")]) == 0
+    assert cli.main(["merge", str(tmp_path / "p1.h5"), str(tmp_path / "p2.h5"), "--out",
+                     str(tmp_path / "dem.h5")]) == 0
+    merged = jshear.load(tmp_path / "dem.h5")
+    _assert_same(merged, whole)
+    for name in whole.frames:
+        np.testing.assert_array_equal(merged.frames[name], whole.frames[name])
+    # Its packings serve as any sweep file's.
+    reused = jshear.sweep("dem", **dict(kw, packings=tmp_path / "dem.h5"))
+    np.testing.assert_array_equal(reused.data["gap"], whole.data["gap"])
+
+
+def test_merge_refuses_what_does_not_make_one_sweep(tmp_path, capsys):
+    paths = {}
+    for k in (1, 2, 3):
+        paths[k] = tmp_path / f"p{k}.h5"
+        jshear.sweep("meso", part=f"{k}/3", out=paths[k], **MESO)
+    other = tmp_path / "other.h5"
+    jshear.sweep("meso", part="2/3", out=other, **dict(MESO, L=17))
+    with pytest.raises(ValueError, match=r"parts 2/3 are missing"):
+        jshear.merge([paths[1], paths[3]], tmp_path / "m.h5")
+    with pytest.raises(ValueError, match=r"part 1/3 is given twice"):
+        jshear.merge([paths[1], paths[1], paths[2], paths[3]], tmp_path / "m.h5")
+    with pytest.raises(ValueError, match=r"is a part of another sweep .*L: file 16, asked 17"):
+        jshear.merge([paths[1], other, paths[3]], tmp_path / "m.h5")
+    whole = tmp_path / "whole.h5"
+    jshear.sweep("meso", out=whole, **MESO)
+    with pytest.raises(ValueError, match=r"is not a part of a sweep"):
+        jshear.merge([whole], tmp_path / "m.h5")
+    unfinished = tmp_path / "unfinished.h5"
+    jshear.sweep("meso", part="2/3", out=unfinished, max_chunks=1, **MESO)
+    with pytest.raises(ValueError, match=r"part 2/3 in .*unfinished.h5' is not finished"):
+        jshear.merge([paths[1], unfinished, paths[3]], tmp_path / "m.h5")
+    assert cli.main(["merge", str(paths[1]), "--out", str(tmp_path / "m.h5")]) == 2
+    assert "parts 2/3, 3/3 are missing" in capsys.readouterr().err
+    assert not (tmp_path / "m.h5").exists()
+
+
+@pytest.mark.parametrize("part,match", [
+    ("3/2", r"part must be 'K/N' with 1 <= K <= N, got '3/2'"),
+    ("0/2", r"1 <= K <= N"),
+    ("a/b", r"part must be 'K/N'"),
+    ("1/9", r"the sweep has 5 seeds, so at most 5 parts"),
+])
+def test_bad_parts_are_refused(part, match):
+    with pytest.raises(ValueError, match=match):
+        jshear.sweep("meso", part=part, **MESO)
+
+
+def test_a_part_file_says_which_part_it_is(tmp_path):
+    path = tmp_path / "p.h5"
+    res = jshear.sweep("meso", part="2/2", out=path, **MESO)
+    np.testing.assert_array_equal(res.seeds, [3, 4])
+    with h5py.File(path) as f:
+        assert list(f.attrs["part"]) == [2, 2] and list(f.attrs["sweep_seeds"]) == [0, 1, 2, 3, 4]
