@@ -62,8 +62,8 @@ def bench_jshear(M, L, steps, delta, part="step"):
 
         def body(s, _):
             if part == "rng":
-                u = jrandom.uniform(s.key, s.step, L)
-                return meso.MesoState(mu=s.mu + u, key=s.key, step=s.step + 1), u[0]
+                u = jrandom.uniform(s.key, s.step, L)  # every number used: none dropped
+                return meso.MesoState(mu=s.mu, key=s.key, step=s.step + 1), jnp.max(u)
             s, rec = model.step_fn(s, d)
             if part == "no_clusters":
                 return s, (rec.stress, rec.n_failed)

@@ -106,6 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="replace an --out file written by a different sweep")
         mp.add_argument("--max-chunks", type=int, default=None,
                         help="stop after this many chunks (resume by running again)")
+        mp.add_argument("--workers", default=None,
+                        help="run on this many worker processes ('auto': the cores "
+                             "available), merged into --out")
         _add_shared(mp, model)
         for field in jparams.fields(model.params_type):
             _add_param(mp, field)
@@ -135,8 +138,8 @@ def main(argv=None) -> int:
         try:
             res = jshear.sweep(args.model, out=args.out, progress=not args.no_progress,
                                overwrite=args.overwrite, max_chunks=args.max_chunks,
-                               **_sweep_kwargs(args, model))
-        except (ValueError, jshear.SimulationError) as err:
+                               workers=args.workers, **_sweep_kwargs(args, model))
+        except (ValueError, RuntimeError, jshear.SimulationError) as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
         print(res)

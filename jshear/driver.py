@@ -126,8 +126,10 @@ def check_sizes(program: Program, out):
 
 
 def run_program(program: Program, *, out=None, progress: bool = True, resume: bool = True,
-                overwrite: bool = False, max_chunks: int | None = None) -> Result:
-    """Run a Program; see `sweep` for the arguments."""
+                overwrite: bool = False, max_chunks: int | None = None,
+                on_chunk=None) -> Result:
+    """Run a Program; see `sweep` for the arguments. `on_chunk(chunks done)` is called
+    after each chunk is committed (a worker's progress report)."""
     if max_chunks is not None:
         check_int("max_chunks", max_chunks, minimum=1)
     jio.check_out(out)
@@ -135,7 +137,8 @@ def run_program(program: Program, *, out=None, progress: bool = True, resume: bo
     dtype = jnp.dtype(program.config.get("dtype", "float32"))  # of the sweep axis values
     with jio.SweepStore.open(out, program, resume=resume, overwrite=overwrite) as store:
         if not store.complete:
-            _drive(program, store, progress=progress, max_chunks=max_chunks, dtype=dtype)
+            _drive(program, store, progress=progress, max_chunks=max_chunks, dtype=dtype,
+                   on_chunk=on_chunk)
         return store.to_result()
 
 
@@ -185,7 +188,7 @@ class _Chunks:
         return out
 
 
-def _drive(program: Program, store, *, progress, max_chunks, dtype):
+def _drive(program: Program, store, *, progress, max_chunks, dtype, on_chunk=None):
     from tqdm import tqdm
 
     init_phase, warm_phase, run_phase = program.phases
@@ -232,6 +235,8 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
                 store.commit_warmup(k + 1, program.save_fn(carry))
             ran += 1
             bar.update(1)
+            if on_chunk is not None:
+                on_chunk(store.warmup_chunks_done + store.chunks_done)
 
         while store.chunks_done < program.n_chunks:
             if max_chunks is not None and ran >= max_chunks:
@@ -251,6 +256,8 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype):
                 _store_chunk(program, store, k, records, carry)
             ran += 1
             bar.update(1)
+            if on_chunk is not None:
+                on_chunk(store.warmup_chunks_done + store.chunks_done)
         store.finish()
     finally:
         bar.close()
@@ -325,7 +332,8 @@ def _check_records(program: Program, records, n_active: int, r0: int):
 
 
 def sweep(model: str, *, out=None, progress: bool = True, resume: bool = True,
-          overwrite: bool = False, max_chunks: int | None = None, **kwargs) -> Result:
+          overwrite: bool = False, max_chunks: int | None = None, workers=None,
+          executor=None, **kwargs) -> Result:
     """Run a model over a grid of parameter values x seeds.
 
     Examples:
@@ -343,6 +351,12 @@ def sweep(model: str, *, out=None, progress: bool = True, resume: bool = True,
       overwrite: replace an `out` file written by a different sweep (else an error).
       max_chunks: run at most this many chunks in this call, then return the partial
         result (`result.complete` is False); a later call resumes. For time-limited jobs.
+      workers: run the sweep as parts (its seeds in groups) on this many worker
+        processes, "auto" for the cores available, and merge them into `out`
+        (`jshear.workers`): bit for bit the single-process result. None: one process.
+      executor: a `concurrent.futures.Executor` to run the parts on instead of the
+        process pool made here (e.g. dask's `client.get_executor()`,
+        `mpi4py.futures.MPIPoolExecutor()`); parts = min(workers, seeds).
       **kwargs: the sweep axis (the model's `axis`: `delta=[...]`, `vw=[...]`), the
         options every model shares (`jshear.options`: seeds (required), seed = 0 (base
         seed), n_blocks = 20, chunk_blocks = 1, member_group (default the model's),
@@ -351,6 +365,13 @@ def sweep(model: str, *, out=None, progress: bool = True, resume: bool = True,
     Returns:
       Result: `.data`, `.mean(name)`, `.sem(name)`, `.params`, `.timing`.
     """
+    if workers is not None or executor is not None:
+        from jshear import workers as jworkers
+        if max_chunks is not None or not resume:
+            raise ValueError("max_chunks and resume=False apply to one process; with "
+                             "workers, stop and rerun the call (finished parts are kept)")
+        return jworkers.run(model, kwargs, out=out, workers=workers, executor=executor,
+                            progress=progress, overwrite=overwrite)
     program = joptions.build(model, **kwargs)
     return run_program(program, out=out, progress=progress, resume=resume,
                        overwrite=overwrite, max_chunks=max_chunks)

@@ -517,3 +517,9 @@ def _write_merged(files, g, identity: dict):
             totals[key] = (max(totals.get(key, value), value) if key.endswith("_time_units")
                            else totals.get(key, 0) + value)
     timing.attrs.update(totals)
+
+
+def add_timing(path, **values):
+    """Add entries to a sweep file's timing (e.g. the workers' wall time and the merge's)."""
+    with h5py.File(os.fspath(path), "r+") as f:
+        f["timing"].attrs.update(values)

@@ -1,0 +1,170 @@
+"""A sweep's members on several worker processes (or machines), merged into one result.
+
+The sweep is split into parts (`part="K/N"`: its seeds in N groups, see `jshear.options`);
+each part runs as an ordinary resumable sweep into a shard file of its own, on any
+`concurrent.futures.Executor`: a `ProcessPoolExecutor` (spawn) made here by default,
+Dask's `client.get_executor()`, `mpi4py.futures.MPIPoolExecutor`, ... The driver follows
+the shards' progress, retries a part whose worker died (it resumes from its shard's
+checkpoint), and merges the shards into `out` (`jshear.io.merge`), which equals the
+single-process sweep bit for bit. Run the same call again after an interruption: the
+finished parts are kept, the others resume.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing
+import os
+import shutil
+import tempfile
+import time
+
+from jshear import io as jio
+from jshear import options as joptions
+from jshear._checks import check_int
+from jshear.status import SimulationError
+
+# One XLA thread per worker process: N workers share N cores without oversubscription.
+WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+POLL_S = 0.5
+
+
+def resolve_workers(workers) -> int:
+    """`workers` as a count: "auto" (the cores this process may use) or an int >= 1."""
+    if workers == "auto":
+        try:
+            return len(os.sched_getaffinity(0))
+        except AttributeError:
+            return os.cpu_count() or 1
+    if isinstance(workers, str) and workers.strip().isdigit():
+        workers = int(workers)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be 'auto' or an int >= 1, got {workers!r}")
+    return workers
+
+
+def _worker_init():
+    if "XLA_FLAGS" not in os.environ:
+        os.environ["XLA_FLAGS"] = WORKER_XLA_FLAGS
+
+
+def run_part(model: str, kwargs: dict, part: str, path: str, progress_path: str):
+    """Run one part of a sweep into `path` (resuming what it holds); write the chunks
+    done to `progress_path` after each. Runs in a worker."""
+    from jshear.driver import run_program
+
+    def on_chunk(done):
+        with open(progress_path + ".tmp", "w") as f:
+            f.write(str(done))
+        os.replace(progress_path + ".tmp", progress_path)
+    program = joptions.build(model, part=part, **kwargs)
+    res = run_program(program, out=path, progress=False, on_chunk=on_chunk)
+    on_chunk(program.n_warmup_chunks + program.n_chunks)  # also for a part finished before
+    return res.complete
+
+
+def _done(progress_path: str) -> int:
+    try:
+        with open(progress_path) as f:
+            return int(f.read().strip() or 0)
+    except (OSError, ValueError):
+        return 0
+
+
+def run(model: str, kwargs: dict, *, out, workers=None, executor=None, progress=True,
+        overwrite=False, retries: int = 2):
+    """Run a sweep's parts on workers and merge them (see `jshear.sweep`'s `workers`)."""
+    from tqdm import tqdm
+    if executor is not None and not isinstance(executor, cf.Executor):
+        raise ValueError(f"executor must be a concurrent.futures.Executor (e.g. "
+                         f"ProcessPoolExecutor, dask's client.get_executor()), got "
+                         f"{type(executor).__name__}")
+    check_int("retries", retries, minimum=0)
+    n_workers = resolve_workers("auto" if workers is None else workers)
+    full = joptions.build(model, **kwargs)  # validates everything before anything runs
+    n_parts = min(n_workers, len(full.seeds))
+    temp = None
+    if out is None:
+        temp = tempfile.mkdtemp(prefix="jshear-parts-")
+        out = os.path.join(temp, "sweep.h5")
+    out = jio.check_out(out)
+    if os.path.exists(out):
+        if overwrite:
+            os.remove(out)
+        else:
+            existing = jio.load(out)
+            if existing.complete and _same_sweep(existing, full):
+                return existing
+            raise ValueError(f"out={out!r} exists and is not this finished sweep; choose "
+                             f"another path or pass overwrite=True")
+    shard_dir = out + ".parts"
+    if overwrite and os.path.isdir(shard_dir):
+        shutil.rmtree(shard_dir)
+    os.makedirs(shard_dir, exist_ok=True)
+    parts = [f"{k}/{n_parts}" for k in range(1, n_parts + 1)]
+    shard = {p: os.path.join(shard_dir, f"part-{p.replace('/', '-of-')}.h5") for p in parts}
+    prog_file = {p: shard[p] + ".progress" for p in parts}
+    per_part = full.n_warmup_chunks + full.n_chunks
+    bar = tqdm(total=per_part * n_parts, disable=not progress, unit="chunk",
+               desc=f"{full.model} sweep on {n_parts} workers")
+    own = executor is None
+    pool = executor or _process_pool(n_parts)
+    t0 = time.perf_counter()
+    try:
+        pending = {p: pool.submit(run_part, model, kwargs, p, shard[p], prog_file[p])
+                   for p in parts}
+        tries = {p: 0 for p in parts}
+        while pending:
+            done, _ = cf.wait(list(pending.values()), timeout=POLL_S,
+                              return_when=cf.FIRST_COMPLETED)
+            bar.n = sum(_done(prog_file[p]) for p in parts)
+            bar.refresh()
+            for p, fut in list(pending.items()):
+                if fut not in done:
+                    continue
+                del pending[p]
+                err = fut.exception()
+                if err is None:
+                    continue
+                if isinstance(err, (ValueError, SimulationError)):
+                    raise err  # deterministic: a retry would fail the same way
+                tries[p] += 1
+                if tries[p] > retries:
+                    seeds = joptions.part_seeds(full.seeds, joptions.parse_part(p, len(full.seeds)))
+                    raise RuntimeError(
+                        f"part {p} (seeds {list(seeds)}, every {full.param_name}) failed "
+                        f"{tries[p]} times ({type(err).__name__}: {err}); its shard "
+                        f"{shard[p]!r} keeps what it finished: the same call resumes it") from err
+                if own and isinstance(err, cf.process.BrokenProcessPool):
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    pool = _process_pool(n_parts)
+                    for q in list(pending):  # the broken pool lost them too
+                        pending[q] = pool.submit(run_part, model, kwargs, q, shard[q], prog_file[q])
+                pending[p] = pool.submit(run_part, model, kwargs, p, shard[p], prog_file[p])
+        run_s = time.perf_counter() - t0
+        tm = time.perf_counter()
+        result = jio.merge([shard[p] for p in parts], out, overwrite=True)
+        merge_s = time.perf_counter() - tm
+    finally:
+        bar.close()
+        if own:
+            pool.shutdown(wait=True, cancel_futures=True)
+    jio.add_timing(out, workers=n_parts, parts_wall_s=run_s, merge_s=merge_s,
+                   part_retries=sum(tries.values()))
+    shutil.rmtree(shard_dir, ignore_errors=True)
+    result = jio.load(out)
+    if temp is not None:
+        shutil.rmtree(temp, ignore_errors=True)
+    return result
+
+
+def _same_sweep(result, program) -> bool:
+    return (result.model == program.model
+            and list(result.param_values) == [float(v) for v in program.param_values]
+            and [int(s) for s in result.seeds] == list(program.seeds)
+            and all(result.params.get(k) == v for k, v in program.config.items()))
+
+
+def _process_pool(n: int) -> cf.ProcessPoolExecutor:
+    return cf.ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"),
+                                  initializer=_worker_init)

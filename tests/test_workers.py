@@ -1,0 +1,75 @@
+"""Sweeps on worker processes: the parts run on an executor and merged are the
+single-process sweep, bit for bit; a killed worker's part is retried from its shard."""
+
+import concurrent.futures as cf
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+from test_parts import MESO, _assert_same
+
+import jshear
+
+LONG = dict(MESO, steps=6000, burn_in=100, n_blocks=30)
+
+
+def test_two_workers_equal_one_process(tmp_path):
+    single = jshear.sweep("meso", out=tmp_path / "one.h5", **MESO)
+    res = jshear.sweep("meso", workers=2, out=tmp_path / "two.h5", progress=False, **{
+        k: v for k, v in MESO.items() if k != "progress"})
+    _assert_same(res, single)
+    assert res.timing["workers"] == 2 and res.timing["merge_s"] >= 0
+    assert not os.path.exists(str(tmp_path / "two.h5") + ".parts")  # shards merged, removed
+    # Rerun: the finished file loads.
+    again = jshear.sweep("meso", workers=2, out=tmp_path / "two.h5", **MESO)
+    _assert_same(again, single)
+
+
+def test_any_executor_and_in_memory(dem_small_file):
+    from conftest import DEM_SMALL
+    kw = dict(DEM_SMALL, vw=[1.0], seeds=2, packings=dem_small_file, duration=0.6, n_blocks=2)
+    single = jshear.sweep("dem", **kw)
+    with cf.ThreadPoolExecutor(2) as pool:  # any concurrent.futures.Executor
+        res = jshear.sweep("dem", executor=pool, workers=2, **kw)
+    _assert_same(res, single)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(workers=0), r"workers must be 'auto' or an int >= 1, got 0"),
+    (dict(workers="many"), r"workers must be 'auto' or an int >= 1"),
+    (dict(executor=object()), r"executor must be a concurrent.futures.Executor"),
+    (dict(workers=2, max_chunks=1), r"max_chunks and resume=False apply to one process"),
+])
+def test_bad_worker_options(kwargs, match, tmp_path):
+    with pytest.raises(ValueError, match=match):
+        jshear.sweep("meso", out=tmp_path / "x.h5", **kwargs, **MESO)
+
+
+def test_a_killed_worker_is_retried_and_nothing_is_lost(tmp_path):
+    psutil = pytest.importorskip("psutil")
+    single = jshear.sweep("meso", **LONG)
+    out = tmp_path / "killed.h5"
+    killed = []
+
+    def kill_one():
+        me = psutil.Process()
+        deadline = time.time() + 120
+        while time.time() < deadline and not killed:
+            progress = [f for f in os.listdir(str(out) + ".parts")] if os.path.isdir(
+                str(out) + ".parts") else []
+            started = [f for f in progress if f.endswith(".progress")]
+            workers = [c for c in me.children(recursive=True) if "python" in c.name()]
+            if started and len(workers) >= 2:
+                os.kill(workers[-1].pid, signal.SIGKILL)
+                killed.append(workers[-1].pid)
+            time.sleep(0.05)
+    killer = threading.Thread(target=kill_one)
+    killer.start()
+    res = jshear.sweep("meso", workers=2, out=out, **LONG)
+    killer.join()
+    assert killed, "no worker was killed: the test did not test the fault"
+    assert res.timing["part_retries"] >= 1  # the pool broke and the parts were run again
+    _assert_same(res, single)
