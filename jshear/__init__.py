@@ -19,7 +19,7 @@ from jshear import compilation as _compilation  # noqa: E402
 # compiled (unless the user configured one, or JSHEAR_COMPILATION_CACHE=off).
 _compilation.enable_disk_cache()
 from jshear import models, observables, status  # noqa: E402
-from jshear.driver import sweep  # noqa: E402
+from jshear.sweeps import sweep  # noqa: E402
 from jshear.io import load, merge  # noqa: E402
 from jshear.plan import plan  # noqa: E402
 from jshear.program import Program  # noqa: E402

@@ -1,4 +1,5 @@
-"""`jshear.sweep`: run a model over parameter values x seeds, batched, chunked, resumable.
+"""Running a sweep's Program in one process: batched, chunked, resumable (`run_program`;
+`jshear.sweep` in `jshear.sweeps` chooses this or workers).
 
 The driver knows nothing of the physics, nor any model by name: it finds the model in
 `jshear.models`, which hands it a `jshear.program.Program`. The driver
@@ -24,7 +25,6 @@ import numpy as np
 
 from jshear import compilation
 from jshear import io as jio
-from jshear import options as joptions
 from jshear import status as jstatus
 from jshear._checks import check_int
 from jshear.program import Program, member_keys, member_params, overflowed, until_fits
@@ -329,49 +329,3 @@ def _check_records(program: Program, records, n_active: int, r0: int):
                 f"{program.model} member {_member(program, m)} at t = {t:.6g}: "
                 f"record {name!r} is not finite", code=jstatus.NON_FINITE,
                 member=_member(program, m), time=t)
-
-
-def sweep(model: str, *, out=None, progress: bool = True, resume: bool = True,
-          overwrite: bool = False, max_chunks: int | None = None, workers=None,
-          executor=None, **kwargs) -> Result:
-    """Run a model over a grid of parameter values x seeds.
-
-    Examples:
-      >>> res = jshear.sweep("meso", delta=[0.01, 0.1, 0.5], seeds=8, L=80,
-      ...                    steps=20000, burn_in=2000, out="meso.h5")
-      >>> res.mean("n_sb"), res.sem("n_sb")          # arrays [n_delta]
-
-    Args:
-      model: a name in `jshear.models`: "meso" (parameters: `jshear.meso.MesoParams`) or
-        "dem" (`jshear.dem.DemParams`).
-      out: HDF5 path written as the sweep goes; None keeps the result in memory.
-      progress: show a tqdm progress bar over chunks.
-      resume: if `out` holds an unfinished sweep with the same parameters, go on from
-        its last finished chunk; a finished one is loaded, not rerun.
-      overwrite: replace an `out` file written by a different sweep (else an error).
-      max_chunks: run at most this many chunks in this call, then return the partial
-        result (`result.complete` is False); a later call resumes. For time-limited jobs.
-      workers: run the sweep as parts (its seeds in groups) on this many worker
-        processes, "auto" for the cores available, and merge them into `out`
-        (`jshear.workers`): bit for bit the single-process result. None: one process.
-      executor: a `concurrent.futures.Executor` to run the parts on instead of the
-        process pool made here (e.g. dask's `client.get_executor()`,
-        `mpi4py.futures.MPIPoolExecutor()`); parts = min(workers, seeds).
-      **kwargs: the sweep axis (the model's `axis`: `delta=[...]`, `vw=[...]`), the
-        options every model shares (`jshear.options`: seeds (required), seed = 0 (base
-        seed), n_blocks = 20, chunk_blocks = 1, member_group (default the model's),
-        observables, series) and the model's own parameters.
-
-    Returns:
-      Result: `.data`, `.mean(name)`, `.sem(name)`, `.params`, `.timing`.
-    """
-    if workers is not None or executor is not None:
-        from jshear import workers as jworkers
-        if max_chunks is not None or not resume:
-            raise ValueError("max_chunks and resume=False apply to one process; with "
-                             "workers, stop and rerun the call (finished parts are kept)")
-        return jworkers.run(model, kwargs, out=out, workers=workers, executor=executor,
-                            progress=progress, overwrite=overwrite)
-    program = joptions.build(model, **kwargs)
-    return run_program(program, out=out, progress=progress, resume=resume,
-                       overwrite=overwrite, max_chunks=max_chunks)

@@ -22,6 +22,7 @@ import time
 from jshear import io as jio
 from jshear import options as joptions
 from jshear._checks import check_int
+from jshear.driver import run_program
 from jshear.status import SimulationError
 
 # One XLA thread per worker process: N workers share N cores without oversubscription.
@@ -51,7 +52,6 @@ def _worker_init():
 def run_part(model: str, kwargs: dict, part: str, path: str, progress_path: str):
     """Run one part of a sweep into `path` (resuming what it holds); write the chunks
     done to `progress_path` after each. Runs in a worker."""
-    from jshear.driver import run_program
 
     def on_chunk(done):
         with open(progress_path + ".tmp", "w") as f:

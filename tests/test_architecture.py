@@ -98,7 +98,8 @@ def test_no_import_cycles_among_jshear_modules():
 
 
 def test_driver_cli_plan_plots_result_name_no_model():
-    for module in ("driver", "cli", "plan", "plots", "result", "io", "options", "program"):
+    for module in ("driver", "sweeps", "workers", "cli", "plan", "plots", "result", "io",
+                   "options", "program"):
         text = (PACKAGE / f"{module}.py").read_text()
         tree = ast.parse(text)
         strings = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant)

@@ -1,0 +1,54 @@
+"""`jshear.sweep`: run a model over parameter values x seeds, batched, chunked, resumable,
+in this process (`jshear.driver`) or as parts on workers (`jshear.workers`)."""
+
+from __future__ import annotations
+
+from jshear import options as joptions
+from jshear.driver import run_program
+from jshear.result import Result
+from jshear.workers import run as workers_run
+
+
+def sweep(model: str, *, out=None, progress: bool = True, resume: bool = True,
+          overwrite: bool = False, max_chunks: int | None = None, workers=None,
+          executor=None, **kwargs) -> Result:
+    """Run a model over a grid of parameter values x seeds.
+
+    Examples:
+      >>> res = jshear.sweep("meso", delta=[0.01, 0.1, 0.5], seeds=8, L=80,
+      ...                    steps=20000, burn_in=2000, out="meso.h5")
+      >>> res.mean("n_sb"), res.sem("n_sb")          # arrays [n_delta]
+
+    Args:
+      model: a name in `jshear.models`: "meso" (parameters: `jshear.meso.MesoParams`) or
+        "dem" (`jshear.dem.DemParams`).
+      out: HDF5 path written as the sweep goes; None keeps the result in memory.
+      progress: show a tqdm progress bar over chunks.
+      resume: if `out` holds an unfinished sweep with the same parameters, go on from
+        its last finished chunk; a finished one is loaded, not rerun.
+      overwrite: replace an `out` file written by a different sweep (else an error).
+      max_chunks: run at most this many chunks in this call, then return the partial
+        result (`result.complete` is False); a later call resumes. For time-limited jobs.
+      workers: run the sweep as parts (its seeds in groups) on this many worker
+        processes, "auto" for the cores available, and merge them into `out`
+        (`jshear.workers`): bit for bit the single-process result. None: one process.
+      executor: a `concurrent.futures.Executor` to run the parts on instead of the
+        process pool made here (e.g. dask's `client.get_executor()`,
+        `mpi4py.futures.MPIPoolExecutor()`); parts = min(workers, seeds).
+      **kwargs: the sweep axis (the model's `axis`: `delta=[...]`, `vw=[...]`), the
+        options every model shares (`jshear.options`: seeds (required), seed = 0 (base
+        seed), n_blocks = 20, chunk_blocks = 1, member_group (default the model's),
+        observables, series) and the model's own parameters.
+
+    Returns:
+      Result: `.data`, `.mean(name)`, `.sem(name)`, `.params`, `.timing`.
+    """
+    if workers is not None or executor is not None:
+        if max_chunks is not None or not resume:
+            raise ValueError("max_chunks and resume=False apply to one process; with "
+                             "workers, stop and rerun the call (finished parts are kept)")
+        return workers_run(model, kwargs, out=out, workers=workers, executor=executor,
+                            progress=progress, overwrite=overwrite)
+    program = joptions.build(model, **kwargs)
+    return run_program(program, out=out, progress=progress, resume=resume,
+                       overwrite=overwrite, max_chunks=max_chunks)
