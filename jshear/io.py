@@ -304,6 +304,11 @@ def _read_identity(path: str):
         return None, None
 
 
+def is_sweep_file(path) -> bool:
+    """Whether `path` is a readable jshear sweep file."""
+    return _read_identity(os.fspath(path))[0] is not None
+
+
 def _describe_difference(old: dict, new: dict) -> str:
     diffs = []
     flat_old = {**{k: v for k, v in old.items() if k != "config"}, **old.get("config", {})}

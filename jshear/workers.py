@@ -58,6 +58,10 @@ def run_part(model: str, kwargs: dict, part: str, path: str, progress_path: str)
             f.write(str(done))
         os.replace(progress_path + ".tmp", progress_path)
     program = joptions.build(model, part=part, **kwargs)
+    if os.path.exists(path) and not jio.is_sweep_file(path):
+        # A shard whose worker was killed while HDF5 wrote it can't be read: nothing in
+        # it can be trusted, so the part starts over (the other shards are untouched).
+        os.remove(path)
     res = run_program(program, out=path, progress=False, on_chunk=on_chunk)
     on_chunk(program.n_warmup_chunks + program.n_chunks)  # also for a part finished before
     return res.complete
@@ -120,7 +124,8 @@ def run(model: str, kwargs: dict, *, out, workers=None, executor=None, progress=
             bar.n = sum(_done(prog_file[p]) for p in parts)
             bar.refresh()
             for p, fut in list(pending.items()):
-                if fut not in done:
+                # (a part resubmitted after the pool broke has a new future: skip the old)
+                if fut not in done or pending.get(p) is not fut:
                     continue
                 del pending[p]
                 err = fut.exception()

@@ -61,7 +61,13 @@ def test_a_killed_worker_is_retried_and_nothing_is_lost(tmp_path):
             progress = [f for f in os.listdir(str(out) + ".parts")] if os.path.isdir(
                 str(out) + ".parts") else []
             started = [f for f in progress if f.endswith(".progress")]
-            workers = [c for c in me.children(recursive=True) if "python" in c.name()]
+            workers = []  # the pool's worker processes (not multiprocessing's helpers)
+            for c in me.children(recursive=True):
+                try:
+                    if "spawn_main" in " ".join(c.cmdline()):
+                        workers.append(c)
+                except psutil.Error:
+                    pass
             if started and len(workers) >= 2:
                 os.kill(workers[-1].pid, signal.SIGKILL)
                 killed.append(workers[-1].pid)
