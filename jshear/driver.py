@@ -1,8 +1,8 @@
 """Running a sweep's Program in one process: batched, chunked, resumable (`run_program`;
 `jshear.sweep` in `jshear.sweeps` chooses this or workers).
 
-The driver knows nothing of the physics, nor any model by name: it finds the model in
-`jshear.models`, which hands it a `jshear.program.Program`. The driver
+The driver knows nothing of the physics, nor any model by name: it runs the
+`jshear.program.Program` a model built (`jshear.options.build`). The driver
 
 * runs the Program's batched `record_fn` (vmapped over members by the model), compiled
   once per chunk shape ahead of time so that compile time is measured apart;
@@ -100,8 +100,7 @@ def check_sizes(program: Program, out):
     """Refuse, before anything runs, a sweep whose records can't fit: one chunk's
     records in memory, or the file (on disk, or in memory for out=None)."""
     sizes = jio.record_bytes(program)
-    per_record = sum(int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
-                     for shape, dtype in (program.record_specs[n] for n in program.record_names))
+    per_record = sizes.pop("per_record")
     chunk = program.chunk_len * program.n_members * per_record
     memory = _available_memory()
     advice = ("record less often (sample_every), keep fewer series (series=[...]) or run "

@@ -58,17 +58,20 @@ def _attr_value(value):
     return value
 
 
-def record_bytes(program) -> dict:
-    """Bytes a sweep's records take in its file: {"time", "series", "blocks"}."""
-    P, S = len(program.param_values), len(program.seeds)
-    T, B = program.n_records, program.n_blocks
+def _bytes(program, name, dtype=None) -> int:
+    """Bytes of one member's one record `name` (in its own dtype, or `dtype`)."""
+    shape, own = program.record_specs[name]
+    return int(np.prod(shape, dtype=np.int64)) * np.dtype(own if dtype is None else dtype).itemsize
 
-    def size(name, dtype, n):
-        shape, _ = program.record_specs[name]
-        return P * S * n * int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
-    series = sum(size(name, program.record_specs[name][1], T) for name in program.series_names)
-    blocks = sum(size(name, "f8", B) for name in program.record_names)
-    return dict(time=8 * T, series=series, blocks=blocks)
+
+def record_bytes(program) -> dict:
+    """Bytes a sweep's records take in its file ("time", "series", "blocks"), and
+    "per_record": one record interval of one member, every record."""
+    M, T, B = program.n_members, program.n_records, program.n_blocks
+    return dict(time=8 * T,
+                series=M * T * sum(_bytes(program, n) for n in program.series_names),
+                blocks=M * B * sum(_bytes(program, n, "f8") for n in program.record_names),
+                per_record=sum(_bytes(program, n) for n in program.record_names))
 
 
 def check_out(path):
@@ -309,6 +312,15 @@ def is_sweep_file(path) -> bool:
     return _read_identity(os.fspath(path))[0] is not None
 
 
+def holds_finished(path, program) -> bool:
+    """Whether `path` holds this program's sweep, finished."""
+    identity, _ = _read_identity(os.fspath(path))
+    if identity != json.dumps(program.identity(), sort_keys=True):
+        return False
+    with _open_sweep_file(path) as f:
+        return bool(f.attrs["complete"])
+
+
 def _describe_difference(old: dict, new: dict) -> str:
     diffs = []
     flat_old = {**{k: v for k, v in old.items() if k != "config"}, **old.get("config", {})}
@@ -412,7 +424,7 @@ def as_result(source) -> Result:
 
 
 # -- parts of a sweep ------------------------------------------------------------------
-_SEED_AXIS = {"series": 1, "blocks": 1, "frames": 1}
+_SEED_AXIS = 1  # of series, blocks and frames: [P, S, ...]
 
 
 def _part_of(path):
@@ -500,7 +512,7 @@ def _write_merged(files, g, identity: dict):
                 out[name] = f0[f"{group}/{name}"][()]
             else:
                 out[name] = np.concatenate([f[f"{group}/{name}"][()] for f in files],
-                                           axis=_SEED_AXIS[group])
+                                           axis=_SEED_AXIS)
     if "packings" in f0:
         leaves = [read_leaves(f["packings"]) for f in files]
         names = list(leaves[0])

@@ -96,9 +96,8 @@ def run(model: str, kwargs: dict, *, out, workers=None, executor=None, progress=
         if overwrite:
             os.remove(out)
         else:
-            existing = jio.load(out)
-            if existing.complete and _same_sweep(existing, full):
-                return existing
+            if jio.holds_finished(out, full):
+                return jio.load(out)
             raise ValueError(f"out={out!r} exists and is not this finished sweep; choose "
                              f"another path or pass overwrite=True")
     shard_dir = out + ".parts"
@@ -161,13 +160,6 @@ def run(model: str, kwargs: dict, *, out, workers=None, executor=None, progress=
     if temp is not None:
         shutil.rmtree(temp, ignore_errors=True)
     return result
-
-
-def _same_sweep(result, program) -> bool:
-    return (result.model == program.model
-            and list(result.param_values) == [float(v) for v in program.param_values]
-            and [int(s) for s in result.seeds] == list(program.seeds)
-            and all(result.params.get(k) == v for k, v in program.config.items()))
 
 
 def _process_pool(n: int) -> cf.ProcessPoolExecutor:
