@@ -483,3 +483,45 @@ def test_frictionless_scene_state_and_packings(tmp_path):
     np.testing.assert_array_equal(full.frames["omega"], 0.0)
     np.testing.assert_allclose(lean.data["gap"], full.data["gap"], rtol=1e-9)
     np.testing.assert_allclose(lean.data["stress"], full.data["stress"], rtol=1e-6, atol=1e-9)
+
+
+# --- Wall roughness: the mean spacing of the wall grains -------------------------------
+
+def test_wall_spacing_sets_the_wall_grains():
+    assert dem.DemParams(lx=20.0).n_wall == 19  # the default 1.05 d
+    assert dem.DemParams(lx=20.0, n_grains=800, wall_spacing=1.25).n_wall == 16
+    key = jax.random.PRNGKey(3)
+    from jshear.dem import scene
+    default = scene.wall_x(key, 19, 20.0, jnp.float64)
+    np.testing.assert_array_equal(scene.wall_x(key, 19, 20.0, jnp.float64, 1.05), default)
+    for spacing in (0.8, 1.25, 1.6):
+        n = dem.n_wall_grains(20.0, spacing)
+        gaps = np.diff(np.sort(np.asarray(scene.wall_x(key, n, 20.0, jnp.float64,
+                                                           spacing))))
+        gaps = np.append(gaps, 20.0 - gaps.sum())  # the periodic gap
+        assert abs(gaps.mean() - 20.0 / n) < 1e-12
+        # Drawn in [2/3, 4/3] of the spacing, then rescaled by lx / (n spacing) ~ 1.
+        scale = 20.0 / (n * spacing)
+        assert gaps.min() > 2 / 3 * spacing * scale * 0.9 and gaps.max() < 4 / 3 * spacing * 1.1
+        assert gaps.std() > 0.1 * spacing  # random, not a lattice
+
+
+def test_wall_spacing_refused_where_grains_fit_through():
+    with pytest.raises(ValueError, match=r"wall_spacing must be finite and in \[0.5, 1.65\]"):
+        dem.DemParams(wall_spacing=1.7)
+    # The bound follows the smallest bulk grain: 3/4 (1.4 + 1 - 0.4) = 1.5 at p = 0.4.
+    with pytest.raises(ValueError, match=r"wall_spacing must be finite and in \[0.5, 1.5\]"):
+        dem.DemParams(wall_spacing=1.6, polydispersity=0.4)
+
+
+def test_files_from_before_wall_spacing_resume_at_the_default():
+    import json
+    from jshear import options
+    small = {k: v for k, v in SMALL.items() if k != "progress"}
+    program = options.build("dem", vw=[1.0], seeds=1, **small)
+    old = program.identity()
+    old = dict(old, config={k: v for k, v in old["config"].items() if k != "wall_spacing"})
+    assert "wall_spacing" in program.identity()["config"]
+    assert program.is_identity(json.dumps(old, sort_keys=True))
+    rougher = options.build("dem", vw=[1.0], seeds=1, wall_spacing=1.25, **small)
+    assert not rougher.is_identity(json.dumps(old, sort_keys=True))

@@ -75,6 +75,7 @@ class SceneConfig(NamedTuple):
     lx: float
     polydispersity: float
     wall_grain_diameter: float
+    wall_spacing: float
     pressure: float
     density: float
     packing_start: float
@@ -106,9 +107,19 @@ def carries_friction(cfg: SystemConfig) -> bool:
     return cfg.law.mu > 0 if cfg.friction is None else bool(cfg.friction)
 
 
-def n_wall_grains(lx: float) -> int:
-    """Grains per wall: mean spacing ~1.05 d."""
-    return max(3, int(round(lx / 1.05)))
+# Mean spacing of the wall grains (d): spacings uniform in [2/3, 4/3] of it, [0.7, 1.4] d.
+WALL_SPACING = 1.05
+
+
+def n_wall_grains(lx: float, spacing: float = WALL_SPACING) -> int:
+    """Grains per wall at a mean spacing (d), at least 3."""
+    return max(3, int(round(lx / spacing)))
+
+
+def max_wall_spacing(wall_grain_diameter: float, polydispersity: float) -> float:
+    """The largest mean wall spacing whose widest gap (4/3 of the mean spacing, less a
+    wall grain's diameter) stays below the smallest bulk grain's diameter."""
+    return 0.75 * (wall_grain_diameter + 1 - polydispersity)
 
 
 def grain_area(n_grains: int, polydispersity: float) -> float:
@@ -138,6 +149,11 @@ class DemParams:
       duration: shear time recorded. sample_every: record interval (rounded to whole
         steps); records are averages over the interval, as LAMMPS fix ave/time.
       polydispersity: diameters uniform in [1 - p, 1 + p]. wall_grain_diameter: 1.4.
+      wall_spacing: mean x spacing of a wall's grains (d, default 1.05): each wall has
+        round(lx / wall_spacing) grains at random x, spacings uniform in [2/3, 4/3] of
+        it, rescaled to fill lx. The walls' roughness: at most
+        3/4 (wall_grain_diameter + 1 - polydispersity), so that no bulk grain fits
+        through a gap.
       pressure: confining stress P on the top wall. density: rho (mass per area).
       mu, kn: friction and normal stiffness. restitution: e_n of a mean pair (gamma_n is
         set so that a head-on collision of two mean grains has exactly this restitution
@@ -192,6 +208,8 @@ class DemParams:
     sample_every: float = param(0.1, "record interval (rounded to whole steps)")
     polydispersity: float = param(0.2, "diameters uniform in [1 - p, 1 + p]", packing=True)
     wall_grain_diameter: float = param(1.4, "diameter of the wall grains", packing=True)
+    wall_spacing: float = param(WALL_SPACING, "mean x spacing of the wall grains (d)",
+                                packing=True)
     pressure: float = param(1.0, "confining stress on the top wall", packing=True)
     density: float = param(1.0, "grain density (mass per area)", packing=True)
     mu: float = param(0.3, "Coulomb friction coefficient", packing=True)
@@ -254,6 +272,9 @@ class DemParams:
             duration=check_float("duration", self.duration, minimum=0, min_open=True),
         )
         normalise(self, **floats)
+        normalise(self, wall_spacing=check_float(
+            "wall_spacing", self.wall_spacing, minimum=0.5, maximum=max_wall_spacing(
+                self.wall_grain_diameter, self.polydispersity)))
         normalise(self, band_span=check_float("band_span", self.band_span,
                                               minimum=self.profile_bin))
         check_int("max_neighbors", self.max_neighbors, minimum=4)
@@ -285,7 +306,7 @@ class DemParams:
                              f"{int(math.ceil(4 * 0.8 * self.lx / grain_area(1, self.polydispersity)))}")
         wall_mass = self.wall_mass
         if wall_mass is None:
-            wall_mass = n_wall_grains(self.lx) * self.density * math.pi * self.wall_radius**2
+            wall_mass = self.n_wall * self.density * math.pi * self.wall_radius**2
         wall_mass = check_float("wall_mass", wall_mass, minimum=0, min_open=True)
         sample_every = check_float("sample_every", self.sample_every, minimum=0, min_open=True)
         n_sub = max(1, int(round(sample_every / dt)))
@@ -310,7 +331,7 @@ class DemParams:
 
     @property
     def n_wall(self) -> int:
-        return n_wall_grains(self.lx)
+        return n_wall_grains(self.lx, self.wall_spacing)
 
     @property
     def steps_per_record(self) -> int:
@@ -333,7 +354,7 @@ class DemParams:
 
     def scene(self) -> SceneConfig:
         return SceneConfig(self.n_grains, self.lx, self.polydispersity,
-                           self.wall_grain_diameter, self.pressure, self.density,
+                           self.wall_grain_diameter, self.wall_spacing, self.pressure, self.density,
                            self.packing_start, self.prep_drag, self.relax_ekin,
                            self.relax_time_max,
                            relax_check_every=max(50, int(round(0.5 / self.dt))))

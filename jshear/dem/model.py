@@ -14,7 +14,7 @@ from jax_md import dataclasses
 from jshear import devices as jdevices
 from jshear import params as jparams
 from jshear.dem import packings as jpackings
-from jshear.dem.config import DemParams, SceneConfig, SystemConfig
+from jshear.dem.config import WALL_SPACING, DemParams, SceneConfig, SystemConfig
 from jshear.dem.pairs import attach_list, grown, regrow
 from jshear.dem.records import (DEFAULT_SERIES, NEEDS, NEEDS_SERIES, OBSERVABLES, frame_fn,
                                 record_shapes, records_fn)
@@ -155,7 +155,8 @@ def build(vws, params: DemParams, options) -> Program:
         status_fn=lambda carry: carry.state.status, time_fn=lambda carry: carry.state.time,
         static_key=("dem", cfg_shear, params.steps_per_record, records, prof, params.density),
         # Files written before the compiled kernel existed ran the pure-JAX step.
-        config_since={"contact_kernel": "jax"},
+        # and before wall_spacing existed had the default spacing.
+        config_since={"contact_kernel": "jax", "wall_spacing": WALL_SPACING},
         hooks=Hooks(grow_fn=functools.partial(regrow, cfg),
                     frame_fn=frame_fn(cfg) if params.frames else None,
                     packing_fn=packing_fn),

@@ -10,7 +10,8 @@ import jax.numpy as jnp
 from jax_md import dataclasses
 
 from jshear import status as jstatus
-from jshear.dem.config import SceneConfig, SystemConfig, carries_friction, scene_geometry
+from jshear.dem.config import (WALL_SPACING, SceneConfig, SystemConfig, carries_friction,
+                               scene_geometry)
 from jshear.dem.pairs import n_total, pair_capacity
 from jshear.dem.state import DemCarry, DemState
 from jshear.dem.step import batched_steps
@@ -51,11 +52,13 @@ def rsa_positions(key, radius, lx, z_lo, z_hi, max_tries=20000):
     return pos, ok
 
 
-def wall_x(key, n_wall, lx, dtype):
-    """Random x of one wall's grains: spacings uniform in [0.7, 1.4] d, rescaled to fill
-    lx, and a random phase; the largest gap stays below the smallest bulk grain."""
+def wall_x(key, n_wall, lx, dtype, mean_spacing=WALL_SPACING):
+    """Random x of one wall's grains: spacings uniform in [2/3, 4/3] of the mean spacing
+    ([0.7, 1.4] d at the default 1.05 d), rescaled to fill lx, and a random phase; the
+    largest gap stays below the smallest bulk grain (`DemParams` checks the spacing)."""
     k1, k2 = jax.random.split(key)
-    spacing = jax.random.uniform(k1, (n_wall,), dtype, 0.7, 1.4)
+    scale = mean_spacing / WALL_SPACING  # exactly 1 at the default: the same draws
+    spacing = jax.random.uniform(k1, (n_wall,), dtype, 0.7 * scale, 1.4 * scale)
     x = jnp.cumsum(spacing) * (lx / jnp.sum(spacing))
     return jnp.mod(x + jax.random.uniform(k2, (), dtype, 0.0, lx), lx)
 
@@ -80,8 +83,8 @@ def scene_fn(sc: SceneConfig, cfg: SystemConfig):
             pos=pos, vel=zeros2, omega=jnp.zeros((n_rot,), dtype), force=zeros2,
             torque=jnp.zeros((n_rot,), dtype), radius=radius, mass=mass,
             inertia=(0.5 * mass * radius**2)[:n_rot],
-            wall_x0=jnp.stack([wall_x(k_b, cfg.n_wall, cfg.lx, dtype),
-                               wall_x(k_t, cfg.n_wall, cfg.lx, dtype)]),
+            wall_x0=jnp.stack([wall_x(k_b, cfg.n_wall, cfg.lx, dtype, sc.wall_spacing),
+                               wall_x(k_t, cfg.n_wall, cfg.lx, dtype, sc.wall_spacing)]),
             wall_offset=jnp.zeros(2, dtype), top_z=top_z, top_vz=jnp.zeros((), dtype),
             wall_force=jnp.zeros((2, 2), dtype),
             partner=jnp.full((cfg.max_neighbors, cfg.n_grains), n_total(cfg), jnp.int32),

@@ -1,0 +1,149 @@
+"""The paper-scale study's runs (issue 13): DEM sweeps at the paper's cell (lx = 40,
+3200 grains) and at lx = 20 (800 grains), a wall-roughness series, and the mesoscopic
+model, each a resumable `jshear.sweep` into `studies/data/` (not in git).
+
+Every call runs chunks until its time budget is spent, then stops; the next call
+resumes where it stopped, so the study spreads over several sittings. After every chunk
+it appends the chunk's cost to `studies/costs.jsonl` and rewrites the small summary
+(`studies/summary.json`, `studies/summarise.py`), both kept in git.
+
+Usage (one process on every core; the sweep members are spread over them):
+    python studies/run.py --hours 2 meso walls dem20 dem40
+    python studies/run.py --list
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+DATA = os.environ.get("JSHEAR_STUDY_DATA", os.path.join(HERE, "data"))
+COSTS = os.path.join(HERE, "costs.jsonl")
+
+# v_w over 0.03-10, dense around the paper's n_sb maximum (0.3) and stress minimum.
+VW = [0.03, 0.1, 0.2, 0.3, 0.5, 1.0, 3.0, 10.0]
+# The discarded transient: 200 time units at every v_w (the LAMMPS reference's choice);
+# summarise.py checks it (the first recorded block after it against the rest).
+DISCARD = 200.0
+DEM = dict(seeds=4, mu=0.3, sample_every=0.1, member_group=8)
+
+
+def parts() -> dict:
+    """Name -> (model, sweep keyword arguments) of every run of the study."""
+    runs = {
+        # Strain 2 v_w t / H >= 1 at v_w = 0.03 after the transient: 1300 t.u. at H ~ 78.
+        "dem40": ("dem", dict(DEM, vw=VW, n_grains=3200, lx=40.0, duration=DISCARD + 1300,
+                              n_blocks=30)),
+        "dem20": ("dem", dict(DEM, vw=VW, n_grains=800, lx=20.0, duration=DISCARD + 1000,
+                              n_blocks=24)),
+    }
+    # Wall roughness: the LAMMPS reference's size, 2 seeds x 300 t.u. (100 discarded).
+    for spacing in (1.05, 1.25, 1.45):
+        runs[f"walls{spacing:.2f}"] = ("dem", dict(
+            DEM, seeds=2, vw=[0.1, 0.3, 1.0, 3.0], n_grains=800, lx=20.0, duration=300.0,
+            n_blocks=6, wall_spacing=spacing))
+    # The model at the DEM's heights (one site per d): L = 78 and 40.
+    delta = [0.001, 0.01, 0.03, 0.06, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9,
+             1.0, 1.2]
+    for L in (78, 40):
+        for gap in (2, 0):
+            runs[f"meso{L}_gap{gap}"] = ("meso", dict(delta=delta, seeds=16, L=L,
+                                                      steps=100000, burn_in=5000,
+                                                      merge_gap=gap, n_blocks=10))
+    return runs
+
+
+def groups() -> dict:
+    """Names on the command line that stand for several parts."""
+    names = list(parts())
+    return {"walls": [n for n in names if n.startswith("walls")],
+            "meso": [n for n in names if n.startswith("meso")]}
+
+
+def readable(path: str) -> bool:
+    import h5py
+    try:
+        with h5py.File(path, "r"):
+            return True
+    except OSError:
+        return False
+
+
+def restore(path: str) -> None:
+    """A sweep file left unreadable by a process killed mid-write goes back to the copy
+    taken after its last finished chunk."""
+    backup = path + ".bak"
+    if os.path.exists(path) and not readable(path) and os.path.exists(backup):
+        print(f"{path} is unreadable; restoring the copy after its last chunk", flush=True)
+        os.replace(backup, path)
+
+
+def keep_copy(path: str) -> None:
+    tmp = path + ".bak.tmp"
+    shutil.copy2(path, tmp)
+    os.replace(tmp, path + ".bak")
+
+
+def run_part(name: str, deadline: float) -> bool:
+    """Chunks of one part until it is complete (True) or the deadline has passed."""
+    import jshear
+    model, kwargs = parts()[name]
+    path = os.path.join(DATA, f"{name}.h5")
+    restore(path)
+    while time.time() < deadline:
+        start = time.time()
+        res = jshear.sweep(model, out=path, max_chunks=1, progress=False, **kwargs)
+        wall = time.time() - start
+        keep_copy(path)
+        record = dict(part=name, wall_s=round(wall, 2), complete=bool(res.complete),
+                      n_recorded=int(res.n_recorded), members=int(res.data["stress"].shape[0]
+                                                                  * res.data["stress"].shape[1]),
+                      timing={k: round(float(v), 3) for k, v in res.timing.items()
+                              if isinstance(v, (int, float))},
+                      devices=len(jshear.devices.resolve("auto")), when=time.strftime("%FT%T"))
+        with open(COSTS, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        print(json.dumps(record), flush=True)
+        from summarise import summarise_part
+        summarise_part(name, res)
+        if res.complete:
+            return True
+    return False
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("parts", nargs="*", help="parts to run, in order (or: walls, meso)")
+    ap.add_argument("--hours", type=float, default=1.0, help="stop after this wall time "
+                    "(the chunk in flight finishes)")
+    ap.add_argument("--list", action="store_true", help="list the parts and stop")
+    args = ap.parse_args(argv)
+    if args.list:
+        for name, (model, kw) in parts().items():
+            print(name, model, kw)
+        return 0
+    import jshear
+    jshear.use_cpu_devices("auto")
+    sys.path.insert(0, HERE)
+    os.makedirs(DATA, exist_ok=True)
+    names = []
+    for n in args.parts:
+        names += groups().get(n, [n])
+    unknown = [n for n in names if n not in parts()]
+    if unknown:
+        ap.error(f"unknown part {unknown[0]!r}; parts are {', '.join(parts())}")
+    deadline = time.time() + 3600 * args.hours
+    for name in names:
+        if not run_part(name, deadline):
+            print(f"stopped in {name} at the time budget; rerun to resume", flush=True)
+            return 0
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

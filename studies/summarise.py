@@ -1,0 +1,186 @@
+"""The study's small summary (`studies/summary.json`, kept in git): from each sweep file
+of `studies/data/` the means and errors, the velocity profiles, the transients, the
+avalanche-size histograms and the wall slip that the notebook's figures and claims table
+need, so that the notebook runs without the large files.
+
+    python studies/summarise.py            # every part found in studies/data/
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+from run import DATA, DISCARD, parts  # noqa: E402
+
+SUMMARY = os.path.join(HERE, "summary.json")
+DEM_MEANS = ("stress", "ekin", "ekin_rot", "gap", "n_sb", "inertial_number")
+MESO_MEANS = ("stress", "n_sb")
+TRANSIENT_POINTS = 300   # log-spaced windows of the seed-mean series from the start
+BINS_PER_DECADE = 5
+
+
+def _list(a, digits=6):
+    """Floats rounded to `digits` significant digits (NaN -> None), as nested lists."""
+    a = np.asarray(a, dtype=float)
+    out = np.vectorize(lambda v: float(f"{v:.{digits}g}") if np.isfinite(v) else np.nan,
+                       otypes=[float])(a) if a.size else a
+    return json.loads(json.dumps(out.tolist()).replace("NaN", "null"))
+
+
+def _means(res, names, discard):
+    out = {}
+    for name in names:
+        st = res.stats(name, discard)
+        out[name] = dict(mean=_list(st["mean"]), sem=_list(st["sem"]),
+                         sem_ensemble=_list(st["sem_ensemble"]))
+    return out
+
+
+def _histograms(res, discard):
+    """Log-binned P(s) of the avalanche sizes (time units) per parameter value."""
+    from jshear import observables
+    hists = []
+    for sizes in res.avalanche_sizes(discard=discard):
+        centers, density, counts = observables.log_binned_pdf(
+            sizes, bins_per_decade=BINS_PER_DECADE)
+        hists.append(dict(s=_list(centers), p=_list(density), counts=counts.tolist(),
+                          n=int(sizes.size), mean=float(sizes.mean()) if sizes.size else None))
+    return hists
+
+
+def log_windows(n: int, points: int = TRANSIENT_POINTS):
+    """Edges of at most `points` windows over records [0, n), log-spaced (one record wide
+    at the start, so the start-up stays resolved)."""
+    edges = np.unique(np.round(np.geomspace(1, n, points + 1)).astype(int))
+    return np.concatenate([[0], edges]) if edges[0] > 0 else edges
+
+
+def transients(res):
+    """Seed-mean E_kin and stress from the start of shear, averaged over log-spaced
+    windows: {time, ekin [P, W], stress [P, W]}, and per seed E_kin's windows `[P, S, W]`."""
+    n = res.n_recorded
+    edges = log_windows(n)
+    t = res.data["time"][:n]
+    out = dict(time=_list([t[a:b].mean() for a, b in zip(edges[:-1], edges[1:])]))
+    for name in ("ekin", "stress"):
+        x = np.asarray(res.data[name][:, :, :n], dtype=float)
+        w = np.stack([x[..., a:b].mean(axis=-1) for a, b in zip(edges[:-1], edges[1:])], -1)
+        out[name] = _list(w.mean(axis=1))
+        if name == "ekin":
+            out["ekin_seeds"] = _list(w, 4)
+    return out
+
+
+def block_drift(res, name, discard):
+    """Means over the first and the last half of the kept records, per parameter value,
+    with errors over seeds: does the kept part still drift (the transient too short)?"""
+    n = res.n_recorded
+    t = res.data["time"][:n]
+    keep = np.flatnonzero(t > discard)
+    if keep.size < 4:
+        return None
+    x = np.asarray(res.data[name][:, :, keep], dtype=float)
+    half = keep.size // 2
+    first, last = x[..., :half].mean(-1), x[..., half:].mean(-1)
+    s = x.shape[1]
+    diff = last - first
+    return dict(first=_list(first.mean(1)), last=_list(last.mean(1)),
+                diff=_list(diff.mean(1)), diff_sem=_list(diff.std(1, ddof=1) / np.sqrt(s)
+                                                         if s > 1 else np.full(len(diff), np.nan)))
+
+
+def dem_summary(res, discard):
+    n = res.n_recorded
+    t_rec = n * res.time_per_record
+    kept = t_rec - discard
+    out = dict(model="dem", vw=_list(res.param_values), seeds=len(res.seeds),
+               params={k: res.params.get(k) for k in ("n_grains", "lx", "wall_spacing",
+                                                       "duration", "sample_every", "mu",
+                                                       "n_wall", "dt", "contact_kernel")},
+               t_recorded=t_rec, complete=bool(res.complete), discard=discard,
+               transients=transients(res))
+    if kept < 20 * res.time_per_record:
+        return out  # nothing kept after the transient yet
+    gap = np.asarray(res.mean("gap", discard))
+    out.update(t_kept=kept, strain_kept=_list(2 * res.param_values * kept / gap),
+               means=_means(res, DEM_MEANS + ("avalanche_sizes",), discard),
+               drift={name: block_drift(res, name, discard) for name in ("stress", "ekin")},
+               avalanches=_histograms(res, discard))
+    prof = res.stats("velocity_profile", discard)
+    n_bins = int(res.params["n_profile_bins"])
+    rw = 0.5 * float(res.params["wall_grain_diameter"])
+    # Bin centres per v_w from that v_w's own gap (the bins follow the top wall).
+    z = rw + (np.arange(n_bins) + 0.5)[None, :] / n_bins * (gap[:, None] - 2 * rw)
+    vw = res.param_values[:, None]
+    out["profile"] = dict(z=_list(z), v=_list(prof["mean"] / vw), sem=_list(prof["sem"] / vw))
+    # Wall slip: the mean v_x in the bin next to each wall, against the wall's own speed
+    # (bottom +v_w, top -v_w): 1 - v/v_w at the bottom, 1 + v/v_w at the top.
+    v = prof["mean"] / vw
+    out["wall_slip"] = dict(bottom=_list(1 - v[:, 0]), top=_list(1 + v[:, -1]),
+                            sem=_list(prof["sem"][:, [0, -1]].max(axis=1) / vw[:, 0]))
+    return out
+
+
+def meso_summary(res):
+    out = dict(model="meso", delta=_list(res.param_values), seeds=len(res.seeds),
+               params={k: res.params.get(k) for k in ("L", "steps", "burn_in", "merge_gap")},
+               complete=bool(res.complete), n_recorded=int(res.n_recorded))
+    if res.n_recorded:
+        out.update(means=_means(res, MESO_MEANS + ("avalanche_sizes",), 0.0),
+                   avalanches=_histograms(res, 0.0))
+    return out
+
+
+def summarise_part(name: str, res=None) -> dict:
+    """Summarise one part (its Result, or its file) into summary.json."""
+    import jshear
+    if res is None:
+        res = jshear.load(os.path.join(DATA, f"{name}.h5"))
+    model, kwargs = parts()[name]
+    if model == "dem":
+        discard = DISCARD if name.startswith("dem") else 100.0
+        entry = dem_summary(res, discard)
+    else:
+        entry = meso_summary(res)
+    entry["cost"] = cost(name)
+    summary = load()
+    summary[name] = entry
+    tmp = SUMMARY + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(summary, f, indent=None, separators=(",", ":"), sort_keys=True)
+    os.replace(tmp, SUMMARY)
+    return entry
+
+
+def cost(name: str) -> dict:
+    """The part's measured cost so far, from studies/costs.jsonl: wall seconds summed
+    over its chunks, and the member-time recorded."""
+    from run import COSTS
+    rows = []
+    if os.path.exists(COSTS):
+        with open(COSTS) as f:
+            rows = [json.loads(line) for line in f if line.strip()]
+    rows = [r for r in rows if r["part"] == name]
+    return dict(wall_s=round(sum(r["wall_s"] for r in rows), 1), calls=len(rows),
+                devices=sorted({r["devices"] for r in rows}))
+
+
+def load() -> dict:
+    if os.path.exists(SUMMARY):
+        with open(SUMMARY) as f:
+            return json.load(f)
+    return {}
+
+
+if __name__ == "__main__":
+    import jshear
+    for name in parts():
+        if os.path.exists(os.path.join(DATA, f"{name}.h5")):
+            summarise_part(name)
+            print("summarised", name)
