@@ -81,7 +81,39 @@ def avalanche_distribution(source, *, ax=None, level=None, kind: str = "below",
     ax.set_ylabel("P(s)")
     ax.set_title("avalanche sizes")
     ax.legend(fontsize="small")
+    readable_log_ticks(ax.xaxis)
     return ax
+
+
+def readable_log_ticks(axis):
+    """Labels at 1, 2 and 5 per decade on a log axis, none on the minor ticks (which
+    matplotlib labels, overlapping, when the axis spans less than about a decade)."""
+    from matplotlib import ticker
+    axis.set_major_locator(ticker.LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    axis.set_minor_formatter(ticker.NullFormatter())
+
+
+def clip_start_up(ax, x, lines, skip: float, label: str = "start-up peak"):
+    """Y limits from the lines' values after `x > skip` (1st to 99.9th percentile,
+    padded), so a start-up impulse does not flatten the transient; the clipped peak is
+    named in a note on the panel.
+
+    Args:
+      x: list of `[T]` x values per line. lines: list of `[T]` y values per line.
+    """
+    after = [y[xi > skip] for xi, y in zip(x, lines)]
+    after = [a[np.isfinite(a)] for a in after if a.size]
+    if not after:
+        return
+    values = np.concatenate(after)
+    lo, hi = np.percentile(values, [1.0, 99.9])
+    pad = 0.1 * (hi - lo) if hi > lo else 0.1 * max(abs(hi), 1e-12)
+    peak = max(float(np.nanmax(y)) for y in lines)
+    ax.set_ylim(lo - pad, hi + pad)
+    if peak > hi + pad:
+        ax.text(0.98, 0.96, f"{label} up to {peak:.3g} (off scale)", transform=ax.transAxes,
+                ha="right", va="top", fontsize="small")
 
 
 def _param_index(res, value):
@@ -94,7 +126,7 @@ def _param_label(res, p):
 
 
 def transients(source, *, axes=None, names=("ekin", "stress"), against: str = "strain",
-               select=None):
+               select=None, start_up: float = 1.0):
     """Seed-mean series from the start of shear for each v_w (paper Fig. 1: E_kin and
     sigma_xz against the shear strain 2 v_w t / gap).
 
@@ -102,6 +134,8 @@ def transients(source, *, axes=None, names=("ekin", "stress"), against: str = "s
       axes: one Axes per name (default: a new figure with a row of panels).
       names: series to draw. against: "strain" or "time".
       select: indices of the sweep values to draw (default all).
+      start_up: the stress panel's y range leaves out the first `start_up` time units
+        (the impulse of the walls starting, up to ~20 P), and names its peak.
     """
     res = _result(source)
     if against not in ("strain", "time"):
@@ -119,10 +153,15 @@ def transients(source, *, axes=None, names=("ekin", "stress"), against: str = "s
         res.data["time"], (len(res.param_values), len(res.data["time"])))
     select = range(len(res.param_values)) if select is None else select
     ylabels = {"ekin": r"$E_{kin}$", "stress": r"$\sigma_{xz}/\sigma_{zz}$"}
+    t = res.data["time"][:n]
     for ax, name in zip(axes, names):
+        lines = []
         for p in select:
             y = np.mean(res.data[name][p, :, :n], axis=0)
             ax.plot(x_all[p, :n], y, lw=1, label=_param_label(res, p))
+            lines.append(y)
+        if name == "stress" and start_up > 0:
+            clip_start_up(ax, [t] * len(lines), lines, start_up)
         ax.set_xlabel(r"shear strain $\gamma$" if against == "strain" else "t")
         ax.set_ylabel(ylabels.get(name, name))
         if name == "ekin":

@@ -255,3 +255,31 @@ def test_fast_shear_linear_slow_shear_localised():
     share = [_steepest_share(res.data["velocity_profile"][p][:, keep], span).mean()
              for p in (0, 1)]
     assert share[0] > 0.45 and share[0] > 1.2 * share[1], share
+
+
+def test_fig1_stress_panel_not_flattened_by_the_start_up(dem_small):
+    import matplotlib.pyplot as plt
+    axes = plots.transients(dem_small)
+    stress_ax = axes[1]
+    t, n = dem_small.data["time"], dem_small.n_recorded
+    series = dem_small.data["stress"][:, :, :n].mean(axis=1)
+    later = series[:, t[:n] > 1.0]
+    lo, hi = stress_ax.get_ylim()
+    # The limits follow the stress after the first time unit, not the start-up peak.
+    span = later.max() - later.min()
+    assert hi <= later.max() + 0.15 * span + 1e-12
+    assert lo <= np.percentile(later, 1.0) and hi >= np.percentile(later, 99.9)
+    notes = [txt.get_text() for txt in stress_ax.texts]
+    assert any("off scale" in s for s in notes) == (series.max() > hi)
+    plt.close("all")
+
+
+def test_avalanche_panel_labels_no_minor_ticks(dem_small):
+    import matplotlib.pyplot as plt
+    ax = plots.avalanche_distribution(dem_small)
+    ax.figure.canvas.draw()
+    minor = [t.get_text() for t in ax.xaxis.get_minorticklabels() if t.get_visible()]
+    assert not any(minor)
+    major = [t.get_text() for t in ax.xaxis.get_majorticklabels() if t.get_text()]
+    assert major  # some labels remain: 1, 2 and 5 per decade
+    plt.close("all")
