@@ -145,12 +145,17 @@ def across(fn, devices, n_members: int, in_axes, out_axes):
     for every member (None); each output's leaves have theirs at `out_axes[i]` (an output
     may be None). An int for `in_axes` / `out_axes` is that axis for all of them. The
     members are padded with copies of the last one to fill the shards, and the copies'
-    results are dropped.
+    results are dropped. The members are dealt to the shards in turn (device d gets
+    members d, d + n_dev, ...), so that members next to each other in the sweep's order
+    (one parameter value's seeds), which cost alike, are spread over the devices.
     """
     n_dev = len(devices)
     if n_dev == 1:
         return fn
-    n_pad = members_per_device(n_members, devices) * n_dev - n_members
+    per_device = members_per_device(n_members, devices)
+    n_pad = per_device * n_dev - n_members
+    deal = np.arange(per_device * n_dev).reshape(per_device, n_dev).T.ravel()
+    undeal = np.argsort(deal)
     spec = jax.sharding.PartitionSpec
 
     def spec_of(axis):
@@ -158,11 +163,11 @@ def across(fn, devices, n_members: int, in_axes, out_axes):
 
     def pad(tree, axis):
         return tree if axis is None else jax.tree_util.tree_map(
-            lambda x: _pad(x, n_pad, axis), tree)
+            lambda x: jnp.take(_pad(x, n_pad, axis), deal, axis=axis), tree)
 
     def unpad(tree, axis):
-        return jax.tree_util.tree_map(
-            lambda x: jax.lax.slice_in_dim(x, 0, n_members, axis=axis), tree)
+        return jax.tree_util.tree_map(lambda x: jax.lax.slice_in_dim(
+            jnp.take(x, undeal, axis=axis), 0, n_members, axis=axis), tree)
 
     def run(*args):
         axes_in = _axes(in_axes, len(args))

@@ -30,7 +30,12 @@ VW = [0.03, 0.1, 0.2, 0.3, 0.5, 1.0, 3.0, 10.0]
 # The discarded transient: 200 time units at every v_w (the LAMMPS reference's choice);
 # summarise.py checks it (the first recorded block after it against the rest).
 DISCARD = 200.0
-DEM = dict(seeds=4, mu=0.3, sample_every=0.1, member_group=8)
+# skin 0.6: the rebuilds' cost at large v_w (measured at 800 grains, v_w = 3 and 10,
+# 2 devices: 0.3 -> 9.1e6, 0.45 -> 1.15e7, 0.6 -> 1.33e7, 0.8 -> 1.16e7, 1.0 -> 8.9e6
+# particle-steps/s; no change at v_w <= 1). The trajectory doesn't depend on the skin.
+# One member at a time (the CPU default): 1.6-1.8e7 against 1.4e7 for vmapped pairs at
+# 3200 grains.
+DEM = dict(seeds=4, mu=0.3, sample_every=0.1, skin=0.6, max_neighbors=12)
 
 
 def parts() -> dict:
@@ -38,9 +43,9 @@ def parts() -> dict:
     runs = {
         # Strain 2 v_w t / H >= 1 at v_w = 0.03 after the transient: 1300 t.u. at H ~ 78.
         "dem40": ("dem", dict(DEM, vw=VW, n_grains=3200, lx=40.0, duration=DISCARD + 1300,
-                              n_blocks=30)),
+                              n_blocks=60)),
         "dem20": ("dem", dict(DEM, vw=VW, n_grains=800, lx=20.0, duration=DISCARD + 1000,
-                              n_blocks=24)),
+                              n_blocks=48)),
     }
     # Wall roughness: the LAMMPS reference's size, 2 seeds x 300 t.u. (100 discarded).
     for spacing in (1.05, 1.25, 1.45):

@@ -62,19 +62,29 @@ def log_windows(n: int, points: int = TRANSIENT_POINTS):
 
 
 def transients(res):
-    """Seed-mean E_kin and stress from the start of shear, averaged over log-spaced
-    windows: {time, ekin [P, W], stress [P, W]}, and per seed E_kin's windows `[P, S, W]`."""
+    """E_kin and stress of each seed from the start of shear, averaged over log-spaced
+    windows of records (`edges`, record indices): {time [W], edges [W + 1],
+    ekin [P, S, W], stress [P, S, W]}; the notebook coarsens them exactly."""
     n = res.n_recorded
     edges = log_windows(n)
     t = res.data["time"][:n]
-    out = dict(time=_list([t[a:b].mean() for a, b in zip(edges[:-1], edges[1:])]))
+    out = dict(time=_list([t[a:b].mean() for a, b in zip(edges[:-1], edges[1:])]),
+               edges=edges.tolist())
     for name in ("ekin", "stress"):
         x = np.asarray(res.data[name][:, :, :n], dtype=float)
         w = np.stack([x[..., a:b].mean(axis=-1) for a, b in zip(edges[:-1], edges[1:])], -1)
-        out[name] = _list(w.mean(axis=1))
-        if name == "ekin":
-            out["ekin_seeds"] = _list(w, 4)
+        out[name] = _list(w, 5)
     return out
+
+
+def profile_samples(res, discard, samples=3):
+    """`samples` instantaneous (one record window) profiles of the first seed per v_w,
+    evenly spaced in time after the transient: {time [K], v [P, K, bins] / v_w}."""
+    t = res.data["time"][:res.n_recorded]
+    keep = np.flatnonzero(t > discard)
+    pick = keep[np.linspace(0, keep.size - 1, samples + 2).astype(int)[1:-1]]
+    v = np.asarray(res.data["velocity_profile"][:, 0][:, pick], dtype=float)
+    return dict(time=_list(t[pick]), v=_list(v / res.param_values[:, None, None], 4))
 
 
 def block_drift(res, name, discard):
@@ -93,6 +103,26 @@ def block_drift(res, name, discard):
     return dict(first=_list(first.mean(1)), last=_list(last.mean(1)),
                 diff=_list(diff.mean(1)), diff_sem=_list(diff.std(1, ddof=1) / np.sqrt(s)
                                                          if s > 1 else np.full(len(diff), np.nan)))
+
+
+def localisation(res, discard):
+    """How far the instantaneous profiles are from straight: the rms deviation of each
+    record window's v_x(z) / v_w from the straight line through its own end bins (so
+    that wall slip doesn't count), mean over records after the transient, error over
+    seeds: `[P]` mean and sem. ~0 for a linear profile, ~0.3 for one sharp band."""
+    t = res.data["time"][:res.n_recorded]
+    keep = np.flatnonzero(t > discard)
+    prof = res.data["velocity_profile"]
+    n_bins = prof.shape[-1]
+    frac = (np.arange(n_bins) + 0.5) / n_bins
+    means, sems = [], []
+    for p, vw in enumerate(res.param_values):
+        v = np.asarray(prof[p][:, keep], dtype=float) / vw       # [S, K, B]
+        line = v[..., :1] + (v[..., -1:] - v[..., :1]) * (frac - frac[0]) / (frac[-1] - frac[0])
+        dev = np.sqrt(np.mean((v - line) ** 2, axis=-1)).mean(axis=-1)  # [S]
+        means.append(dev.mean())
+        sems.append(dev.std(ddof=1) / np.sqrt(dev.size) if dev.size > 1 else np.nan)
+    return dict(mean=_list(means), sem=_list(sems))
 
 
 def dem_summary(res, discard):
@@ -118,7 +148,9 @@ def dem_summary(res, discard):
     # Bin centres per v_w from that v_w's own gap (the bins follow the top wall).
     z = rw + (np.arange(n_bins) + 0.5)[None, :] / n_bins * (gap[:, None] - 2 * rw)
     vw = res.param_values[:, None]
-    out["profile"] = dict(z=_list(z), v=_list(prof["mean"] / vw), sem=_list(prof["sem"] / vw))
+    out["profile"] = dict(z=_list(z), v=_list(prof["mean"] / vw), sem=_list(prof["sem"] / vw),
+                          samples=profile_samples(res, discard))
+    out["localisation"] = localisation(res, discard)
     # Wall slip: the mean v_x in the bin next to each wall, against the wall's own speed
     # (bottom +v_w, top -v_w): 1 - v/v_w at the bottom, 1 + v/v_w at the top.
     v = prof["mean"] / vw
@@ -167,8 +199,10 @@ def cost(name: str) -> dict:
         with open(COSTS) as f:
             rows = [json.loads(line) for line in f if line.strip()]
     rows = [r for r in rows if r["part"] == name]
+    # The sweep's own timing is cumulative over its resumed calls: the last row's.
     return dict(wall_s=round(sum(r["wall_s"] for r in rows), 1), calls=len(rows),
-                devices=sorted({r["devices"] for r in rows}))
+                devices=sorted({r["devices"] for r in rows}),
+                timing=rows[-1]["timing"] if rows else {})
 
 
 def load() -> dict:
