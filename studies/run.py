@@ -24,6 +24,7 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 DATA = os.environ.get("JSHEAR_STUDY_DATA", os.path.join(HERE, "data"))
 COSTS = os.path.join(HERE, "costs.jsonl")
+SUMMARY = os.path.join(HERE, "summary.json")
 
 # v_w over 0.03-10, dense around the paper's n_sb maximum (0.3) and stress minimum.
 VW = [0.03, 0.1, 0.2, 0.3, 0.5, 1.0, 3.0, 10.0]
@@ -39,19 +40,20 @@ DEM = dict(seeds=4, mu=0.3, sample_every=0.1, skin=0.6, max_neighbors=12)
 
 
 def parts() -> dict:
-    """Name -> (model, sweep keyword arguments) of every run of the study."""
+    """Name -> (model, sweep keyword arguments, discarded transient) of every run of the
+    study."""
     runs = {
         # Strain 2 v_w t / H >= 1 at v_w = 0.03 after the transient: 1300 t.u. at H ~ 78.
         "dem40": ("dem", dict(DEM, vw=VW, n_grains=3200, lx=40.0, duration=DISCARD + 1300,
-                              n_blocks=60)),
+                              n_blocks=60), DISCARD),
         "dem20": ("dem", dict(DEM, vw=VW, n_grains=800, lx=20.0, duration=DISCARD + 1000,
-                              n_blocks=48)),
+                              n_blocks=48), DISCARD),
     }
     # Wall roughness: the LAMMPS reference's size, 2 seeds x 300 t.u. (100 discarded).
     for spacing in (1.05, 1.25, 1.45):
         runs[f"walls{spacing:.2f}"] = ("dem", dict(
             DEM, seeds=2, vw=[0.1, 0.3, 1.0, 3.0], n_grains=800, lx=20.0, duration=300.0,
-            n_blocks=6, wall_spacing=spacing))
+            n_blocks=6, wall_spacing=spacing), 100.0)
     # The model at the DEM's heights (one site per d): L = 78 and 40.
     delta = [0.001, 0.01, 0.03, 0.06, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9,
              1.0, 1.2]
@@ -59,7 +61,7 @@ def parts() -> dict:
         for gap in (2, 0):
             runs[f"meso{L}_gap{gap}"] = ("meso", dict(delta=delta, seeds=16, L=L,
                                                       steps=100000, burn_in=5000,
-                                                      merge_gap=gap, n_blocks=10))
+                                                      merge_gap=gap, n_blocks=10), 0.0)
     return runs
 
 
@@ -97,7 +99,7 @@ def keep_copy(path: str) -> None:
 def run_part(name: str, deadline: float) -> bool:
     """Chunks of one part until it is complete (True) or the deadline has passed."""
     import jshear
-    model, kwargs = parts()[name]
+    model, kwargs, _ = parts()[name]
     path = os.path.join(DATA, f"{name}.h5")
     restore(path)
     while time.time() < deadline:
@@ -114,8 +116,8 @@ def run_part(name: str, deadline: float) -> bool:
         with open(COSTS, "a") as f:
             f.write(json.dumps(record) + "\n")
         print(json.dumps(record), flush=True)
-        from summarise import summarise_part
-        summarise_part(name, res)
+        import summarise
+        summarise.summarise_part(name, res)
         if res.complete:
             return True
     return False
@@ -129,8 +131,8 @@ def main(argv=None) -> int:
     ap.add_argument("--list", action="store_true", help="list the parts and stop")
     args = ap.parse_args(argv)
     if args.list:
-        for name, (model, kw) in parts().items():
-            print(name, model, kw)
+        for name, (model, kw, discard) in parts().items():
+            print(name, model, kw, f"discard={discard}")
         return 0
     import jshear
     jshear.use_cpu_devices("auto")

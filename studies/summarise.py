@@ -16,9 +16,8 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from run import DATA, DISCARD, parts  # noqa: E402
+import run as study  # noqa: E402
 
-SUMMARY = os.path.join(HERE, "summary.json")
 DEM_MEANS = ("stress", "ekin", "ekin_rot", "gap", "n_sb", "inertial_number")
 MESO_MEANS = ("stress", "n_sb")
 TRANSIENT_POINTS = 300   # log-spaced windows of the seed-mean series from the start
@@ -135,7 +134,7 @@ def dem_summary(res, discard):
                                                        "n_wall", "dt", "contact_kernel")},
                t_recorded=t_rec, complete=bool(res.complete), discard=discard,
                transients=transients(res))
-    if kept < 20 * res.time_per_record:
+    if kept < 10 * res.time_per_record:
         return out  # nothing kept after the transient yet
     gap = np.asarray(res.mean("gap", discard))
     out.update(t_kept=kept, strain_kept=_list(2 * res.param_values * kept / gap),
@@ -173,30 +172,28 @@ def summarise_part(name: str, res=None) -> dict:
     """Summarise one part (its Result, or its file) into summary.json."""
     import jshear
     if res is None:
-        res = jshear.load(os.path.join(DATA, f"{name}.h5"))
-    model, kwargs = parts()[name]
+        res = jshear.load(os.path.join(study.DATA, f"{name}.h5"))
+    model, _, discard = study.parts()[name]
     if model == "dem":
-        discard = DISCARD if name.startswith("dem") else 100.0
         entry = dem_summary(res, discard)
     else:
         entry = meso_summary(res)
     entry["cost"] = cost(name)
     summary = load()
     summary[name] = entry
-    tmp = SUMMARY + ".tmp"
+    tmp = study.SUMMARY + ".tmp"
     with open(tmp, "w") as f:
         json.dump(summary, f, indent=None, separators=(",", ":"), sort_keys=True)
-    os.replace(tmp, SUMMARY)
+    os.replace(tmp, study.SUMMARY)
     return entry
 
 
 def cost(name: str) -> dict:
     """The part's measured cost so far, from studies/costs.jsonl: wall seconds summed
     over its chunks, and the member-time recorded."""
-    from run import COSTS
     rows = []
-    if os.path.exists(COSTS):
-        with open(COSTS) as f:
+    if os.path.exists(study.COSTS):
+        with open(study.COSTS) as f:
             rows = [json.loads(line) for line in f if line.strip()]
     rows = [r for r in rows if r["part"] == name]
     # The sweep's own timing is cumulative over its resumed calls: the last row's.
@@ -206,15 +203,15 @@ def cost(name: str) -> dict:
 
 
 def load() -> dict:
-    if os.path.exists(SUMMARY):
-        with open(SUMMARY) as f:
+    if os.path.exists(study.SUMMARY):
+        with open(study.SUMMARY) as f:
             return json.load(f)
     return {}
 
 
 if __name__ == "__main__":
     import jshear
-    for name in parts():
-        if os.path.exists(os.path.join(DATA, f"{name}.h5")):
+    for name in study.parts():
+        if os.path.exists(os.path.join(study.DATA, f"{name}.h5")):
             summarise_part(name)
             print("summarised", name)

@@ -1,0 +1,130 @@
+"""The paper-scale study's machinery (studies/): resumable parts, the copy that restores
+a sweep file left unreadable, the summary, the analysis, and the notebook on the
+committed summary."""
+
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import pytest
+
+STUDIES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "studies")
+sys.path.insert(0, STUDIES)
+
+import analysis  # noqa: E402
+import run as study  # noqa: E402
+import summarise  # noqa: E402
+
+import jshear  # noqa: E402
+from conftest import DEM_SCENE  # noqa: E402
+
+
+def _tiny_parts():
+    return {"dem_t": ("dem", dict(DEM_SCENE, seeds=2, vw=[0.3, 1.0], duration=3.0,
+                                  sample_every=0.1, n_blocks=3), 1.0),
+            "meso_t": ("meso", dict(delta=[0.1, 0.5], seeds=2, L=20, steps=600, burn_in=100,
+                                    n_blocks=2), 0.0)}
+
+
+@pytest.fixture
+def tiny_study(tmp_path, monkeypatch):
+    monkeypatch.setattr(study, "parts", _tiny_parts)
+    monkeypatch.setattr(study, "DATA", str(tmp_path / "data"))
+    monkeypatch.setattr(study, "COSTS", str(tmp_path / "costs.jsonl"))
+    monkeypatch.setattr(study, "SUMMARY", str(tmp_path / "summary.json"))
+    os.makedirs(study.DATA)
+    return tmp_path
+
+
+def test_parts_resume_restore_and_summarise(tiny_study):
+    path = os.path.join(study.DATA, "dem_t.h5")
+    # One chunk (the deadline passes during it), then the file is wrecked as by a process
+    # killed mid-write: the next call restores the copy taken after that chunk and goes
+    # on to the end.
+    assert not study.run_part("dem_t", time.time() + 1e-3)
+    with open(path, "r+b") as f:
+        f.write(b"\0" * 4096)
+    assert not study.readable(path)
+    assert study.run_part("dem_t", time.time() + 600)
+    assert study.run_part("meso_t", time.time() + 600)
+    whole = jshear.sweep("dem", progress=False, **_tiny_parts()["dem_t"][1])
+    resumed = jshear.load(path)
+    for name in ("stress", "ekin", "velocity_profile"):
+        np.testing.assert_array_equal(resumed.data[name], whole.data[name])
+    rows = [json.loads(line) for line in open(study.COSTS)]
+    assert [r["part"] for r in rows].count("dem_t") == 3  # one row per chunk
+    summary = summarise.load()
+    entry = summary["dem_t"]
+    assert entry["complete"] and entry["t_recorded"] == pytest.approx(whole.n_recorded * whole.time_per_record)
+    np.testing.assert_allclose(entry["means"]["stress"]["mean"],
+                               whole.mean("stress", 1.0), rtol=1e-5)
+    # Slip next to the walls from the same profile, and a ratio per v_w.
+    prof = whole.stats("velocity_profile", 1.0)["mean"]
+    np.testing.assert_allclose(entry["wall_slip"]["bottom"], 1 - prof[:, 0] / [0.3, 1.0],
+                               rtol=1e-4, atol=1e-6)
+    assert summary["meso_t"]["complete"] and len(summary["meso_t"]["avalanches"]) == 2
+    # The transients' log windows cover every record once.
+    edges = entry["transients"]["edges"]
+    assert edges[0] == 0 and edges[-1] == whole.n_recorded and np.all(np.diff(edges) > 0)
+    analysis.MESO_OF["dem_t"] = "meso_t"
+    rows = dict(analysis.claims(summary, "dem_t"))
+    assert "n_sb maximum (paper: v_w = 0.3)" in rows
+
+
+def test_log_windows_cover_the_records_once():
+    for n in (1, 7, 100, 15000):
+        edges = summarise.log_windows(n)
+        assert edges[0] == 0 and edges[-1] == n and np.all(np.diff(edges) >= 1)
+        assert len(edges) - 1 <= summarise.TRANSIENT_POINTS
+
+
+def test_coarse_transient_is_the_record_weighted_mean():
+    rng = np.random.default_rng(0)
+    n = 2000
+    x = rng.random((2, 3, n))
+    edges = summarise.log_windows(n)
+    w = np.stack([x[..., a:b].mean(-1) for a, b in zip(edges[:-1], edges[1:])], -1)
+    t = 0.1 * (np.arange(n) + 1)
+    tw = [t[a:b].mean() for a, b in zip(edges[:-1], edges[1:])]
+    entry = dict(transients=dict(edges=edges.tolist(), time=tw, ekin=w.tolist()))
+    ct, cv = analysis.coarse_transient(entry, "ekin", per_decade=1)
+    # 1 per decade: windows of t in [0.1, 1), [1, 10), [10, 100), [100, 1000).
+    for k, (lo, hi) in enumerate([(0.1, 1), (1, 10), (10, 100), (100, 1000)]):
+        sel = (t >= lo * (1 - 1e-12)) & (t < hi)
+        # A log window straddling a decade boundary goes to one side: compare loosely
+        # where that happens, exactly inside.
+        np.testing.assert_allclose(cv[..., k], x[..., sel].mean(-1), atol=0.05)
+    assert np.all(np.diff(ct) > 0)
+
+
+def test_extremum_and_slope():
+    values = np.array([1.0, 1.5, 2.5, 1.2, 0.9])
+    best, share, inner = analysis.extremum(values, np.full(5, 0.05), "max")
+    assert best == 2 and share > 0.99 and inner
+    best, share, inner = analysis.extremum(values, np.full(5, 2.0), "max")
+    assert not inner  # errors larger than the bump
+    x = np.array([1.0, 3.0, 10.0])
+    slope, err = analysis.log_slope(x, 5 * x**-0.5, 0.01 * 5 * x**-0.5)
+    assert slope == pytest.approx(-0.5) and 0 < err < 0.05
+    hist = dict(s=[1.0, 2.0, 4.0, 8.0], p=[0.5, 0.2, 0.05, 0.01], counts=[50, 30, 15, 5])
+    assert analysis.size_quantile(hist, 0.5) == 1.0
+    assert analysis.size_quantile(hist, 0.9) == 4.0
+
+
+def test_notebook_runs_on_the_committed_summary():
+    import nbformat
+    from nbclient import NotebookClient
+    path = os.path.join(STUDIES, "paper_scale.ipynb")
+    nb = nbformat.read(path, as_version=4)
+    NotebookClient(nb, timeout=300, kernel_name="python3",
+                   resources={"metadata": {"path": STUDIES}}).execute()
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    assert not [o for o in outputs if o.get("output_type") == "error"]
+    assert sum(o.get("output_type") == "display_data" for o in outputs) >= 6
+
+
+def test_summary_is_small():
+    assert os.path.getsize(os.path.join(STUDIES, "summary.json")) < 5e6
