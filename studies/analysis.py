@@ -221,9 +221,14 @@ def extremum(values, sems, kind: str, draws: int = 4000, seed: int = 0):
 
 
 def fmt(m, e, digits=3) -> str:
+    """A value and its error, both to the error's second significant digit (the value
+    alone to `digits` significant digits where there is no error)."""
     if not np.isfinite(m):
         return "n/a"
-    return f"{m:.{digits}g} ± {e:.1g}" if np.isfinite(e) else f"{m:.{digits}g}"
+    if not np.isfinite(e) or e <= 0:
+        return f"{m:.{digits}g}"
+    decimals = max(0, 1 - int(math.floor(math.log10(e))))
+    return f"{m:.{decimals}f} ± {e:.{decimals}f}"
 
 
 def log_slope(x, y, y_err):
@@ -362,3 +367,25 @@ def paper_cost(summary: dict, part: str = "dem40") -> dict | None:
     core_s = steps / rate
     return dict(rate=rate, particle_steps=steps, core_hours=core_s / 3600,
                 hours_on_2_cores=core_s / CORES / 3600, n_vw=n_vw)
+
+
+def settling(entry: dict, name: str, rel_tol: float = 0.05, n_sem: float = 3.0):
+    """When the transient is over, per v_w: the end of the last log window (10 per
+    decade) whose seed mean is off the steady mean by more than `n_sem` of its seeds'
+    standard errors plus `rel_tol` of the steady value (the walls' start-up impulse
+    included). Returns (time [P], strain [P])."""
+    t, v = coarse_transient(entry, name)
+    edges_t = np.sqrt(t[:-1] * t[1:])
+    ends = np.append(edges_t, t[-1])
+    steady = mean_sem(entry, name)[0]
+    strain = strain_of(entry, ends)
+    out_t, out_g = [], []
+    for p in range(v.shape[0]):
+        m = v[p].mean(axis=0)
+        e = v[p].std(axis=0, ddof=1) / np.sqrt(v.shape[1])
+        off = np.abs(m - steady[p]) > n_sem * e + rel_tol * abs(steady[p])
+        k = np.flatnonzero(off)
+        last = k[-1] if k.size else -1
+        out_t.append(ends[last] if last >= 0 else 0.0)
+        out_g.append(strain[p, last] if last >= 0 else 0.0)
+    return np.array(out_t), np.array(out_g)
