@@ -316,7 +316,8 @@ def claims(summary: dict, part: str) -> list:
 # -- wall roughness --------------------------------------------------------------------
 
 def roughness_table(summary: dict) -> list:
-    """(spacing, v_w, stress, E_kin/v_w^2, slip bottom, slip top) per wall spacing."""
+    """(spacing, v_w, stress, E_kin/v_w^2, n_sb, slip bottom, slip top) per wall
+    spacing."""
     rows = []
     for name in sorted(k for k in summary if k.startswith("walls")):
         e = summary[name]
@@ -325,10 +326,11 @@ def roughness_table(summary: dict) -> list:
         vw = arr(e["vw"])
         st, st_e = mean_sem(e, "stress")
         ek, ek_e = mean_sem(e, "ekin")
+        nsb, nsb_e = mean_sem(e, "n_sb")
         slip = e["wall_slip"]
         for p, v in enumerate(vw):
             rows.append((e["params"]["wall_spacing"], v, fmt(st[p], st_e[p]),
-                         fmt(ek[p] / v**2, ek_e[p] / v**2),
+                         fmt(ek[p] / v**2, ek_e[p] / v**2), fmt(nsb[p], nsb_e[p]),
                          f"{arr(slip['bottom'])[p]:.3f}", f"{arr(slip['top'])[p]:.3f}"))
     return rows
 

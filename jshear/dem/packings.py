@@ -9,7 +9,7 @@ import numpy as np
 from jax_md import dataclasses
 
 from jshear import io as jio
-from jshear.dem.config import SystemConfig, carries_friction
+from jshear.dem.config import WALL_SPACING, SystemConfig, carries_friction
 from jshear.dem.pairs import pair_capacity, pair_history
 from jshear.program import tree_from_saved
 
@@ -39,6 +39,10 @@ def states_from_saved(cfg: SystemConfig, template, saved):
     return states
 
 
+# Packing parameters added after files were written without them: {name: value then}.
+PACKING_SINCE = {"wall_spacing": WALL_SPACING}
+
+
 def adapt_friction(cfg: SystemConfig, states):
     """A packing from a sweep with (without) friction state, for one without (with):
     with mu = 0 the history and spins are irrelevant, so they start at zero."""
@@ -55,7 +59,10 @@ def adapt_friction(cfg: SystemConfig, states):
 
 
 def check_meta(path, file_meta: dict, meta: dict, file_seeds, seeds):
-    """Refuse packings prepared with other parameters, or lacking a seed asked for."""
+    """Refuse packings prepared with other parameters, or lacking a seed asked for.
+    Packing parameters added after a file was written count as their values then
+    (`PACKING_SINCE`)."""
+    file_meta = dict(PACKING_SINCE, **file_meta)
     diff = [f"{k}: file {file_meta.get(k)!r}, asked {v!r}" for k, v in meta.items()
             if file_meta.get(k) != v]
     if diff:
