@@ -95,9 +95,9 @@ def readable_log_ticks(axis):
 
 
 def clip_start_up(ax, x, lines, skip: float, label: str = "start-up peak"):
-    """Y limits from the lines' values after `x > skip` (1st to 99.9th percentile,
-    padded), so a start-up impulse does not flatten the transient; the clipped peak is
-    named in a note on the panel.
+    """Y limits from the lines' values after `x > skip` (1st to 95th percentile,
+    padded by 20 %), so a start-up impulse does not flatten the transient; the clipped
+    peak is named in a note on the panel.
 
     Args:
       x: list of `[T]` x values per line. lines: list of `[T]` y values per line.
@@ -107,8 +107,8 @@ def clip_start_up(ax, x, lines, skip: float, label: str = "start-up peak"):
     if not after:
         return
     values = np.concatenate(after)
-    lo, hi = np.percentile(values, [1.0, 99.9])
-    pad = 0.1 * (hi - lo) if hi > lo else 0.1 * max(abs(hi), 1e-12)
+    lo, hi = np.percentile(values, [1.0, 95.0])
+    pad = 0.2 * (hi - lo) if hi > lo else 0.1 * max(abs(hi), 1e-12)
     peak = max(float(np.nanmax(y)) for y in lines)
     ax.set_ylim(lo - pad, hi + pad)
     if peak > hi + pad:

@@ -267,8 +267,8 @@ def test_fig1_stress_panel_not_flattened_by_the_start_up(dem_small):
     lo, hi = stress_ax.get_ylim()
     # The limits follow the stress after the first time unit, not the start-up peak.
     span = later.max() - later.min()
-    assert hi <= later.max() + 0.15 * span + 1e-12
-    assert lo <= np.percentile(later, 1.0) and hi >= np.percentile(later, 99.9)
+    assert hi <= later.max() + 0.25 * span + 1e-12
+    assert lo <= np.percentile(later, 1.0) and hi >= np.percentile(later, 95.0)
     notes = [txt.get_text() for txt in stress_ax.texts]
     assert any("off scale" in s for s in notes) == (series.max() > hi)
     plt.close("all")
