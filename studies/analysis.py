@@ -40,11 +40,18 @@ def status_line(name: str, entry: dict) -> str:
     t = entry.get("t_recorded")
     if entry["model"] == "meso":
         return f"{name}: {'complete' if entry['complete'] else 'partial'}"
-    kept = entry.get("t_kept", 0.0)
     total = entry["params"]["duration"]
-    return (f"{name}: {t:.0f} of {total:.0f} time units recorded ({kept:.0f} after the "
-            f"{entry['discard']:.0f}-unit transient), "
+    line = (f"{name}: {t:.0f} of {total:.0f} time units recorded, "
             f"{'complete' if entry['complete'] else 'in progress'}")
+    if "discards" not in entry:
+        return line + f"; nothing yet after the {entry['discard']:.0f}-unit transient"
+    vw, d = arr(entry["vw"]), arr(entry["discards"])
+    line += "; transient discarded per v_w: " + ", ".join(
+        f"{v:g}: {x:.0f}" for v, x in zip(vw, d))
+    unsettled = [f"{v:g}" for v, ok in zip(vw, entry["settled"]) if not ok]
+    if unsettled:
+        line += f"; still settling at the end at v_w = {', '.join(unsettled)}"
+    return line
 
 
 # -- transients (Fig. 1) ---------------------------------------------------------------
@@ -194,7 +201,7 @@ def plot_profile_samples(entry: dict, ax, vw: float):
     p = int(np.argmin(np.abs(values - vw)))
     smp = entry["profile"]["samples"]
     z = arr(entry["profile"]["z"])[p]
-    for k, t in enumerate(smp["time"]):
+    for k, t in enumerate(smp["time"][p]):
         ax.plot(arr(smp["v"])[p, k], z, lw=1, label=f"t = {t:.0f}")
     ax.set_title(f"$v_w$ = {values[p]:g}", fontsize="medium")
     ax.set_xlabel(r"$v_x / v_w$")
@@ -338,19 +345,24 @@ def roughness_table(summary: dict) -> list:
 # -- cost ------------------------------------------------------------------------------
 
 def cost_rows(summary: dict) -> list:
-    """(part, wall hours, particle-steps, particle-steps per core-second) measured."""
+    """(part, wall hours, work, its unit, work per core-second overall, and in the shear
+    (DEM) or run (model) phase alone) measured: the sweep's own timing, cumulative over
+    its resumed calls."""
     rows = []
     for name, e in summary.items():
         c = e.get("cost", {})
         t = c.get("timing", {})
         if e["model"] == "dem":
             steps = t.get("prepare_particle_steps", 0) + t.get("shear_particle_steps", 0)
+            phase = t.get("shear_particle_steps", 0), t.get("shear_s", np.nan)
             unit = "particle-steps"
         else:
             steps = t.get("burn_in_site_updates", 0) + t.get("run_site_updates", 0)
+            phase = t.get("run_site_updates", 0), t.get("run_s", np.nan)
             unit = "site-updates"
         wall = t.get("total_s", c.get("wall_s", 0.0))
-        rows.append((name, wall / 3600, steps, unit, steps / max(wall * CORES, 1e-9)))
+        rows.append((name, wall / 3600, steps, unit, steps / max(wall * CORES, 1e-9),
+                     phase[0] / (phase[1] * CORES)))
     return rows
 
 

@@ -31,6 +31,9 @@ VW = [0.03, 0.1, 0.2, 0.3, 0.5, 1.0, 3.0, 10.0]
 # The discarded transient: 200 time units at every v_w (the LAMMPS reference's choice);
 # summarise.py checks it (the first recorded block after it against the rest).
 DISCARD = 200.0
+# Parts whose transient is at least DISCARD and longer where a v_w is still settling
+# (summarise.settling); the wall-roughness parts keep the LAMMPS reference's fixed 100.
+ADAPTIVE_DISCARD = ("dem40", "dem20")
 # skin 0.6: the rebuilds' cost at large v_w (measured at 800 grains, v_w = 3 and 10,
 # 2 devices: 0.3 -> 9.1e6, 0.45 -> 1.15e7, 0.6 -> 1.33e7, 0.8 -> 1.16e7, 1.0 -> 8.9e6
 # particle-steps/s; no change at v_w <= 1). The trajectory doesn't depend on the skin.

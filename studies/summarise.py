@@ -78,12 +78,13 @@ def transients(res):
 
 def profile_samples(res, discard, samples=3):
     """`samples` instantaneous (one record window) profiles of the first seed per v_w,
-    evenly spaced in time after the transient: {time [K], v [P, K, bins] / v_w}."""
+    evenly spaced in time after the transient: {time [P, K], v [P, K, bins] / v_w}."""
     t = res.data["time"][:res.n_recorded]
     keep = np.flatnonzero(t > discard)
     pick = keep[np.linspace(0, keep.size - 1, samples + 2).astype(int)[1:-1]]
     v = np.asarray(res.data["velocity_profile"][:, 0][:, pick], dtype=float)
-    return dict(time=_list(t[pick]), v=_list(v / res.param_values[:, None, None], 4))
+    return dict(time=_list(np.broadcast_to(t[pick], (v.shape[0], samples))),
+                v=_list(v / res.param_values[:, None, None], 4))
 
 
 def block_drift(res, name, discard):
@@ -93,7 +94,8 @@ def block_drift(res, name, discard):
     t = res.data["time"][:n]
     keep = np.flatnonzero(t > discard)
     if keep.size < 4:
-        return None
+        nan = [None] * len(res.param_values)
+        return dict(first=nan, last=nan, diff=nan, diff_sem=nan)
     x = np.asarray(res.data[name][:, :, keep], dtype=float)
     half = keep.size // 2
     first, last = x[..., :half].mean(-1), x[..., half:].mean(-1)
@@ -124,37 +126,104 @@ def localisation(res, discard):
     return dict(mean=_list(means), sem=_list(sems))
 
 
-def dem_summary(res, discard):
+SETTLE_BLOCK = 25.0     # time units per block of the settling test
+SETTLE_TOL = 0.05       # relative tolerance of a settled block mean
+SETTLE_REF = 0.25       # the reference: the mean over the last quarter of the records
+
+
+def settling(res, minimum: float, names=("ekin", "stress")):
+    """Each v_w's transient, from the data: blocks of SETTLE_BLOCK time units, the
+    seed-mean per block against the mean over the last SETTLE_REF of the records; the
+    transient ends where every later block is within SETTLE_TOL of that mean plus 3 of
+    its seeds' standard errors, for every one of `names`.
+
+    Returns:
+      (discard [P]: max(minimum, the transient's end), settled [P]: whether it ends
+      before the reference quarter begins, i.e. the kept part is steady).
+    """
+    n = res.n_recorded
+    t = res.data["time"][:n]
+    t_end = t[-1]
+    starts = np.arange(0.0, t_end - SETTLE_BLOCK / 2, SETTLE_BLOCK)
+    ref_start = t_end * (1 - SETTLE_REF)
+    discards, settled = [], []
+    for p in range(len(res.param_values)):
+        end = 0.0
+        for name in names:
+            x = np.asarray(res.data[name][p, :, :n], dtype=float)  # [S, T]
+            ref = x[:, t > ref_start].mean()
+            off_until = 0.0
+            for a in starts:
+                sel = (t > a) & (t <= a + SETTLE_BLOCK)
+                m = x[:, sel].mean(axis=1)
+                err = m.std(ddof=1) / np.sqrt(m.size) if m.size > 1 else 0.0
+                if abs(m.mean() - ref) > SETTLE_TOL * abs(ref) + 3 * err:
+                    off_until = a + SETTLE_BLOCK
+            end = max(end, off_until)
+        discards.append(max(minimum, end))
+        settled.append(bool(end <= ref_start))
+    return np.array(discards), np.array(settled)
+
+
+def _pick(by_discard: dict, discards) -> object:
+    """Row p of the result computed with discards[p], for nested dicts / lists whose
+    leaves are lists with the parameter axis first."""
+    first = by_discard[discards[0]]
+    if isinstance(first, dict):
+        return {k: _pick({d: v[k] for d, v in by_discard.items()}, discards) for k in first}
+    if first is None:
+        return None
+    return [by_discard[d][p] for p, d in enumerate(discards)]
+
+
+def dem_summary(res, discard, adaptive: bool = True):
+    """The summary of a DEM part. `discard` is the transient left out; with `adaptive`,
+    the least one: each v_w's own is longer where its E_kin or stress is still settling
+    (`settling`)."""
     n = res.n_recorded
     t_rec = n * res.time_per_record
-    kept = t_rec - discard
     out = dict(model="dem", vw=_list(res.param_values), seeds=len(res.seeds),
                params={k: res.params.get(k) for k in ("n_grains", "lx", "wall_spacing",
                                                        "duration", "sample_every", "mu",
                                                        "n_wall", "dt", "contact_kernel")},
                t_recorded=t_rec, complete=bool(res.complete), discard=discard,
                transients=transients(res))
-    if kept < 10 * res.time_per_record:
+    if t_rec - discard < 10 * res.time_per_record:
         return out  # nothing kept after the transient yet
-    gap = np.asarray(res.mean("gap", discard))
-    out.update(t_kept=kept, strain_kept=_list(2 * res.param_values * kept / gap),
-               means=_means(res, DEM_MEANS + ("avalanche_sizes",), discard),
-               drift={name: block_drift(res, name, discard) for name in ("stress", "ekin")},
-               avalanches=_histograms(res, discard))
-    prof = res.stats("velocity_profile", discard)
+    discards, settled = settling(res, discard)
+    if not adaptive:
+        discards = np.full(len(discards), discard)
+    # A discard that leaves too little: keep the last reference quarter at least.
+    discards = np.minimum(discards, t_rec * (1 - SETTLE_REF)).tolist()
+    kept = t_rec - np.array(discards)
+    values = sorted(set(discards))
+
+    def per_value(fn):
+        return _pick({d: fn(d) for d in values}, discards)
+
+    gap = np.array(per_value(lambda d: _list(res.mean("gap", d))), dtype=float)
+    out.update(t_kept=float(kept.min()), discards=_list(discards), settled=settled.tolist(),
+               kept=_list(kept), strain_kept=_list(2 * res.param_values * kept / gap),
+               means=per_value(lambda d: _means(res, DEM_MEANS + ("avalanche_sizes",), d)),
+               drift={name: per_value(lambda d: block_drift(res, name, d))
+                      for name in ("stress", "ekin")},
+               avalanches=per_value(lambda d: _histograms(res, d)))
+    prof = per_value(lambda d: {k: _list(v) for k, v in
+                                res.stats("velocity_profile", d).items() if k != "wall_s"})
+    mean, sem = np.array(prof["mean"], float), np.array(prof["sem"], float)
     n_bins = int(res.params["n_profile_bins"])
     rw = 0.5 * float(res.params["wall_grain_diameter"])
     # Bin centres per v_w from that v_w's own gap (the bins follow the top wall).
     z = rw + (np.arange(n_bins) + 0.5)[None, :] / n_bins * (gap[:, None] - 2 * rw)
     vw = res.param_values[:, None]
-    out["profile"] = dict(z=_list(z), v=_list(prof["mean"] / vw), sem=_list(prof["sem"] / vw),
-                          samples=profile_samples(res, discard))
-    out["localisation"] = localisation(res, discard)
+    out["profile"] = dict(z=_list(z), v=_list(mean / vw), sem=_list(sem / vw),
+                          samples=per_value(lambda d: profile_samples(res, d)))
+    out["localisation"] = per_value(lambda d: localisation(res, d))
     # Wall slip: the mean v_x in the bin next to each wall, against the wall's own speed
     # (bottom +v_w, top -v_w): 1 - v/v_w at the bottom, 1 + v/v_w at the top.
-    v = prof["mean"] / vw
+    v = mean / vw
     out["wall_slip"] = dict(bottom=_list(1 - v[:, 0]), top=_list(1 + v[:, -1]),
-                            sem=_list(prof["sem"][:, [0, -1]].max(axis=1) / vw[:, 0]))
+                            sem=_list(sem[:, [0, -1]].max(axis=1) / vw[:, 0]))
     return out
 
 
@@ -175,7 +244,7 @@ def summarise_part(name: str, res=None) -> dict:
         res = jshear.load(os.path.join(study.DATA, f"{name}.h5"))
     model, _, discard = study.parts()[name]
     if model == "dem":
-        entry = dem_summary(res, discard)
+        entry = dem_summary(res, discard, adaptive=name in study.ADAPTIVE_DISCARD)
     else:
         entry = meso_summary(res)
     entry["cost"] = cost(name)
