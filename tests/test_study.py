@@ -128,3 +128,20 @@ def test_notebook_runs_on_the_committed_summary():
 
 def test_summary_is_small():
     assert os.path.getsize(os.path.join(STUDIES, "summary.json")) < 5e6
+
+
+def test_settling_finds_each_transient_and_flags_a_drift():
+    from types import SimpleNamespace
+    rng = np.random.default_rng(1)
+    t = 0.1 * np.arange(1, 10001)                              # 1000 time units
+    steady = np.ones((4, t.size))
+    approach = 1 + 2 * np.exp(-t / 100.0)                      # within 5 % after ~370
+    drift = 1 + t / 1000.0                                      # never settles
+    noise = 0.01 * rng.standard_normal((3, 4, t.size))
+    ekin = np.stack([approach * steady, steady, drift * steady]) + noise
+    res = SimpleNamespace(data=dict(time=t, ekin=ekin, stress=np.ones_like(ekin)),
+                          n_recorded=t.size, param_values=np.array([0.1, 1.0, 10.0]))
+    discards, settled = summarise.settling(res, 200.0)
+    assert 325 <= discards[0] <= 425 and settled[0]
+    assert discards[1] == 200.0 and settled[1]
+    assert not settled[2]
