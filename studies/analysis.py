@@ -87,12 +87,16 @@ def strain_of(entry: dict, time: np.ndarray) -> np.ndarray:
     return 2 * vw[:, None] * time[None, :] / gap[:, None]
 
 
-def overshoot(entry: dict, name: str, strain_range=(0.01, 0.5), start_up: float = 1.0):
-    """The transient's peak against the steady level, per v_w: the largest seed-mean
-    value over log windows (10 per decade) in `strain_range` (and after `start_up` time
-    units, past the walls' start-up impulse), divided by the steady mean. Its error is
-    the seeds' scatter of the same ratio (each seed at the seed-mean peak's window).
-    A ratio above 1 by several errors is a non-monotonic transient (an overshoot).
+def overshoot(entry: dict, name: str, strain_range=(0.01, 0.5), start_up: float = 1.0,
+              kind: str = "max"):
+    """The transient's extreme against the steady level, per v_w: the largest
+    (kind="max") or smallest ("min") seed-mean value over log windows (10 per decade) in
+    `strain_range` (and after `start_up` time units, past the walls' start-up impulse),
+    divided by the steady mean. Its error is the seeds' scatter of the same ratio (each
+    seed at the seed-mean extreme's window). E_kin starts from rest, below its steady
+    level: a peak above 1 by several errors is an overshoot. The stress starts above
+    (the start-up): a low below 1 by several errors is an undershoot. Either way the
+    transient is non-monotonic.
 
     Returns:
       (ratio [P], sem [P]).
@@ -107,7 +111,8 @@ def overshoot(entry: dict, name: str, strain_range=(0.01, 0.5), start_up: float 
             ratio.append(np.nan), sem.append(np.nan)
             continue
         seed_mean = v[p].mean(axis=0)
-        k = np.flatnonzero(ok)[np.argmax(seed_mean[ok])]
+        pick = np.argmax if kind == "max" else np.argmin
+        k = np.flatnonzero(ok)[pick(seed_mean[ok])]
         per_seed = v[p, :, k] / steady[p]
         ratio.append(seed_mean[k] / steady[p])
         sem.append(per_seed.std(ddof=1) / np.sqrt(per_seed.size))
@@ -256,11 +261,16 @@ def claims(summary: dict, part: str) -> list:
         return [("(no steady data yet)", status_line(part, e) if e else "not run")]
     vw = arr(e["vw"])
     rows = []
-    # 1. The E_kin transient is non-monotonic below v_w ~ 0.3, simple relaxation above.
-    for name in ("ekin", "stress"):
-        r, s = overshoot(e, name)
-        rows.append((f"{name} transient: peak / steady level (strain 0.01-0.5)",
-                     ", ".join(f"{v:g}: {fmt(a, b)}" for v, a, b in zip(vw, r, s))))
+    # 1. The transients are non-monotonic below v_w ~ 0.3, simple relaxation above.
+    for name, kind, what, rng in (("ekin", "max", "peak", (0.01, 0.5)),
+                                  ("stress", "min", "low", (0.001, 1.0))):
+        r, s = overshoot(e, name, rng, kind=kind)
+        sign = 1 if kind == "max" else -1
+        non_mono = [f"{v:g}" for v, a, b in zip(vw, r, s) if sign * (a - 1) > 3 * b]
+        rows.append((f"{name} transient: {what} / steady level (strain {rng[0]:g}-{rng[1]:g}"
+                     f"; non-monotonic where {'above' if kind == 'max' else 'below'} 1)",
+                     ", ".join(f"{v:g}: {fmt(a, b)}" for v, a, b in zip(vw, r, s))
+                     + f"; by > 3 errors at v_w = {', '.join(non_mono) or 'none'}"))
     # 2. Multiple simultaneous bands at intermediate v_w.
     n_sb, n_sb_e = mean_sem(e, "n_sb")
     k = int(np.nanargmax(n_sb))
