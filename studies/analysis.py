@@ -300,10 +300,12 @@ def claims(summary: dict, part: str) -> list:
                      + ", ".join(f"{v:g}: {fmt(a, b)}" for v, a, b in
                                  zip(vw[top], ratio[top], ratio_e[top]))))
     # 5. A P(s) power law whose cutoff moves in as v_w grows.
-    q90 = [size_quantile(h, 0.9) for h in e["avalanches"]]
+    q90 = [h["q90"] if h.get("q90") is not None else size_quantile(h, 0.9)
+           for h in e["avalanches"]]
     slopes = [power_law_slope(h) for h in e["avalanches"]]
-    rows.append(("P(s): 90 % size (time units) per v_w (cutoff moving in)",
-                 ", ".join(f"{v:g}: {q:.3g}" for v, q in zip(vw, q90))))
+    rows.append(("P(s): 90 % size (time units) per v_w (cutoff moving in); avalanches",
+                 ", ".join(f"{v:g}: {q:.3g}" for v, q in zip(vw, q90)) + "; "
+                 + ", ".join(f"{h['n']}" for h in e["avalanches"])))
     rows.append(("P(s): 90 % size in strain units, 2 v_w s / gap",
                  ", ".join(f"{v:g}: {q * 2 * v / g:.3g}" for v, q, g in
                            zip(vw, q90, mean_sem(e, "gap")[0]))))

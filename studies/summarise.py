@@ -32,6 +32,10 @@ def _list(a, digits=6):
     return json.loads(json.dumps(out.tolist()).replace("NaN", "null"))
 
 
+def _opt(v):
+    return None if v is None else float(f"{float(v):.6g}")
+
+
 def _means(res, names, discard):
     out = {}
     for name in names:
@@ -48,8 +52,11 @@ def _histograms(res, discard):
     for sizes in res.avalanche_sizes(discard=discard):
         centers, density, counts = observables.log_binned_pdf(
             sizes, bins_per_decade=BINS_PER_DECADE)
+        q = np.quantile(sizes, [0.5, 0.9, 0.99]) if sizes.size else [None] * 3
         hists.append(dict(s=_list(centers), p=_list(density), counts=counts.tolist(),
-                          n=int(sizes.size), mean=float(sizes.mean()) if sizes.size else None))
+                          n=int(sizes.size), mean=float(sizes.mean()) if sizes.size else None,
+                          q50=_opt(q[0]), q90=_opt(q[1]), q99=_opt(q[2]),
+                          max=_opt(sizes.max()) if sizes.size else None))
     return hists
 
 
@@ -126,42 +133,49 @@ def localisation(res, discard):
     return dict(mean=_list(means), sem=_list(sems))
 
 
-SETTLE_BLOCK = 25.0     # time units per block of the settling test
-SETTLE_TOL = 0.05       # relative tolerance of a settled block mean
-SETTLE_REF = 0.25       # the reference: the mean over the last quarter of the records
+SETTLE_BLOCK = 5.0      # time units per batch of the truncation rule
+
+
+def mser(x) -> int:
+    """The MSER truncation point of a series (White 1997, "An effective truncation
+    heuristic for bias reduction in simulation output"): the d that minimises the
+    standard error of the mean of x[d:], sum((x[d:] - mean)^2) / (n - d)^2, over the
+    first half of x. Trends and a start-up both raise it; steady noise does not."""
+    x = np.asarray(x, dtype=float)
+    n = x.size
+    best, best_d = np.inf, 0
+    for d in range(n // 2 + 1):
+        tail = x[d:]
+        value = np.sum((tail - tail.mean()) ** 2) / (n - d) ** 2
+        if value < best:
+            best, best_d = value, d
+    return best_d
 
 
 def settling(res, minimum: float, names=("ekin", "stress")):
-    """Each v_w's transient, from the data: blocks of SETTLE_BLOCK time units, the
-    seed-mean per block against the mean over the last SETTLE_REF of the records; the
-    transient ends where every later block is within SETTLE_TOL of that mean plus 3 of
-    its seeds' standard errors, for every one of `names`.
+    """Each v_w's transient, from the data: the MSER truncation point (`mser`) of the
+    seed-mean series in batches of SETTLE_BLOCK time units, the later of E_kin's and the
+    stress's.
 
     Returns:
-      (discard [P]: max(minimum, the transient's end), settled [P]: whether it ends
-      before the reference quarter begins, i.e. the kept part is steady).
+      (discard [P]: max(minimum, the truncation point), settled [P]: whether the point
+      lies inside the first half, short of MSER's limit; at the limit the series is
+      still changing at the end and the kept part is not steady).
     """
     n = res.n_recorded
     t = res.data["time"][:n]
-    t_end = t[-1]
-    starts = np.arange(0.0, t_end - SETTLE_BLOCK / 2, SETTLE_BLOCK)
-    ref_start = t_end * (1 - SETTLE_REF)
+    starts = np.arange(0.0, t[-1] - SETTLE_BLOCK / 2, SETTLE_BLOCK)
     discards, settled = [], []
     for p in range(len(res.param_values)):
-        end = 0.0
+        end, ok = 0.0, True
         for name in names:
-            x = np.asarray(res.data[name][p, :, :n], dtype=float)  # [S, T]
-            ref = x[:, t > ref_start].mean()
-            off_until = 0.0
-            for a in starts:
-                sel = (t > a) & (t <= a + SETTLE_BLOCK)
-                m = x[:, sel].mean(axis=1)
-                err = m.std(ddof=1) / np.sqrt(m.size) if m.size > 1 else 0.0
-                if abs(m.mean() - ref) > SETTLE_TOL * abs(ref) + 3 * err:
-                    off_until = a + SETTLE_BLOCK
-            end = max(end, off_until)
+            x = np.asarray(res.data[name][p, :, :n], dtype=float).mean(axis=0)  # [T]
+            batches = [x[(t > a) & (t <= a + SETTLE_BLOCK)].mean() for a in starts]
+            d = mser(batches)
+            ok = ok and d < len(batches) // 2 - 1
+            end = max(end, d * SETTLE_BLOCK)
         discards.append(max(minimum, end))
-        settled.append(bool(end <= ref_start))
+        settled.append(bool(ok))
     return np.array(discards), np.array(settled)
 
 
@@ -193,8 +207,7 @@ def dem_summary(res, discard, adaptive: bool = True):
     discards, settled = settling(res, discard)
     if not adaptive:
         discards = np.full(len(discards), discard)
-    # A discard that leaves too little: keep the last reference quarter at least.
-    discards = np.minimum(discards, t_rec * (1 - SETTLE_REF)).tolist()
+    discards = np.minimum(discards, 0.5 * t_rec).tolist()  # MSER's limit
     kept = t_rec - np.array(discards)
     values = sorted(set(discards))
 
@@ -278,9 +291,24 @@ def load() -> dict:
     return {}
 
 
-if __name__ == "__main__":
+def main():
+    """Summarise every part found in the data folder; a file held open by a running
+    study (HDF5 locks it) is read from the copy taken after its last chunk."""
     import jshear
     for name in study.parts():
-        if os.path.exists(os.path.join(study.DATA, f"{name}.h5")):
-            summarise_part(name)
-            print("summarised", name)
+        path = os.path.join(study.DATA, f"{name}.h5")
+        for source in (path, path + ".bak"):
+            if not os.path.exists(source):
+                continue
+            try:
+                res = jshear.load(source)
+            except (OSError, ValueError) as err:
+                print(f"{source}: {err}")
+                continue
+            summarise_part(name, res)
+            print("summarised", name, "from", os.path.basename(source))
+            break
+
+
+if __name__ == "__main__":
+    main()

@@ -137,11 +137,11 @@ def test_settling_finds_each_transient_and_flags_a_drift():
     steady = np.ones((4, t.size))
     approach = 1 + 2 * np.exp(-t / 100.0)                      # within 5 % after ~370
     drift = 1 + t / 1000.0                                      # never settles
-    noise = 0.01 * rng.standard_normal((3, 4, t.size))
+    noise = 0.5 * rng.standard_normal((3, 4, t.size))  # block means ~0.03 (4 seeds)
     ekin = np.stack([approach * steady, steady, drift * steady]) + noise
     res = SimpleNamespace(data=dict(time=t, ekin=ekin, stress=np.ones_like(ekin)),
                           n_recorded=t.size, param_values=np.array([0.1, 1.0, 10.0]))
     discards, settled = summarise.settling(res, 200.0)
-    assert 325 <= discards[0] <= 425 and settled[0]
+    assert 250 <= discards[0] <= 475 and settled[0]  # 2 e^(-t/100) ~ the noise
     assert discards[1] == 200.0 and settled[1]
     assert not settled[2]
