@@ -134,6 +134,7 @@ def localisation(res, discard):
 
 
 SETTLE_BLOCK = 5.0      # time units per batch of the truncation rule
+MIN_KEPT = 50.0         # time units after the least transient before steady values
 
 
 def mser(x) -> int:
@@ -202,12 +203,13 @@ def dem_summary(res, discard, adaptive: bool = True):
                                                        "n_wall", "dt", "contact_kernel")},
                t_recorded=t_rec, complete=bool(res.complete), discard=discard,
                transients=transients(res))
-    if t_rec - discard < 10 * res.time_per_record:
-        return out  # nothing kept after the transient yet
+    if t_rec - discard < MIN_KEPT:
+        return out  # too little after the transient yet for steady values
     discards, settled = settling(res, discard)
     if not adaptive:
         discards = np.full(len(discards), discard)
-    discards = np.minimum(discards, 0.5 * t_rec).tolist()  # MSER's limit
+    # MSER's limit (half the run) caps its point, never the least transient.
+    discards = np.maximum(np.minimum(discards, 0.5 * t_rec), discard).tolist()
     kept = t_rec - np.array(discards)
     values = sorted(set(discards))
 

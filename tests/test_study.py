@@ -35,6 +35,7 @@ def tiny_study(tmp_path, monkeypatch):
     monkeypatch.setattr(study, "DATA", str(tmp_path / "data"))
     monkeypatch.setattr(study, "COSTS", str(tmp_path / "costs.jsonl"))
     monkeypatch.setattr(study, "SUMMARY", str(tmp_path / "summary.json"))
+    monkeypatch.setattr(summarise, "MIN_KEPT", 1.0)  # the tiny parts keep 2 time units
     os.makedirs(study.DATA)
     return tmp_path
 
