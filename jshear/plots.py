@@ -94,15 +94,15 @@ def readable_log_ticks(axis):
     axis.set_minor_formatter(ticker.NullFormatter())
 
 
-def clip_start_up(ax, x, lines, skip: float, label: str = "start-up peak"):
-    """Y limits from the lines' values after `x > skip` (1st to 95th percentile,
+def clip_start_up(ax, time, lines, skip: float, label: str = "start-up peak"):
+    """Y limits from the lines' values after `time > skip` (1st to 95th percentile,
     padded by 20 %), so a start-up impulse does not flatten the transient; the clipped
     peak is named in a note on the panel.
 
     Args:
-      x: list of `[T]` x values per line. lines: list of `[T]` y values per line.
+      time: `[T]` times of the lines' points. lines: list of `[T]` y values.
     """
-    after = [y[xi > skip] for xi, y in zip(x, lines)]
+    after = [y[time > skip] for y in lines]
     after = [a[np.isfinite(a)] for a in after if a.size]
     if not after:
         return
@@ -161,7 +161,7 @@ def transients(source, *, axes=None, names=("ekin", "stress"), against: str = "s
             ax.plot(x_all[p, :n], y, lw=1, label=_param_label(res, p))
             lines.append(y)
         if name == "stress" and start_up > 0:
-            clip_start_up(ax, [t] * len(lines), lines, start_up)
+            clip_start_up(ax, t, lines, start_up)
         ax.set_xlabel(r"shear strain $\gamma$" if against == "strain" else "t")
         ax.set_ylabel(ylabels.get(name, name))
         if name == "ekin":

@@ -77,13 +77,14 @@ def coarse_transient(entry: dict, name: str, per_decade: int = 10):
 
 def strain_of(entry: dict, time: np.ndarray) -> np.ndarray:
     """Shear strain 2 v_w t / gap `[P, K]` (gap: the steady mean, else the estimate)."""
+    from jshear.dem.config import PACKED_FRACTION, grain_area
     vw = arr(entry["vw"])
     if "means" in entry:
         gap = mean_sem(entry, "gap")[0]
-    else:
+    else:  # the model's own estimate of the packing's height, plus the walls' grains
         p = entry["params"]
-        gap = np.full(vw.shape, p["n_grains"] * math.pi / 4 * (1 + 0.2**2 / 3)
-                      / (p["lx"] * 0.82) + 1.4)
+        height = grain_area(p["n_grains"], p["polydispersity"]) / (p["lx"] * PACKED_FRACTION)
+        gap = np.full(vw.shape, height + p["wall_grain_diameter"])
     return 2 * vw[:, None] * time[None, :] / gap[:, None]
 
 
@@ -139,7 +140,7 @@ def plot_transients(entry: dict, axes, title: str = ""):
             ax.set_ylabel(r"$E_{kin}$")
         else:
             ax.set_ylabel(r"$\sigma_{xz}/\sigma_{zz}$")
-            clip_start_up(ax, [t] * len(lines), lines, 1.0)
+            clip_start_up(ax, t, lines, 1.0)
         ax.set_title(f"{title}: {'E_kin' if name == 'ekin' else 'stress'}", fontsize="medium")
     axes[0].legend(fontsize="x-small", ncol=2)
 

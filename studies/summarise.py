@@ -199,6 +199,7 @@ def dem_summary(res, discard, adaptive: bool = True):
     t_rec = n * res.time_per_record
     out = dict(model="dem", vw=_list(res.param_values), seeds=len(res.seeds),
                params={k: res.params.get(k) for k in ("n_grains", "lx", "wall_spacing",
+                                                       "polydispersity", "wall_grain_diameter",
                                                        "duration", "sample_every", "mu",
                                                        "n_wall", "dt", "contact_kernel")},
                t_recorded=t_rec, complete=bool(res.complete), discard=discard,
