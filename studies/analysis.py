@@ -13,7 +13,8 @@ import os
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-SUMMARY = os.path.join(HERE, "summary.json")
+# The notebook reads this one (another with JSHEAR_STUDY_SUMMARY, as the tests do).
+SUMMARY = os.environ.get("JSHEAR_STUDY_SUMMARY", os.path.join(HERE, "summary.json"))
 SIZES = {"dem40": "lx = 40 (3200 grains)", "dem20": "lx = 20 (800 grains)"}
 MESO_OF = {"dem40": "meso78", "dem20": "meso40"}
 CORES = 2
@@ -51,7 +52,18 @@ def status_line(name: str, entry: dict) -> str:
     unsettled = [f"{v:g}" for v, ok in zip(vw, entry["settled"]) if not ok]
     if unsettled:
         line += f"; still settling at the end at v_w = {', '.join(unsettled)}"
+    if entry.get("units_done", 0) < entry.get("units", 0):
+        line += (f"; run one v_w at a time: {entry['units_done']} of {entry['units']} v_w "
+                 "finished, the others not yet run")
     return line
+
+
+def rows_of(entry: dict, values, key: str = "vw") -> list:
+    """The rows of an entry at the given parameter values, those it holds (a part run
+    one v_w at a time holds only its finished ones)."""
+    have = arr(entry[key])
+    return [int(np.flatnonzero(np.isclose(have, v))[0]) for v in values
+            if np.isclose(have, v).any()]
 
 
 # -- transients (Fig. 1) ---------------------------------------------------------------
@@ -389,11 +401,13 @@ def paper_cost(summary: dict, part: str = "dem40") -> dict | None:
     if not t.get("shear_s"):
         return None
     rate = t["shear_particle_steps"] / (t["shear_s"] * CORES)
-    n_vw = len(e["vw"])
+    # A part run one v_w at a time: the rate of its finished v_w, for all of them.
+    n_vw = e.get("units", len(e["vw"]))
     steps = PAPER_SEEDS * n_vw * PAPER_TIME / e["params"]["dt"] * e["params"]["n_grains"]
     core_s = steps / rate
     return dict(rate=rate, particle_steps=steps, core_hours=core_s / 3600,
-                hours_on_2_cores=core_s / CORES / 3600, n_vw=n_vw)
+                hours_on_2_cores=core_s / CORES / 3600, n_vw=n_vw,
+                rate_from_vw=[float(v) for v in e["vw"]])
 
 
 def settling(entry: dict, name: str, rel_tol: float = 0.05, n_sem: float = 3.0):

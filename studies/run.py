@@ -25,6 +25,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 DATA = os.environ.get("JSHEAR_STUDY_DATA", os.path.join(HERE, "data"))
 COSTS = os.path.join(HERE, "costs.jsonl")
 SUMMARY = os.path.join(HERE, "summary.json")
+UNITS = os.path.join(HERE, "units.json")   # the split parts' units' summaries
 
 # v_w over 0.03-10, dense around the paper's n_sb maximum (0.3) and stress minimum.
 VW = [0.03, 0.1, 0.2, 0.3, 0.5, 1.0, 3.0, 10.0]
@@ -40,6 +41,15 @@ ADAPTIVE_DISCARD = ("dem40", "dem20")
 # One member at a time (the CPU default): 1.6-1.8e7 against 1.4e7 for vmapped pairs at
 # 3200 grains.
 DEM = dict(seeds=4, mu=0.3, sample_every=0.1, skin=0.6, max_neighbors=12)
+# A part longer than a sitting runs as one sweep per v_w (a "unit", all its seeds), since
+# only git carries anything from one sitting to the next and its sweep files are too big
+# for git (327 MB at lx = 40): a sitting finishes whole units (lx = 40: ~35 min each at
+# v_w <= 1, ~100 at 3 and 10 on 2 cores), keeps their summaries in git (units.json) and
+# summarise.py joins the finished ones into the part's entry. Each member is the one the
+# whole sweep would run (its key is the seed's; its packing the seed's), so the joined
+# entry is the whole sweep's. The units share packings prepared once per sitting
+# ("<part>/packings": the part's packings and one record of shear).
+SPLIT = ("dem40",)
 
 
 def parts() -> dict:
@@ -65,14 +75,53 @@ def parts() -> dict:
             runs[f"meso{L}_gap{gap}"] = ("meso", dict(delta=delta, seeds=16, L=L,
                                                       steps=100000, burn_in=5000,
                                                       merge_gap=gap, n_blocks=10), 0.0)
+    return with_units(runs)
+
+
+def with_units(runs: dict) -> dict:
+    """`runs` and, for each part named in SPLIT, its shared packings and its v_w units."""
+    runs = dict(runs)
+    for name in SPLIT:
+        if name not in runs:
+            continue
+        model, kw, discard = runs[name]
+        runs[f"{name}/packings"] = (model, dict(kw, vw=kw["vw"][:1], duration=kw["sample_every"],
+                                                n_blocks=1), discard)
+        for v in kw["vw"]:
+            runs[unit_name(name, v)] = (model, dict(kw, vw=[v], packings=path_of(f"{name}/packings")),
+                                        discard)
     return runs
 
 
+def unit_name(part: str, vw: float) -> str:
+    return f"{part}/vw{vw:g}"
+
+
+def part_of(name: str) -> str | None:
+    """The split part a unit (or the part's packings) belongs to; None for a part."""
+    part = name.split("/")[0]
+    return part if "/" in name and part in SPLIT else None
+
+
+def units(part: str) -> list:
+    """The v_w units of a split part, in v_w order."""
+    return [unit_name(part, v) for v in parts()[part][1]["vw"]] if part in SPLIT else []
+
+
+def path_of(name: str) -> str:
+    """The sweep file of a part or unit."""
+    return os.path.join(DATA, name.replace("/", "_") + ".h5")
+
+
 def groups() -> dict:
-    """Names on the command line that stand for several parts."""
+    """Names on the command line that stand for several parts: a split part stands for
+    its packings and its units."""
     names = list(parts())
-    return {"walls": [n for n in names if n.startswith("walls")],
-            "meso": [n for n in names if n.startswith("meso")]}
+    out = {"walls": [n for n in names if n.startswith("walls")],
+           "meso": [n for n in names if n.startswith("meso")]}
+    for name in SPLIT:
+        out[name] = [f"{name}/packings"] + units(name)
+    return out
 
 
 def readable(path: str) -> bool:
@@ -82,6 +131,14 @@ def readable(path: str) -> bool:
             return True
     except OSError:
         return False
+
+
+def finished(path: str) -> bool:
+    import h5py
+    if not (os.path.exists(path) and readable(path)):
+        return False
+    with h5py.File(path, "r") as f:
+        return bool(f.attrs.get("complete", False))
 
 
 def restore(path: str) -> None:
@@ -103,8 +160,10 @@ def run_part(name: str, deadline: float) -> bool:
     """Chunks of one part until it is complete (True) or the deadline has passed."""
     import jshear
     model, kwargs, _ = parts()[name]
-    path = os.path.join(DATA, f"{name}.h5")
+    path = path_of(name)
     restore(path)
+    if name.endswith("/packings") and finished(path):
+        return True
     while time.time() < deadline:
         start = time.time()
         res = jshear.sweep(model, out=path, max_chunks=1, progress=False, **kwargs)
@@ -119,11 +178,27 @@ def run_part(name: str, deadline: float) -> bool:
         with open(COSTS, "a") as f:
             f.write(json.dumps(record) + "\n")
         print(json.dumps(record), flush=True)
-        import summarise
-        summarise.summarise_part(name, res)
+        if not name.endswith("/packings") and (res.complete or "/" not in name
+                                               or time.time() >= deadline):
+            summarise_part(name, res)
         if res.complete:
             return True
     return False
+
+
+def summarise_part(name, res) -> None:
+    """The summary after a chunk. summarise.py is read again when its file has changed
+    since, so that it can be mended while a study runs; an error in it is reported
+    without stopping the runs."""
+    import importlib
+    import traceback
+    try:
+        import summarise
+        if os.path.getmtime(summarise.__file__) != summarise.MTIME:
+            summarise = importlib.reload(summarise)
+        summarise.summarise_part(name, res)
+    except Exception:  # noqa: BLE001 - the runs go on; the summary can be redone
+        traceback.print_exc()
 
 
 def main(argv=None) -> int:

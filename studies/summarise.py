@@ -15,6 +15,7 @@ import sys
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+MTIME = os.path.getmtime(__file__)   # run.py reads this module again when it changes
 sys.path.insert(0, HERE)
 import run as study  # noqa: E402
 
@@ -254,44 +255,109 @@ def meso_summary(res):
 
 
 def summarise_part(name: str, res=None) -> dict:
-    """Summarise one part (its Result, or its file) into summary.json."""
+    """Summarise one part (its Result, or its file) into summary.json. A unit of a split
+    part goes into units.json, and the part's entry in summary.json is rejoined from its
+    finished units (`join`)."""
     import jshear
     if res is None:
-        res = jshear.load(os.path.join(study.DATA, f"{name}.h5"))
+        res = jshear.load(study.path_of(name))
     model, _, discard = study.parts()[name]
+    part = study.part_of(name)
     if model == "dem":
-        entry = dem_summary(res, discard, adaptive=name in study.ADAPTIVE_DISCARD)
+        entry = dem_summary(res, discard, adaptive=(part or name) in study.ADAPTIVE_DISCARD)
     else:
         entry = meso_summary(res)
     entry["cost"] = cost(name)
+    if part is not None:
+        units = load(study.UNITS)
+        units[name] = entry
+        save(study.UNITS, units)
+        joined = join(part, units)
+        if joined is None:
+            return entry
+        name, entry = part, joined
     summary = load()
     summary[name] = entry
-    tmp = study.SUMMARY + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(summary, f, indent=None, separators=(",", ":"), sort_keys=True)
-    os.replace(tmp, study.SUMMARY)
+    save(study.SUMMARY, summary)
+    return entry
+
+
+# Entries' keys whose leaves all have the v_w axis first; transients' ekin and stress too.
+ROW_KEYS = ("vw", "discards", "settled", "kept", "strain_kept", "means", "drift",
+            "avalanches", "profile", "localisation", "wall_slip")
+
+
+def _concat(rows: list):
+    """Nested dicts of lists joined along their first axis."""
+    if isinstance(rows[0], dict):
+        return {k: _concat([r[k] for r in rows]) for k in rows[0]}
+    return [x for r in rows for x in r]
+
+
+def join(part: str, units: dict) -> dict | None:
+    """A split part's entry from its finished units (v_w in order), as the whole sweep's
+    would be: every v_w row is computed from that v_w's members alone. None while no
+    unit is finished. `units_done` names the v_w rows it holds; `complete` is whether
+    they are all there."""
+    done = [units[u] for u in study.units(part) if u in units and units[u]["complete"]]
+    if not done:
+        return None
+    entry = {k: v for k, v in done[0].items() if k not in ROW_KEYS}
+    entry.update({k: _concat([u[k] for u in done]) for k in ROW_KEYS if k in done[0]})
+    tr = done[0]["transients"]
+    entry["transients"] = dict(tr, **{k: _concat([u["transients"][k] for u in done])
+                                      for k in ("ekin", "stress")})
+    if "t_kept" in entry:
+        entry["t_kept"] = min(u["t_kept"] for u in done)
+    entry["complete"] = len(done) == len(study.units(part))
+    entry["units_done"] = len(done)
+    entry["units"] = len(study.units(part))
+    entry["cost"] = cost(part)
     return entry
 
 
 def cost(name: str) -> dict:
-    """The part's measured cost so far, from studies/costs.jsonl: wall seconds summed
-    over its chunks, and the member-time recorded."""
+    """The measured cost so far, from studies/costs.jsonl: wall seconds summed over the
+    chunks, and the sweep's own timing (cumulative over its resumed calls: its last row).
+    A split part's timing is its packings' and its finished units' summed: the one
+    sweep's; its wall_s counts every chunk run, units restarted in a later sitting
+    included."""
     rows = []
     if os.path.exists(study.COSTS):
         with open(study.COSTS) as f:
             rows = [json.loads(line) for line in f if line.strip()]
-    rows = [r for r in rows if r["part"] == name]
-    # The sweep's own timing is cumulative over its resumed calls: the last row's.
-    return dict(wall_s=round(sum(r["wall_s"] for r in rows), 1), calls=len(rows),
-                devices=sorted({r["devices"] for r in rows}),
-                timing=rows[-1]["timing"] if rows else {})
+    if name in study.SPLIT:
+        own = [r for r in rows if study.part_of(r["part"]) == name]
+        last = {}
+        for r in own:
+            last[r["part"]] = r
+        sweeps = [last[u] for u in [f"{name}/packings"] + study.units(name)
+                  if u in last and (u.endswith("/packings") or last[u]["complete"])]
+        timing = {}
+        for r in sweeps:
+            for k, v in r["timing"].items():
+                timing[k] = round(timing.get(k, 0.0) + v, 3)
+    else:
+        own = [r for r in rows if r["part"] == name]
+        timing = own[-1]["timing"] if own else {}
+    return dict(wall_s=round(sum(r["wall_s"] for r in own), 1), calls=len(own),
+                devices=sorted({r["devices"] for r in own}), timing=timing)
 
 
-def load() -> dict:
-    if os.path.exists(study.SUMMARY):
-        with open(study.SUMMARY) as f:
+def load(path=None) -> dict:
+    """summary.json (or another of the study's JSON files) as a dict; {} if absent."""
+    path = study.SUMMARY if path is None else path
+    if os.path.exists(path):
+        with open(path) as f:
             return json.load(f)
     return {}
+
+
+def save(path, data: dict) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=None, separators=(",", ":"), sort_keys=True)
+    os.replace(tmp, path)
 
 
 def main():
@@ -299,7 +365,9 @@ def main():
     study (HDF5 locks it) is read from the copy taken after its last chunk."""
     import jshear
     for name in study.parts():
-        path = os.path.join(study.DATA, f"{name}.h5")
+        if name.endswith("/packings"):
+            continue
+        path = study.path_of(name)
         for source in (path, path + ".bak"):
             if not os.path.exists(source):
                 continue

@@ -35,6 +35,7 @@ def tiny_study(tmp_path, monkeypatch):
     monkeypatch.setattr(study, "DATA", str(tmp_path / "data"))
     monkeypatch.setattr(study, "COSTS", str(tmp_path / "costs.jsonl"))
     monkeypatch.setattr(study, "SUMMARY", str(tmp_path / "summary.json"))
+    monkeypatch.setattr(study, "UNITS", str(tmp_path / "units.json"))
     monkeypatch.setattr(summarise, "MIN_KEPT", 1.0)  # the tiny parts keep 2 time units
     os.makedirs(study.DATA)
     return tmp_path
@@ -73,6 +74,37 @@ def test_parts_resume_restore_and_summarise(tiny_study):
     analysis.MESO_OF["dem_t"] = "meso_t"
     rows = dict(analysis.claims(summary, "dem_t"))
     assert "n_sb maximum (paper: v_w = 0.3)" in rows
+
+
+def test_a_split_part_joins_into_the_whole_sweeps_summary(tiny_study, monkeypatch):
+    # dem_t run as its packings and one sweep per v_w, joined: the summary of the one
+    # sweep of both v_w from those packings, row for row, and costs from its units.
+    monkeypatch.setattr(study, "SPLIT", ("dem_t",))
+    monkeypatch.setattr(study, "parts", lambda: study.with_units(_tiny_parts()))
+    names = study.groups()["dem_t"]
+    assert names == ["dem_t/packings", "dem_t/vw0.3", "dem_t/vw1"]
+    for name in names[:2]:
+        assert study.run_part(name, time.time() + 600)
+    half = summarise.load()["dem_t"]
+    assert half["vw"] == [0.3] and not half["complete"] and half["units_done"] == 1
+    assert study.run_part(names[2], time.time() + 600)
+    assert study.run_part(names[0], time.time() + 600)   # prepared once: not run again
+    joined = summarise.load()["dem_t"]
+    kw = dict(_tiny_parts()["dem_t"][1], packings=study.path_of("dem_t/packings"))
+    whole = summarise.dem_summary(jshear.sweep("dem", progress=False, **kw), 1.0)
+    assert joined["complete"] and joined["units_done"] == joined["units"] == 2
+    for key in summarise.ROW_KEYS + ("transients", "t_kept", "t_recorded", "seeds"):
+        assert joined[key] == whole[key], key
+    units = summarise.load(study.UNITS)
+    assert sorted(units) == ["dem_t/vw0.3", "dem_t/vw1"]
+    last = {}
+    for line in open(study.COSTS):
+        row = json.loads(line)
+        last[row["part"]] = row   # each sweep's timing is cumulative: its last row's
+    timing = joined["cost"]["timing"]
+    assert timing["shear_particle_steps"] == sum(
+        last[n]["timing"]["shear_particle_steps"] for n in names)
+    assert timing["prepare_particle_steps"] == last[names[0]]["timing"]["prepare_particle_steps"] > 0
 
 
 def test_log_windows_cover_the_records_once():
@@ -115,7 +147,47 @@ def test_extremum_and_slope():
     assert analysis.size_quantile(hist, 0.9) == 4.0
 
 
-def test_notebook_runs_on_the_committed_summary():
+def _row(x, p):
+    """Row p of an entry's per-v_w leaves, as a one-row entry's."""
+    return {k: _row(v, p) for k, v in x.items()} if isinstance(x, dict) else [x[p]]
+
+
+def _units_of(entry: dict, part: str) -> dict:
+    """A finished part's entry cut into the one-v_w entries its units would have."""
+    units = {}
+    for p, v in enumerate(entry["vw"]):
+        unit = {k: (_row(x, p) if k in summarise.ROW_KEYS else x) for k, x in entry.items()}
+        unit["transients"] = dict(entry["transients"], **{
+            k: [entry["transients"][k][p]] for k in ("ekin", "stress")})
+        units[study.unit_name(part, v)] = unit
+    return units
+
+
+def test_join_restores_the_entry_it_was_cut_from_and_the_notebook_runs_on_a_part(
+        tmp_path, monkeypatch):
+    # The finished lx = 20 part, cut into units and joined back: the same rows. Joined
+    # from 3 of its 8 units (a part still being run), the notebook still runs.
+    summary = summarise.load()
+    whole = summary["dem20"]
+    monkeypatch.setattr(study, "SPLIT", ("dem20",))
+    units = _units_of(whole, "dem20")
+    joined = summarise.join("dem20", units)
+    for key in summarise.ROW_KEYS + ("transients", "t_recorded", "params", "seeds"):
+        assert joined[key] == whole[key], key
+    assert joined["complete"] and joined["t_kept"] == whole["t_kept"]
+    some = {k: units[k] for k in list(units)[2:5]}
+    part = summarise.join("dem20", some)
+    assert part["vw"] == whole["vw"][2:5] and not part["complete"]
+    assert part["units_done"] == 3 and part["units"] == 8
+    summary["dem40"] = dict(part, cost=whole["cost"])
+    path = tmp_path / "summary.json"
+    path.write_text(json.dumps(summary))
+    monkeypatch.setenv("JSHEAR_STUDY_SUMMARY", str(path))
+    text = " ".join(str(o.get("text", "")) for o in _execute_notebook())
+    assert "3 of 8 v_w finished" in text
+
+
+def _execute_notebook():
     import nbformat
     from nbclient import NotebookClient
     path = os.path.join(STUDIES, "paper_scale.ipynb")
@@ -125,6 +197,11 @@ def test_notebook_runs_on_the_committed_summary():
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     assert not [o for o in outputs if o.get("output_type") == "error"]
     assert sum(o.get("output_type") == "display_data" for o in outputs) >= 6
+    return outputs
+
+
+def test_notebook_runs_on_the_committed_summary():
+    _execute_notebook()
 
 
 def test_summary_is_small():
