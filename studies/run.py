@@ -21,11 +21,14 @@ import shutil
 import sys
 import time
 
+import numpy as np
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 DATA = os.environ.get("JSHEAR_STUDY_DATA", os.path.join(HERE, "data"))
 COSTS = os.path.join(HERE, "costs.jsonl")
 SUMMARY = os.path.join(HERE, "summary.json")
 UNITS = os.path.join(HERE, "units.json")   # the split parts' units' summaries
+KEPT = os.path.join(HERE, "packings")      # the split parts' packings, kept in git
 
 # v_w over 0.03-10, dense around the paper's n_sb maximum (0.3) and stress minimum.
 VW = [0.03, 0.1, 0.2, 0.3, 0.5, 1.0, 3.0, 10.0]
@@ -156,14 +159,24 @@ def keep_copy(path: str) -> None:
     os.replace(tmp, path + ".bak")
 
 
-def run_part(name: str, deadline: float) -> bool:
-    """Chunks of one part until it is complete (True) or the deadline has passed."""
+def run_part(name: str, deadline: float) -> bool | None:
+    """Chunks of one part until it is complete (True) or the deadline has passed
+    (False). A unit is not started (None) where its chunks measured so far, in this
+    sitting or an earlier one, say that it would not finish by the deadline: what a
+    sitting leaves unfinished of a unit is lost with its data folder."""
     import jshear
     model, kwargs, _ = parts()[name]
     path = path_of(name)
     restore(path)
-    if name.endswith("/packings") and finished(path):
-        return True
+    if name.endswith("/packings"):
+        if keep_packings(path):
+            return True
+    elif part_of(name) is not None:
+        need = remaining_s(name, path, kwargs["n_blocks"])
+        if need is not None and time.time() + need > deadline:
+            print(f"{name}: not started; it needs ~{need / 60:.0f} min (its chunks so far), "
+                  f"{(deadline - time.time()) / 60:.0f} min are left", flush=True)
+            return None
     while time.time() < deadline:
         start = time.time()
         res = jshear.sweep(model, out=path, max_chunks=1, progress=False, **kwargs)
@@ -182,8 +195,51 @@ def run_part(name: str, deadline: float) -> bool:
                                                or time.time() >= deadline):
             summarise_part(name, res)
         if res.complete:
+            if name.endswith("/packings"):
+                keep_packings(path)
             return True
     return False
+
+
+def remaining_s(name: str, path: str, n_blocks: int) -> float | None:
+    """Wall seconds a unit needs to its end: its chunks left (one block each) times the
+    median wall time of its chunks in costs.jsonl; for a unit not run yet, that of the
+    cheapest unit of its part that has run (a guess from below: faster v_w cost more);
+    None before any has."""
+    import h5py
+    rows = []
+    if os.path.exists(COSTS):
+        with open(COSTS) as f:
+            rows = [json.loads(line) for line in f if line.strip()]
+    walls = {}
+    for r in rows:
+        if part_of(r["part"]) == part_of(name) and not r["part"].endswith("/packings"):
+            walls.setdefault(r["part"], []).append(r["wall_s"])
+    if not walls:
+        return None
+    chunk = np.median(walls[name]) if name in walls else min(map(np.median, walls.values()))
+    done = 0
+    if os.path.exists(path) and readable(path):
+        with h5py.File(path, "r") as f:
+            done = int(f.attrs.get("chunks_done", 0))
+    return float(chunk) * (n_blocks - done)
+
+
+def keep_packings(path: str) -> bool:
+    """Whether a split part's packings are ready: prepared in this sitting, or in an
+    earlier one and kept in git (KEPT), so that every sitting's units shear the same
+    packings (a preparation on another machine could differ in its last bits) and none
+    prepares them again (~15 min of both cores at lx = 40)."""
+    kept = os.path.join(KEPT, os.path.basename(path))
+    if not finished(path) and os.path.exists(kept):
+        shutil.copy2(kept, path)
+    if not finished(path):
+        return False
+    if not os.path.exists(kept):
+        os.makedirs(KEPT, exist_ok=True)
+        shutil.copy2(path, kept + ".tmp")
+        os.replace(kept + ".tmp", kept)
+    return True
 
 
 def summarise_part(name, res) -> None:
@@ -224,7 +280,7 @@ def main(argv=None) -> int:
         ap.error(f"unknown part {unknown[0]!r}; parts are {', '.join(parts())}")
     deadline = time.time() + 3600 * args.hours
     for name in names:
-        if not run_part(name, deadline):
+        if run_part(name, deadline) is False:
             print(f"stopped in {name} at the time budget; rerun to resume", flush=True)
             return 0
     return 0

@@ -36,6 +36,7 @@ def tiny_study(tmp_path, monkeypatch):
     monkeypatch.setattr(study, "COSTS", str(tmp_path / "costs.jsonl"))
     monkeypatch.setattr(study, "SUMMARY", str(tmp_path / "summary.json"))
     monkeypatch.setattr(study, "UNITS", str(tmp_path / "units.json"))
+    monkeypatch.setattr(study, "KEPT", str(tmp_path / "kept"))
     monkeypatch.setattr(summarise, "MIN_KEPT", 1.0)  # the tiny parts keep 2 time units
     os.makedirs(study.DATA)
     return tmp_path
@@ -88,7 +89,18 @@ def test_a_split_part_joins_into_the_whole_sweeps_summary(tiny_study, monkeypatc
     half = summarise.load()["dem_t"]
     assert half["vw"] == [0.3] and not half["complete"] and half["units_done"] == 1
     assert study.run_part(names[2], time.time() + 600)
+    n_rows = len(open(study.COSTS).readlines())
     assert study.run_part(names[0], time.time() + 600)   # prepared once: not run again
+    # A later sitting (the data folder gone) takes the packings kept in git.
+    os.remove(study.path_of(names[0]))
+    assert study.run_part(names[0], time.time() + 600)
+    assert study.finished(study.path_of(names[0]))
+    assert len(open(study.COSTS).readlines()) == n_rows
+    # A unit whose chunks so far say it would not finish by the deadline is not started.
+    os.rename(study.path_of(names[1]), study.path_of(names[1]) + ".done")
+    assert study.run_part(names[1], time.time() + 1e-3) is None
+    assert not os.path.exists(study.path_of(names[1]))
+    assert len(open(study.COSTS).readlines()) == n_rows
     joined = summarise.load()["dem_t"]
     kw = dict(_tiny_parts()["dem_t"][1], packings=study.path_of("dem_t/packings"))
     whole = summarise.dem_summary(jshear.sweep("dem", progress=False, **kw), 1.0)
