@@ -237,9 +237,22 @@ def keep_packings(path: str) -> bool:
         return False
     if not os.path.exists(kept):
         os.makedirs(KEPT, exist_ok=True)
-        shutil.copy2(path, kept + ".tmp")
+        strip_to_packings(path, kept + ".tmp")
         os.replace(kept + ".tmp", kept)
     return True
+
+
+def strip_to_packings(path: str, out: str) -> None:
+    """A sweep file's attributes and /packings alone, compressed (lx = 40: 8.3 MB ->
+    the size kept in git), which serves as `packings=` as the whole file does."""
+    import h5py
+    with h5py.File(path, "r") as src, h5py.File(out, "w") as dst:
+        dst.attrs.update(src.attrs)
+        group = dst.create_group("packings")
+        group.attrs.update(src["packings"].attrs)
+        for key, data in src["packings"].items():
+            group.create_dataset(key, data=data[()], compression="gzip", compression_opts=9,
+                                 shuffle=True)
 
 
 def summarise_part(name, res) -> None:

@@ -96,6 +96,13 @@ def test_a_split_part_joins_into_the_whole_sweeps_summary(tiny_study, monkeypatc
     assert study.run_part(names[0], time.time() + 600)
     assert study.finished(study.path_of(names[0]))
     assert len(open(study.COSTS).readlines()) == n_rows
+    # and shears them as the sitting that prepared them did.
+    first = jshear.load(study.path_of(names[2]))
+    os.rename(study.path_of(names[2]), study.path_of(names[2]) + ".first")
+    assert study.run_part(names[2], time.time() + 600)
+    np.testing.assert_array_equal(jshear.load(study.path_of(names[2])).data["stress"],
+                                  first.data["stress"])
+    n_rows = len(open(study.COSTS).readlines())
     # A unit whose chunks so far say it would not finish by the deadline is not started.
     os.rename(study.path_of(names[1]), study.path_of(names[1]) + ".done")
     assert study.run_part(names[1], time.time() + 1e-3) is None
