@@ -161,9 +161,10 @@ def keep_copy(path: str) -> None:
 
 def run_part(name: str, deadline: float) -> bool | None:
     """Chunks of one part until it is complete (True) or the deadline has passed
-    (False). A unit is not started (None) where its chunks measured so far, in this
-    sitting or an earlier one, say that it would not finish by the deadline: what a
-    sitting leaves unfinished of a unit is lost with its data folder."""
+    (False). A unit is not started, or not gone on with (None), where its chunks
+    measured so far, in this sitting or an earlier one, say that it would not finish by
+    the deadline: what a sitting leaves unfinished of a unit is lost with its data
+    folder, and the next unit may fit."""
     import jshear
     model, kwargs, _ = parts()[name]
     path = path_of(name)
@@ -171,12 +172,8 @@ def run_part(name: str, deadline: float) -> bool | None:
     if name.endswith("/packings"):
         if keep_packings(path):
             return True
-    elif part_of(name) is not None:
-        need = remaining_s(name, path, kwargs["n_blocks"])
-        if need is not None and time.time() + need > deadline:
-            print(f"{name}: not started; it needs ~{need / 60:.0f} min (its chunks so far), "
-                  f"{(deadline - time.time()) / 60:.0f} min are left", flush=True)
-            return None
+    elif not fits(name, path, kwargs["n_blocks"], deadline):
+        return None
     while time.time() < deadline:
         start = time.time()
         res = jshear.sweep(model, out=path, max_chunks=1, progress=False, **kwargs)
@@ -198,6 +195,21 @@ def run_part(name: str, deadline: float) -> bool | None:
             if name.endswith("/packings"):
                 keep_packings(path)
             return True
+        if not fits(name, path, kwargs["n_blocks"], deadline):
+            return None   # its file stays, for a longer call on this machine
+    return False
+
+
+def fits(name: str, path: str, n_blocks: int, deadline: float) -> bool:
+    """Whether a unit of a split part would finish by the deadline, as far as its
+    chunks so far (`remaining_s`) tell; a whole part always goes on."""
+    if part_of(name) is None:
+        return True
+    need = remaining_s(name, path, n_blocks)
+    if need is None or time.time() + need <= deadline:
+        return True
+    print(f"{name}: stopped; it needs ~{need / 60:.0f} more min (from its chunks so far, or "
+          f"the cheapest unit's), {(deadline - time.time()) / 60:.0f} min are left", flush=True)
     return False
 
 
