@@ -274,6 +274,10 @@ def claims(summary: dict, part: str) -> list:
         return [("(no steady data yet)", status_line(part, e) if e else "not run")]
     vw = arr(e["vw"])
     rows = []
+    if e.get("units_done", 0) < e.get("units", 0):
+        rows.append(("v_w finished (a part run one v_w at a time)",
+                     f"{', '.join(f'{v:g}' for v in vw)}: {e['units_done']} of {e['units']}; "
+                     "the extrema and slopes below are over these alone"))
     # 1. The transients are non-monotonic below v_w ~ 0.3, simple relaxation above.
     for name, kind, what, rng in (("ekin", "max", "peak", (0.01, 0.5)),
                                   ("stress", "min", "low", (0.001, 1.0))):

@@ -204,6 +204,8 @@ def test_join_restores_the_entry_it_was_cut_from_and_the_notebook_runs_on_a_part
     monkeypatch.setenv("JSHEAR_STUDY_SUMMARY", str(path))
     text = " ".join(str(o.get("text", "")) for o in _execute_notebook())
     assert "3 of 8 v_w finished" in text
+    rows = dict(analysis.claims(summary, "dem40"))
+    assert rows["v_w finished (a part run one v_w at a time)"].startswith("0.2, 0.3, 0.5: 3 of 8")
 
 
 def _execute_notebook():
