@@ -46,12 +46,11 @@ ADAPTIVE_DISCARD = ("dem40", "dem20")
 DEM = dict(seeds=4, mu=0.3, sample_every=0.1, skin=0.6, max_neighbors=12)
 # A part longer than a sitting runs as one sweep per v_w (a "unit", all its seeds), since
 # only git carries anything from one sitting to the next and its sweep files are too big
-# for git (327 MB at lx = 40): a sitting finishes whole units (lx = 40: ~35 min each at
-# v_w <= 1, ~100 at 3 and 10 on 2 cores), keeps their summaries in git (units.json) and
-# summarise.py joins the finished ones into the part's entry. Each member is the one the
-# whole sweep would run (its key is the seed's; its packing the seed's), so the joined
-# entry is the whole sweep's. The units share packings prepared once per sitting
-# ("<part>/packings": the part's packings and one record of shear).
+# for git (327 MB at lx = 40): a sitting finishes whole units (lx = 40, 2 cores: 43 min
+# measured at v_w <= 0.2; ~61 and ~94 min at 3 and 10 from one chunk each), keeps their
+# summaries in git (units.json) and summarise.py joins the finished ones into the part's
+# entry. Every unit shears the part's packings ("<part>/packings", kept in git), so the
+# joined entry is that of the one sweep from those packings (tests/test_study.py).
 SPLIT = ("dem40",)
 
 
@@ -188,7 +187,7 @@ def run_part(name: str, deadline: float) -> bool | None:
         with open(COSTS, "a") as f:
             f.write(json.dumps(record) + "\n")
         print(json.dumps(record), flush=True)
-        if not name.endswith("/packings") and (res.complete or "/" not in name
+        if not name.endswith("/packings") and (res.complete or part_of(name) is None
                                                or time.time() >= deadline):
             summarise_part(name, res)
         if res.complete:
@@ -208,9 +207,17 @@ def fits(name: str, path: str, n_blocks: int, deadline: float) -> bool:
     need = remaining_s(name, path, n_blocks)
     if need is None or time.time() + need <= deadline:
         return True
-    print(f"{name}: stopped; it needs ~{need / 60:.0f} more min (from its chunks so far, or "
+    print(f"{name}: not started or gone on with; it needs ~{need / 60:.0f} more min (from its chunks so far, or "
           f"the cheapest unit's), {(deadline - time.time()) / 60:.0f} min are left", flush=True)
     return False
+
+
+def read_costs() -> list:
+    """The rows of costs.jsonl, one per chunk run."""
+    if not os.path.exists(COSTS):
+        return []
+    with open(COSTS) as f:
+        return [json.loads(line) for line in f if line.strip()]
 
 
 def remaining_s(name: str, path: str, n_blocks: int) -> float | None:
@@ -219,12 +226,8 @@ def remaining_s(name: str, path: str, n_blocks: int) -> float | None:
     cheapest unit of its part that has run (a guess from below: faster v_w cost more);
     None before any has."""
     import h5py
-    rows = []
-    if os.path.exists(COSTS):
-        with open(COSTS) as f:
-            rows = [json.loads(line) for line in f if line.strip()]
     walls = {}
-    for r in rows:
+    for r in read_costs():
         if part_of(r["part"]) == part_of(name) and not r["part"].endswith("/packings"):
             walls.setdefault(r["part"], []).append(r["wall_s"])
     if not walls:
@@ -241,7 +244,7 @@ def keep_packings(path: str) -> bool:
     """Whether a split part's packings are ready: prepared in this sitting, or in an
     earlier one and kept in git (KEPT), so that every sitting's units shear the same
     packings (a preparation on another machine could differ in its last bits) and none
-    prepares them again (~15 min of both cores at lx = 40)."""
+    prepares them again (443-877 s of both cores at lx = 40, as measured)."""
     kept = os.path.join(KEPT, os.path.basename(path))
     if not finished(path) and os.path.exists(kept):
         shutil.copy2(kept, path)

@@ -297,8 +297,8 @@ def _concat(rows: list):
 def join(part: str, units: dict) -> dict | None:
     """A split part's entry from its finished units (v_w in order), as the whole sweep's
     would be: every v_w row is computed from that v_w's members alone. None while no
-    unit is finished. `units_done` names the v_w rows it holds; `complete` is whether
-    they are all there."""
+    unit is finished. `units_done` counts the v_w rows it holds, `units` those of the
+    part; `complete` is whether they are all there."""
     done = [units[u] for u in study.units(part) if u in units and units[u]["complete"]]
     if not done:
         return None
@@ -322,10 +322,7 @@ def cost(name: str) -> dict:
     A split part's timing is its packings' and its finished units' summed: the one
     sweep's; its wall_s counts every chunk run, units restarted in a later sitting
     included."""
-    rows = []
-    if os.path.exists(study.COSTS):
-        with open(study.COSTS) as f:
-            rows = [json.loads(line) for line in f if line.strip()]
+    rows = study.read_costs()
     if name in study.SPLIT:
         own = [r for r in rows if study.part_of(r["part"]) == name]
         last = {}
