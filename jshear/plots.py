@@ -186,7 +186,7 @@ def velocity_profiles(source, *, vw=None, ax=None, samples=3, seed: int = 0,
     res = _result(source)
     ax = _axes(ax)
     p = 0 if vw is None else _param_index(res, vw)
-    z = res.profile_z()
+    z = res.profile_z(discard)[p]
     vwp = res.param_values[p]
     scale = vwp if vwp > 0 else 1.0
     if samples:

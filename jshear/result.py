@@ -195,10 +195,11 @@ class Result:
             raise ValueError(f"{name} is not defined for results of the {self.model!r} model")
         return fn
 
-    def profile_z(self) -> np.ndarray:
-        """Centres `[n_bins]` of the velocity-profile bins (the model's definition; the
-        DEM: `jshear.dem.model.profile_z`)."""
-        return self._extra("profile_z")(self)
+    def profile_z(self, discard: float = 0.0) -> np.ndarray:
+        """Centres `[P, n_bins]` of the velocity-profile bins, each sweep value's own,
+        from records after `discard` time units (the model's definition; the DEM:
+        `jshear.dem.model.profile_z`)."""
+        return self._extra("profile_z")(self, discard)
 
     def strain(self) -> np.ndarray:
         """Shear strain `[P, T]` at each record time (the model's definition; the DEM:
@@ -275,7 +276,7 @@ class Result:
                                means)
         if any("bin" in dims for dims, _ in variables.values()):
             try:
-                coords["z"] = ("bin", np.asarray(self.profile_z()))
+                coords["z"] = ((axis, "bin"), np.asarray(self.profile_z()))
             except (ValueError, KeyError, TypeError):
                 pass  # a model without profile_z, or a result without what it needs
         attrs = {key: _attr(value) for key, value in self.params.items()}

@@ -246,7 +246,7 @@ def test_fast_shear_linear_slow_shear_localised():
     res = jshear.sweep("dem", vw=[0.1, 1.0], seeds=2, n_grains=200, lx=10.0, duration=10.0,
                        sample_every=0.2, n_blocks=5, packing_start=0.45, relax_ekin=1e-6,
                        observables=["velocity_profile", "gap", "stress"], progress=False)
-    z = res.profile_z()
+    z = res.profile_z(discard=4.0)[1]
     fast = res.mean("velocity_profile", discard=4.0)[1]
     fit = np.polyval(np.polyfit(z, fast, 1), z)
     assert np.max(np.abs(fast - fit)) < 0.25 * np.ptp(fast)
@@ -255,6 +255,21 @@ def test_fast_shear_linear_slow_shear_localised():
     share = [_steepest_share(res.data["velocity_profile"][p][:, keep], span).mean()
              for p in (0, 1)]
     assert share[0] > 0.45 and share[0] > 1.2 * share[1], share
+
+
+def test_profile_bins_follow_each_vw_own_gap(dem_small):
+    """The bins of each v_w fill the space between the walls' inner surfaces at that
+    v_w's own mean gap: the top edge of the last bin is one wall-grain radius below it,
+    and v_w whose gaps differ get different bins (dilation)."""
+    res = dem_small
+    z = res.profile_z(discard=1.0)
+    gap = res.mean("gap", discard=1.0)
+    rw = 0.5 * res.params["wall_grain_diameter"]
+    assert z.shape == (2, res.params["n_profile_bins"])
+    width = z[:, 1] - z[:, 0]
+    np.testing.assert_allclose(z[:, 0] - width / 2, rw, rtol=1e-12)
+    np.testing.assert_allclose(z[:, -1] + width / 2, gap - rw, rtol=1e-12)
+    assert abs(gap[1] - gap[0]) > 1e-6 and not np.allclose(z[0], z[1], rtol=1e-9)
 
 
 def test_fig1_stress_panel_not_flattened_by_the_start_up(dem_small):

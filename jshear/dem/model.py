@@ -163,17 +163,19 @@ def build(vws, params: DemParams, options) -> Program:
     )
 
 
-def profile_z(result) -> np.ndarray:
-    """Centres `[n_bins]` of the velocity-profile bins, in d above the bottom wall's
-    grain centre line, from the time- and seed-mean gap (the bins divide the space
-    between the walls' inner surfaces and follow the top wall)."""
+def profile_z(result, discard: float = 0.0) -> np.ndarray:
+    """Centres `[P, n_bins]` of the velocity-profile bins, in d above the bottom wall's
+    grain centre line, for each v_w from its own seed- and time-mean gap after `discard`
+    (time units; the bins
+    divide the space between the walls' inner surfaces and follow the top wall; the
+    packing dilates with v_w, so one gap for all v_w would misplace them)."""
     if "n_profile_bins" not in result.params:
         raise ValueError("this result has no velocity profile")
     if "gap" not in result.blocks:
         raise ValueError("profile_z needs the gap record (observables=[..., 'gap'])")
     n_bins = int(result.params["n_profile_bins"])
     rw = 0.5 * float(result.params["wall_grain_diameter"])
-    gap = float(np.nanmean(result.mean("gap")))
+    gap = np.asarray(result.mean("gap", discard), float)[:, None]
     return rw + (np.arange(n_bins) + 0.5) / n_bins * (gap - 2 * rw)
 
 
