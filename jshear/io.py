@@ -111,7 +111,9 @@ class SweepStore:
             same = program.is_identity(existing)
             if same and resume:
                 _check_version(path, version)
-                return cls(h5py.File(path, "r+"), program)
+                f = h5py.File(path, "r+")
+                _finish_commit(f)
+                return cls(f, program)
             if not overwrite:
                 if existing is None:
                     why = "is not a jshear sweep file"
@@ -211,11 +213,15 @@ class SweepStore:
         group.attrs["leaves"] = np.asarray(names, dtype=h5py.string_dtype())
         return group
 
-    def _write_checkpoint(self, state):
-        self._write_leaves("checkpoint_new", state)
+    def _write_checkpoint(self, state, **counts):
+        """Replace the checkpoint by `state`. The chunk counts travel with it, so that
+        one move commits both; `_finish_commit` completes a commit cut short."""
+        group = self._write_leaves(NEW_CHECKPOINT, state)
+        group.attrs.update(counts)
         if "checkpoint" in self.f:
             del self.f["checkpoint"]
-        self.f.move("checkpoint_new", "checkpoint")
+        self.f.move(NEW_CHECKPOINT, "checkpoint")
+        self.f.attrs.update(counts)
 
     def commit_init(self, state, packings=None):
         """Checkpoint the initial (prepared) state, before any chunk; keep the model's
@@ -225,12 +231,11 @@ class SweepStore:
             group = self._write_leaves("packings", tree)
             group.attrs["seeds"] = np.asarray(self.program.seeds)
             group.attrs["meta"] = json.dumps(meta, sort_keys=True)
-        self._write_checkpoint(state)
+        self._write_checkpoint(state, warmup_chunks_done=0, chunks_done=0)
         self.save_timing()
 
     def commit_warmup(self, done: int, state):
-        self._write_checkpoint(state)
-        self.f.attrs["warmup_chunks_done"] = done
+        self._write_checkpoint(state, warmup_chunks_done=done, chunks_done=self.chunks_done)
         self.save_timing()
 
     def write_chunk(self, b0: int, block_sums: dict, r0: int, series: dict):
@@ -263,8 +268,8 @@ class SweepStore:
         group.attrs["frames_done"] = max(index + 1, int(group.attrs.get("frames_done", 0)))
 
     def commit_chunk(self, done: int, state):
-        self._write_checkpoint(state)
-        self.f.attrs["chunks_done"] = done
+        self._write_checkpoint(state, warmup_chunks_done=self.warmup_chunks_done,
+                               chunks_done=done)
         self.save_timing()
 
     def finish(self):
@@ -273,6 +278,39 @@ class SweepStore:
 
     def to_result(self) -> Result:
         return read_result(self.f)
+
+
+NEW_CHECKPOINT = "checkpoint_new"
+COUNTS = ("warmup_chunks_done", "chunks_done")
+
+
+def _committed_counts(f: h5py.File) -> dict:
+    """The chunk counts of the last committed checkpoint: a new checkpoint written in
+    full (its leaf list is written last) is committed even where the process was
+    stopped before it replaced the old one; the file's own attributes lag where it was
+    stopped after. Files written before the counts travelled with the checkpoint have
+    only the file's."""
+    for name in (NEW_CHECKPOINT, "checkpoint"):
+        group = f.get(name)
+        if group is not None and "leaves" in group.attrs and all(k in group.attrs for k in COUNTS):
+            return {k: int(group.attrs[k]) for k in COUNTS}
+    return {k: int(f.attrs[k]) for k in COUNTS}
+
+
+def _finish_commit(f: h5py.File) -> None:
+    """Complete a checkpoint commit that a stopped process left half done (a file opened
+    for writing): the new checkpoint replaces the old if it was written in full, else it
+    is dropped; the file's counts follow the committed checkpoint."""
+    new = f.get(NEW_CHECKPOINT)
+    if new is not None:
+        if "leaves" in new.attrs:
+            if "checkpoint" in f:
+                del f["checkpoint"]
+            f.move(NEW_CHECKPOINT, "checkpoint")
+        else:
+            del f[NEW_CHECKPOINT]
+    f.attrs.update(_committed_counts(f))
+    f.flush()
 
 
 def read_leaves(group):
@@ -387,7 +425,8 @@ def read_result(f: h5py.File) -> Result:
     blocks = {name: f[f"blocks/{name}"][()] for name in f["blocks"]
               if name not in ("count", "start_time")}
     count = f["blocks/count"][()]
-    done_blocks = int(attrs["chunks_done"]) * int(params.get("chunk_blocks", 1))
+    chunks_done = _committed_counts(f)["chunks_done"]
+    done_blocks = chunks_done * int(params.get("chunk_blocks", 1))
     n_recorded = int(count[:done_blocks].sum())
     if not bool(attrs["complete"]):
         count = count.copy()
@@ -397,7 +436,7 @@ def read_result(f: h5py.File) -> Result:
                   data=data, blocks=blocks, block_count=count,
                   block_start=f["blocks/start_time"][()],
                   timing={k: _py(v) for k, v in f["timing"].attrs.items()},
-                  complete=bool(attrs["complete"]), chunks_done=int(attrs["chunks_done"]),
+                  complete=bool(attrs["complete"]), chunks_done=chunks_done,
                   time_per_record=float(attrs["time_per_record"]), n_recorded=n_recorded,
                   frames=frames,
                   warmup_time=int(attrs.get("n_warmup_records", 0)) * float(attrs["time_per_record"]),

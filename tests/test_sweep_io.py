@@ -86,6 +86,54 @@ def test_crash_between_write_and_checkpoint_loses_nothing(tmp_path, monkeypatch)
     _assert_same(full, jshear.sweep("meso", out=path, **KW))
 
 
+def _stopped_in_commit(tmp_path, monkeypatch, where):
+    """A sweep whose process is stopped inside its fourth checkpoint commit (initial
+    state, 2 warm-up chunks, then the first recorded chunk); `where` patches the step at
+    which it stops."""
+    path = tmp_path / "stopped.h5"
+    calls = {"n": 0}
+
+    def stop_on_third(*args):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+    where(stop_on_third)
+    with pytest.raises(KeyboardInterrupt):
+        jshear.sweep("meso", out=path, **KW)
+    monkeypatch.undo()
+    return path
+
+
+@pytest.mark.parametrize("when", ["before", "after"])
+def test_stop_at_the_checkpoint_move_resumes_exactly(tmp_path, monkeypatch, when):
+    """Stopped just before the new checkpoint is moved in place of the old (deleted)
+    one, or just after, before the file's chunk counts are updated: the new checkpoint,
+    written in full, is the committed state, and the resumed sweep neither loses that
+    chunk nor runs it again from the later state."""
+    full = jshear.sweep("meso", out=None, **KW)
+    real = h5py.Group.move
+
+    def where(stop):
+        def move(self, source, dest):
+            if source == jio.NEW_CHECKPOINT and when == "before":
+                stop()
+            real(self, source, dest)
+            if source == jio.NEW_CHECKPOINT and when == "after":
+                stop()
+        monkeypatch.setattr(h5py.Group, "move", move)
+    path = _stopped_in_commit(tmp_path, monkeypatch, where)
+    with h5py.File(path, "r") as f:
+        assert f.attrs["chunks_done"] == 0
+        assert ("checkpoint" in f) == (when == "after")
+    assert jshear.load(path).chunks_done == 1
+    inits = []
+    real_init = jio.SweepStore.commit_init
+    monkeypatch.setattr(jio.SweepStore, "commit_init",
+                        lambda self, *a, **k: inits.append(1) or real_init(self, *a, **k))
+    _assert_same(full, jshear.sweep("meso", out=path, **KW))
+    assert not inits  # resumed from the checkpoint, not started again
+
+
 def test_other_parameters_refuse_the_file(tmp_path):
     path = tmp_path / "a.h5"
     jshear.sweep("meso", out=path, **KW)
