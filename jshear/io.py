@@ -214,14 +214,13 @@ class SweepStore:
         return group
 
     def _write_checkpoint(self, state, **counts):
-        """Replace the checkpoint by `state`. The chunk counts travel with it, so that
-        one move commits both; `_finish_commit` completes a commit cut short."""
+        """Replace the checkpoint by `state`, with the chunk counts (those not given
+        stay) as its attributes, so that one move commits both (`_finish_commit`, which
+        also completes a commit cut short when the file is opened again)."""
+        counts = {**{k: int(self.f.attrs[k]) for k in COUNTS}, **counts}
         group = self._write_leaves(NEW_CHECKPOINT, state)
         group.attrs.update(counts)
-        if "checkpoint" in self.f:
-            del self.f["checkpoint"]
-        self.f.move(NEW_CHECKPOINT, "checkpoint")
-        self.f.attrs.update(counts)
+        _finish_commit(self.f)
 
     def commit_init(self, state, packings=None):
         """Checkpoint the initial (prepared) state, before any chunk; keep the model's
@@ -235,7 +234,7 @@ class SweepStore:
         self.save_timing()
 
     def commit_warmup(self, done: int, state):
-        self._write_checkpoint(state, warmup_chunks_done=done, chunks_done=self.chunks_done)
+        self._write_checkpoint(state, warmup_chunks_done=done)
         self.save_timing()
 
     def write_chunk(self, b0: int, block_sums: dict, r0: int, series: dict):
@@ -268,8 +267,7 @@ class SweepStore:
         group.attrs["frames_done"] = max(index + 1, int(group.attrs.get("frames_done", 0)))
 
     def commit_chunk(self, done: int, state):
-        self._write_checkpoint(state, warmup_chunks_done=self.warmup_chunks_done,
-                               chunks_done=done)
+        self._write_checkpoint(state, chunks_done=done)
         self.save_timing()
 
     def finish(self):

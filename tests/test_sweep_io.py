@@ -93,11 +93,11 @@ def _stopped_in_commit(tmp_path, monkeypatch, where):
     path = tmp_path / "stopped.h5"
     calls = {"n": 0}
 
-    def stop_on_third(*args):
+    def stop_on_fourth(*args):
         calls["n"] += 1
         if calls["n"] == 4:
             raise KeyboardInterrupt
-    where(stop_on_third)
+    where(stop_on_fourth)
     with pytest.raises(KeyboardInterrupt):
         jshear.sweep("meso", out=path, **KW)
     monkeypatch.undo()

@@ -166,9 +166,8 @@ def build(vws, params: DemParams, options) -> Program:
 def profile_z(result, discard: float = 0.0) -> np.ndarray:
     """Centres `[P, n_bins]` of the velocity-profile bins, in d above the bottom wall's
     grain centre line, for each v_w from its own seed- and time-mean gap after `discard`
-    (time units; the bins
-    divide the space between the walls' inner surfaces and follow the top wall; the
-    packing dilates with v_w, so one gap for all v_w would misplace them)."""
+    (time units). The bins divide the space between the walls' inner surfaces and follow
+    the top wall; the packing dilates with v_w, so one gap for all would misplace them."""
     if "n_profile_bins" not in result.params:
         raise ValueError("this result has no velocity profile")
     if "gap" not in result.blocks:
