@@ -47,7 +47,7 @@ DEM = dict(seeds=4, mu=0.3, sample_every=0.1, skin=0.6, max_neighbors=12)
 # A part longer than a sitting runs as one sweep per v_w (a "unit", all its seeds), since
 # only git carries anything from one sitting to the next and its sweep files are too big
 # for git (211 MB per unit at lx = 40): a sitting finishes whole units (lx = 40, 2 cores:
-# 43 min measured at v_w <= 0.2, 52 at 3, 86 at 10), keeps their
+# 43 min measured at v_w <= 0.2, 52 at 0.3 and 3, 64 at 0.5, 87 at 10), keeps their
 # summaries in git (units.json) and summarise.py joins the finished ones into the part's
 # entry. Every unit shears the part's packings ("<part>/packings", kept in git), so the
 # joined entry is that of the one sweep from those packings (tests/test_study.py).
