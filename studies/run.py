@@ -47,7 +47,7 @@ DEM = dict(seeds=4, mu=0.3, sample_every=0.1, skin=0.6, max_neighbors=12)
 # A part longer than a sitting runs as one sweep per v_w (a "unit", all its seeds), since
 # only git carries anything from one sitting to the next and its sweep files are too big
 # for git (211 MB per unit at lx = 40): a sitting finishes whole units (lx = 40, 2 cores:
-# 43 min measured at v_w <= 0.2, 52 at 0.3 and 3, 64 at 0.5, 87 at 10), keeps their
+# 43 min measured at v_w <= 0.2, 52 at 0.3 and 3, 64 at 0.5, ~53 at 1, 87 at 10), keeps their
 # summaries in git (units.json) and summarise.py joins the finished ones into the part's
 # entry. Every unit shears the part's packings ("<part>/packings", kept in git), so the
 # joined entry is that of the one sweep from those packings (tests/test_study.py).
@@ -124,6 +124,29 @@ def groups() -> dict:
     for name in SPLIT:
         out[name] = [f"{name}/packings"] + units(name)
     return out
+
+
+def expand(names: list) -> list:
+    """The parts and units that names on the command line stand for. A group leaves out
+    the units already finished in units.json, whose files a later sitting may lack; a
+    unit named on its own runs, finished or not."""
+    done = {name for name, entry in read_units().items() if entry.get("complete")}
+    out = []
+    for name in names:
+        members = groups().get(name, [name])
+        skipped = [n for n in members if n in done and n != name]
+        if skipped:
+            print(f"{name}: {len(skipped)} of its units are finished in units.json and are "
+                  f"not run again (name one to rerun it)", flush=True)
+        out += [n for n in members if n not in skipped]
+    return out
+
+
+def read_units() -> dict:
+    if not os.path.exists(UNITS):
+        return {}
+    with open(UNITS) as f:
+        return json.load(f)
 
 
 def readable(path: str) -> bool:
@@ -300,9 +323,7 @@ def main(argv=None) -> int:
     jshear.use_cpu_devices("auto")
     sys.path.insert(0, HERE)
     os.makedirs(DATA, exist_ok=True)
-    names = []
-    for n in args.parts:
-        names += groups().get(n, [n])
+    names = expand(args.parts)
     unknown = [n for n in names if n not in parts()]
     if unknown:
         ap.error(f"unknown part {unknown[0]!r}; parts are {', '.join(parts())}")

@@ -84,11 +84,15 @@ def test_a_split_part_joins_into_the_whole_sweeps_summary(tiny_study, monkeypatc
     monkeypatch.setattr(study, "parts", lambda: study.with_units(_tiny_parts()))
     names = study.groups()["dem_t"]
     assert names == ["dem_t/packings", "dem_t/vw0.3", "dem_t/vw1"]
+    assert study.expand(["dem_t"]) == names
     for name in names[:2]:
         assert study.run_part(name, time.time() + 600)
     half = summarise.load()["dem_t"]
     assert half["vw"] == [0.3] and not half["complete"] and half["units_done"] == 1
     assert study.run_part(names[2], time.time() + 600)
+    # The group leaves out units finished in units.json; a unit named runs again.
+    assert study.expand(["dem_t"]) == names[:1]
+    assert study.expand(["dem_t/vw1", "dem_t"]) == names[2:] + names[:1]
     n_rows = len(open(study.COSTS).readlines())
     assert study.run_part(names[0], time.time() + 600)   # prepared once: not run again
     # A later sitting (the data folder gone) takes the packings kept in git.
