@@ -130,7 +130,8 @@ def expand(names: list) -> list:
     """The parts and units that names on the command line stand for. A group leaves out
     the units already finished in units.json, whose files a later sitting may lack; a
     unit named on its own runs, finished or not."""
-    done = {name for name, entry in read_units().items() if entry.get("complete")}
+    import summarise
+    done = {name for name, entry in summarise.load(UNITS).items() if entry.get("complete")}
     out = []
     for name in names:
         members = groups().get(name, [name])
@@ -140,13 +141,6 @@ def expand(names: list) -> list:
                   f"not run again (name one to rerun it)", flush=True)
         out += [n for n in members if n not in skipped]
     return out
-
-
-def read_units() -> dict:
-    if not os.path.exists(UNITS):
-        return {}
-    with open(UNITS) as f:
-        return json.load(f)
 
 
 def readable(path: str) -> bool:
