@@ -132,14 +132,17 @@ def expand(names: list) -> list:
     unit named on its own runs, finished or not."""
     import summarise
     done = {name for name, entry in summarise.load(UNITS).items() if entry.get("complete")}
+    by_group = groups()
     out = []
     for name in names:
-        members = groups().get(name, [name])
-        skipped = [n for n in members if n in done and n != name]
-        if skipped:
-            print(f"{name}: {len(skipped)} of its units are finished in units.json and are "
-                  f"not run again (name one to rerun it)", flush=True)
-        out += [n for n in members if n not in skipped]
+        if name not in by_group:
+            out.append(name)
+            continue
+        left = [n for n in by_group[name] if n not in done]
+        if len(left) < len(by_group[name]):
+            print(f"{name}: {len(by_group[name]) - len(left)} of its units are finished in "
+                  "units.json and are not run again (name one to rerun it)", flush=True)
+        out += left
     return out
 
 
@@ -304,7 +307,7 @@ def summarise_part(name, res) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("parts", nargs="*", help="parts to run, in order (or: walls, meso)")
+    ap.add_argument("parts", nargs="*", help="parts to run, in order (or: walls, meso, dem40)")
     ap.add_argument("--hours", type=float, default=1.0, help="stop after this wall time "
                     "(the chunk in flight finishes)")
     ap.add_argument("--list", action="store_true", help="list the parts and stop")
