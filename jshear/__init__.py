@@ -3,21 +3,21 @@
 2D DEM plane shear between rough walls and a 1D mesoscopic lattice model of shear
 bands, batched over seeds and parameters, jit-compiled. Start with `jshear.sweep`.
 
-Importing jshear turns on jax's 64-bit mode (`jax_enable_x64`) so that float64 runs are
-available; every jshear array has an explicit dtype (float32 by default). The models are
-found through `jshear.models` and imported when first used (`jshear.dem`, `jshear.meso`).
+Importing jshear changes none of jax's settings. The DEM runs in float64 (the meso model
+in float32 by default): each call that runs a model turns on jax's 64-bit mode for its
+own duration only (`jshear._x64`), so the user's own jax code keeps jax's defaults. The
+persistent compilation cache is an opt-in (`enable_compilation_cache`, or the
+environment variable JSHEAR_COMPILATION_CACHE); the `jshear` command line turns it on.
+The models are found through `jshear.models` and imported when first used
+(`jshear.dem`, `jshear.meso`).
 """
-
-import jax as _jax
-
-_jax.config.update("jax_enable_x64", True)
 
 from jshear._version import __version__  # noqa: E402
 from jshear import compilation as _compilation  # noqa: E402
+from jshear.compilation import enable_compilation_cache  # noqa: E402
 
-# jax's persistent compilation cache, so that a new process reuses what an earlier one
-# compiled (unless the user configured one, or JSHEAR_COMPILATION_CACHE=off).
-_compilation.enable_disk_cache()
+# JSHEAR_COMPILATION_CACHE=<folder>: the user's opt-in to jax's persistent cache.
+_compilation.cache_from_env()
 from jshear import devices as _devices  # noqa: E402
 
 # JSHEAR_CPU_DEVICES=N|auto: one process runs a sweep on N CPU devices (jshear.devices).
@@ -31,7 +31,7 @@ from jshear.program import Program  # noqa: E402
 from jshear.result import Result  # noqa: E402
 from jshear.status import SimulationError  # noqa: E402
 
-__all__ = ["sweep", "plan", "load", "merge", "use_cpu_devices", "Result", "Program", "SimulationError", "models",
+__all__ = ["sweep", "plan", "load", "merge", "use_cpu_devices", "enable_compilation_cache", "Result", "Program", "SimulationError", "models",
            "observables", "status", "__version__"]
 
 

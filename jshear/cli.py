@@ -145,13 +145,13 @@ def _start_devices(argv) -> str | None:
     if known.workers is not None:
         return None  # the workers make their own
     from jshear import devices as jdevices
-    if known.devices == "auto" and jdevices.started():
-        return None  # called in a process whose jax runs already: its devices
     try:
         jdevices.use_cpu_devices(jdevices.count(known.devices, "--devices"))
     except ValueError as err:
         return str(err)
     except RuntimeError as err:
+        if known.devices == "auto":
+            return None  # called in a process whose jax runs already: its devices
         return f"--devices: {err}"
     return None
 
@@ -165,6 +165,8 @@ def main(argv=None) -> int:
 
     if args.command == "sweep":
         import jshear
+        # A process of its own: the persistent cache is on unless JSHEAR_COMPILATION_CACHE=off.
+        jshear.enable_compilation_cache()
         model = models.get(args.model)
         try:
             res = jshear.sweep(args.model, out=args.out, progress=not args.no_progress,

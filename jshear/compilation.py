@@ -5,7 +5,8 @@ duration through `jax.monitoring`; `Stopwatch` subtracts what was spent compilin
 ran, so that a sweep's phase times are their own work and `timing["compile_s"]` holds the
 rest. `cached(key, build)` keeps a compiled program for the life of the process: a second
 sweep with the same static configuration (other seeds, parameter values, out file) compiles
-nothing. Across processes, jax's persistent compilation cache serves (`enable_disk_cache`).
+nothing. Across processes, jax's persistent compilation cache serves, where the user turns it on
+(`enable_compilation_cache`).
 """
 
 from __future__ import annotations
@@ -85,26 +86,56 @@ def shapes_of(*trees) -> tuple:
     return tuple(out)
 
 
-def enable_disk_cache() -> str | None:
-    """Turn on jax's persistent compilation cache for new processes, unless the user set
-    one up or opted out: the folder is $JSHEAR_COMPILATION_CACHE (the word "off" turns it
-    off), else $XDG_CACHE_HOME/jshear/jax (~/.cache/jshear/jax); programs of any compile
-    time are kept (unless the user set jax's minimum). Returns the folder."""
-    choice = os.environ.get("JSHEAR_COMPILATION_CACHE", "")
-    if choice.lower() in ("off", "0", "false", "no"):
-        return None
+def default_cache_folder() -> str:
+    """$XDG_CACHE_HOME/jshear/jax (~/.cache/jshear/jax): the command line's cache."""
+    return os.path.join(os.environ.get("XDG_CACHE_HOME")
+                        or os.path.join(os.path.expanduser("~"), ".cache"), "jshear", "jax")
+
+
+def enable_compilation_cache(path: str | os.PathLike | None = None) -> str | None:
+    """Turn on jax's persistent compilation cache, so that a new process reuses what an
+    earlier one compiled (a warm DEM sweep compiles in ~2.7 s instead of ~7 s).
+
+    This sets jax's global `jax_compilation_cache_dir` (and, where it is jax's default,
+    `jax_persistent_cache_min_compile_time_secs` to 0, so that the many small programs
+    of a sweep's setup are kept too), so jshear never calls it on its own: it is the
+    user's opt-in, as is the environment variable JSHEAR_COMPILATION_CACHE=<folder>
+    (read at import). The `jshear` command line calls it.
+
+    Args:
+      path: the cache folder; None: $JSHEAR_COMPILATION_CACHE (the word "off": no
+        cache), else `default_cache_folder()`. Where jax already has a cache folder, it stands.
+
+    Returns:
+      The folder in use, or None where it could not be made (no cache then).
+    """
     if jax.config.jax_compilation_cache_dir:  # the user's own setting stands
         return jax.config.jax_compilation_cache_dir
-    folder = choice or os.path.join(os.environ.get("XDG_CACHE_HOME")
-                                    or os.path.join(os.path.expanduser("~"), ".cache"),
-                                    "jshear", "jax")
+    if path is None:
+        choice = os.environ.get("JSHEAR_COMPILATION_CACHE", "").strip()
+        if cache_off(choice):
+            return None
+        folder = choice or default_cache_folder()
+    else:
+        folder = os.fspath(path)
     try:
         os.makedirs(folder, exist_ok=True)
     except OSError:
         return None
     jax.config.update("jax_compilation_cache_dir", folder)
     if jax.config.jax_persistent_cache_min_compile_time_secs == 1.0:  # jax's default
-        # Keep the many small programs too (a sweep's setup runs ~100 of ~20 ms each):
-        # a warm DEM sweep then compiles in ~2.7 s instead of ~7 s.
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return folder
+
+
+def cache_off(choice: str) -> bool:
+    return choice.strip().lower() in ("off", "0", "false", "no")
+
+
+def cache_from_env() -> str | None:
+    """`enable_compilation_cache` where the user set JSHEAR_COMPILATION_CACHE to a folder
+    (unset, empty or "off": nothing changes)."""
+    choice = os.environ.get("JSHEAR_COMPILATION_CACHE", "")
+    if not choice.strip() or cache_off(choice):
+        return None
+    return enable_compilation_cache(choice)

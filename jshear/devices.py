@@ -36,12 +36,6 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
-def started() -> bool:
-    """Whether jax has started its backends (its device count is fixed from then)."""
-    from jax._src import xla_bridge
-    return xla_bridge.backends_are_initialized()
-
-
 def count(n, name: str) -> int:
     """`n` as a count: "auto" (the cores available), an int >= 1, or its digits (from
     the command line); a ValueError naming `name` otherwise."""
@@ -69,15 +63,15 @@ def use_cpu_devices(n="auto") -> int:
       RuntimeError: if jax has already started with another count (it can't change then).
     """
     n = count(n, "n")
-    if started():
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # jax refuses once its backends have started
         have = len(jax.devices("cpu"))
         if have != n:
             raise RuntimeError(
                 f"jax already started with {have} CPU device(s); use_cpu_devices({n}) must "
                 f"be called before anything uses jax (first thing after import jshear), "
-                f"or set {ENV}={n} in the environment")
-        return n
-    jax.config.update("jax_num_cpu_devices", n)
+                f"or set {ENV}={n} in the environment") from None
     return n
 
 

@@ -7,6 +7,9 @@ written here from the paper's definition, needs 10 rounds of two 32x32->64 multi
 four 32-bit outputs, which XLA vectorises well. It is counter-based like threefry: the
 numbers are a pure function of (key, counter), so results are reproducible and
 independent of batching. Tested against the Random123 known-answer vectors.
+
+The multiplies are uint64, which needs jax's 64-bit mode: jshear's sweeps run inside it
+(`jshear._x64`); a call outside it is refused rather than truncated to wrong numbers.
 """
 
 from __future__ import annotations
@@ -28,6 +31,10 @@ def philox4x32(counter, key, rounds: int = 10):
     Returns:
       tuple of four uint32 arrays.
     """
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError("jshear.random.philox4x32 needs jax's 64-bit mode for its "
+                           "32x32->64 multiplies: call it inside jax.enable_x64(True) "
+                           "(jshear.sweep does)")
     u32, u64 = jnp.uint32, jnp.uint64
     c0, c1, c2, c3 = (jnp.asarray(c, u32) for c in counter)
     k0, k1 = (jnp.asarray(k, u32) for k in key)

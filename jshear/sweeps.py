@@ -3,12 +3,14 @@ in this process (`jshear.driver`) or as parts on workers (`jshear.workers`)."""
 
 from __future__ import annotations
 
+from jshear import _x64
 from jshear import options as joptions
 from jshear.driver import run_program
 from jshear.result import Result
 from jshear.workers import run as workers_run
 
 
+@_x64.scoped
 def sweep(model: str, *, out=None, progress: bool = True, resume: bool = True,
           overwrite: bool = False, max_chunks: int | None = None, devices="auto",
           workers=None, executor=None, **kwargs) -> Result:

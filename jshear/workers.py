@@ -20,6 +20,7 @@ import tempfile
 import threading
 import time
 
+from jshear import _x64, compilation
 from jshear import devices as jdevices
 from jshear import io as jio
 from jshear import options as joptions
@@ -50,15 +51,18 @@ def _watch_driver():
             os._exit(0)
 
 
-def _worker_init():
+def _worker_init(cache_dir: str | None = None):
     global _DRIVER_PID
     _DRIVER_PID = os.getppid()
     threading.Thread(target=_watch_driver, daemon=True).start()
     if "XLA_FLAGS" not in os.environ:
         os.environ["XLA_FLAGS"] = WORKER_XLA_FLAGS
     jdevices.use_cpu_devices(1)  # one core, one CPU device (whatever JSHEAR_CPU_DEVICES says)
+    if cache_dir:  # the driver's persistent compilation cache, where it has one
+        compilation.enable_compilation_cache(cache_dir)
 
 
+@_x64.scoped
 def run_part(model: str, kwargs: dict, part: str, path: str, progress_path: str):
     """Run one part of a sweep into `path` (resuming what it holds); write the chunks
     done to `progress_path` after each. Runs in a worker."""
@@ -181,5 +185,7 @@ def run(model: str, kwargs: dict, *, out, workers=None, executor=None, progress=
 
 
 def _process_pool(n: int) -> cf.ProcessPoolExecutor:
+    import jax
     return cf.ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"),
-                                  initializer=_worker_init)
+                                  initializer=_worker_init,
+                                  initargs=(jax.config.jax_compilation_cache_dir or None,))

@@ -1,10 +1,15 @@
 import os
 import sys
+import tempfile
 
 import numpy as np
 import pytest
 
-import jshear  # noqa: F401  (turns on jax x64 so float64 cases run)
+# The suite's own compilation cache, shared by its subprocesses (the command line turns the
+# cache on by default): never the user's ~/.cache.
+os.environ["JSHEAR_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="jshear-test-cache-")
+
+import jshear  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
 
@@ -18,10 +23,59 @@ def _kernel_built() -> bool:
     return kernel.available()
 
 
+def _lammps_problem() -> str | None:
+    try:
+        from jshear.lammps import open_lammps
+        open_lammps().close()
+    except Exception as err:  # noqa: BLE001  (absent or broken: say why)
+        return f"{type(err).__name__}: {err}"
+    return None
+
+
+# What the tests skip where it is missing. `--require=kernel,lammps` (the README's test
+# command and CI, which install both) turns a missing one into a failure of the session,
+# so that their tests can't skip silently there.
+OPTIONAL = {
+    "kernel": lambda: None if _kernel_built() else
+    f"the compiled contact kernel is unavailable ({_kernel_reason()})",
+    "lammps": _lammps_problem,
+}
+
+
+def _kernel_reason():
+    from jshear.dem import kernel
+    return kernel.unavailable_reason()
+
+
+def pytest_addoption(parser):
+    parser.addoption("--require", default="", metavar="kernel,lammps",
+                     help="fail the session where one of these is missing, instead of "
+                          "skipping its tests")
+
+
+def pytest_configure(config):
+    wanted = [w.strip() for w in config.getoption("--require").split(",") if w.strip()]
+    unknown = sorted(set(wanted) - set(OPTIONAL))
+    if unknown:
+        raise pytest.UsageError(f"--require: unknown {unknown}; choose from {sorted(OPTIONAL)}")
+    problems = [f"--require={w}: {msg}" for w in wanted if (msg := OPTIONAL[w]())]
+    if problems:
+        pytest.exit("\n".join(problems), returncode=4)
+
+
 # The DEM contact step's paths (`contact_kernel`): the pure-JAX reference and the compiled
 # kernel (skipped where it is not built). A test parametrised over them runs on both.
 PATHS = ["jax", pytest.param("compiled", marks=pytest.mark.skipif(
     not _kernel_built(), reason="the compiled contact kernel is not built"))]
+
+
+@pytest.fixture
+def x64():
+    """jax's 64-bit mode for a test that calls jshear's lower-level functions in float64
+    (`jshear.sweep` and the other entry points scope it themselves)."""
+    import jax
+    with jax.enable_x64(True):
+        yield
 
 
 @pytest.fixture(params=DTYPES, ids=["float32", "float64"])

@@ -21,6 +21,9 @@ from jshear import dem
 from jshear.dem.step import batched_steps
 from jshear.program import member_keys, member_params
 
+# Programs and steps called directly, in float64.
+pytestmark = pytest.mark.usefixtures("x64")
+
 SCENE = dict(n_grains=200, lx=10.0, packing_start=0.45, relax_ekin=1e-6)
 
 

@@ -6,6 +6,18 @@ import pytest
 
 from jshear import random as jrandom
 
+
+@pytest.fixture(autouse=True)
+def x64():
+    # jshear's sweeps run the generator in jax's 64-bit mode (its uint64 multiplies).
+    with jax.enable_x64(True):
+        yield
+
+
+def test_refused_outside_64_bit_mode():
+    with jax.enable_x64(False), pytest.raises(RuntimeError, match="64-bit mode"):
+        jrandom.philox4x32([np.uint32(0)] * 4, [np.uint32(0)] * 2)
+
 # Random123's kat_vectors for philox4x32 with 10 rounds: (counter, key, expected).
 KAT = [
     ((0, 0, 0, 0), (0, 0), (0x6627E8D5, 0xE169C58D, 0xBC57AC4C, 0x9B00DBD8)),
