@@ -120,4 +120,6 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    import jax
+    with jax.enable_x64(True):  # it calls jshear's lower-level functions in float64
+        main()

@@ -3,6 +3,13 @@ in this process (`jshear.driver`) or as parts on workers (`jshear.workers`)."""
 
 from __future__ import annotations
 
+import os
+from collections.abc import Sequence
+from concurrent.futures import Executor
+from typing import Any
+
+import jax
+
 from jshear import _x64
 from jshear import options as joptions
 from jshear.driver import run_program
@@ -11,9 +18,11 @@ from jshear.workers import run as workers_run
 
 
 @_x64.scoped
-def sweep(model: str, *, out=None, progress: bool = True, resume: bool = True,
-          overwrite: bool = False, max_chunks: int | None = None, devices="auto",
-          workers=None, executor=None, **kwargs) -> Result:
+def sweep(model: str, *, out: str | os.PathLike | None = None, progress: bool = True,
+          resume: bool = True, overwrite: bool = False, max_chunks: int | None = None,
+          devices: str | int | Sequence[jax.Device] = "auto",
+          workers: int | str | None = None, executor: Executor | None = None,
+          **kwargs: Any) -> Result:
     """Run a model over a grid of parameter values x seeds.
 
     Examples:
