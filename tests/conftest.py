@@ -1,4 +1,6 @@
+import atexit
 import os
+import shutil
 import sys
 import tempfile
 
@@ -8,6 +10,7 @@ import pytest
 # The suite's own compilation cache, shared by its subprocesses (the command line turns the
 # cache on by default): never the user's ~/.cache.
 os.environ["JSHEAR_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="jshear-test-cache-")
+atexit.register(shutil.rmtree, os.environ["JSHEAR_COMPILATION_CACHE"], ignore_errors=True)
 
 import jshear  # noqa: E402
 

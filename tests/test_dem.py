@@ -1,6 +1,11 @@
 """DEM engine: contact law physics, history, conservation, batching, errors."""
 
+import inspect
+import json
 import math
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -10,6 +15,8 @@ import pytest
 import jshear
 from conftest import DEM_SMALL, PATHS
 from jshear import contact, dem
+from jshear.dem import kernel
+from jshear.dem.config import PACKED_FRACTION, scene_geometry
 
 MEAN_MASS = math.pi / 4
 
@@ -59,9 +66,10 @@ def _pressed_pair(load_fraction, mu=0.3, steps=20000, dtype=np.float64):
         x = x + dt * v
         return (x, v, jnp.stack([xi_x, xi_z])), (x, fx, fn_out)
 
-    init = (jnp.zeros((), dtype), jnp.zeros((), dtype), jnp.zeros(2, dtype))
-    _, (x, ft, fn_out) = jax.lax.scan(step, init, None, length=steps)
-    return np.asarray(x), np.asarray(ft), np.asarray(fn_out), load, law
+    with jax.enable_x64(True):  # the law called directly, in float64
+        init = (jnp.zeros((), dtype), jnp.zeros((), dtype), jnp.zeros(2, dtype))
+        _, (x, ft, fn_out) = jax.lax.scan(step, init, None, length=steps)
+        return np.asarray(x), np.asarray(ft), np.asarray(fn_out), load, law
 
 
 def test_below_coulomb_limit_sticks():
@@ -88,9 +96,12 @@ def test_tangential_force_never_exceeds_coulomb(dtype):
     a = lambda *s: jnp.asarray(rng.normal(size=s), dtype)
     theta = rng.uniform(0, 2 * np.pi, n)
     r = rng.uniform(0.9, 1.0, n)
-    dx, dz = jnp.asarray(r * np.cos(theta), dtype), jnp.asarray(r * np.sin(theta), dtype)
-    fx, fz, _, xi_x, xi_z, _, fn = contact.pair_force(
-        law, dx, dz, a(n), a(n), a(n), a(n), 0.5, 0.5, MEAN_MASS / 2, 0.01 * a(n), 0.01 * a(n), 4e-4)
+    with jax.enable_x64(True):  # the law called directly (float64 needs x64)
+        dx, dz = jnp.asarray(r * np.cos(theta), dtype), jnp.asarray(r * np.sin(theta), dtype)
+        fx, fz, _, xi_x, xi_z, _, fn = contact.pair_force(
+            law, dx, dz, a(n), a(n), a(n), a(n), 0.5, 0.5, MEAN_MASS / 2, 0.01 * a(n),
+            0.01 * a(n), 4e-4)
+    assert fx.dtype == dtype
     # Tangential part: remove the normal component along (dx, dz).
     nx, nz = np.asarray(dx) / r, np.asarray(dz) / r
     f_par = np.asarray(fx) * nx + np.asarray(fz) * nz
@@ -492,12 +503,16 @@ def test_wall_spacing_sets_the_wall_grains():
     assert dem.DemParams(lx=20.0, n_grains=800, wall_spacing=1.25).n_wall == 16
     key = jax.random.PRNGKey(3)
     from jshear.dem import scene
-    default = scene.wall_x(key, 19, 20.0, jnp.float64)
-    np.testing.assert_array_equal(scene.wall_x(key, 19, 20.0, jnp.float64, 1.05), default)
+
+    def wall_x(*args):
+        with jax.enable_x64(True):  # the scene's function called directly, in float64
+            return np.asarray(scene.wall_x(key, *args))
+    default = wall_x(19, 20.0, jnp.float64)
+    assert default.dtype == np.float64
+    np.testing.assert_array_equal(wall_x(19, 20.0, jnp.float64, 1.05), default)
     for spacing in (0.8, 1.25, 1.6):
         n = dem.n_wall_grains(20.0, spacing)
-        gaps = np.diff(np.sort(np.asarray(scene.wall_x(key, n, 20.0, jnp.float64,
-                                                           spacing))))
+        gaps = np.diff(np.sort(wall_x(n, 20.0, jnp.float64, spacing)))
         gaps = np.append(gaps, 20.0 - gaps.sum())  # the periodic gap
         assert abs(gaps.mean() - 20.0 / n) < 1e-12
         # Drawn in [2/3, 4/3] of the spacing, then rescaled by lx / (n spacing) ~ 1.
@@ -525,3 +540,91 @@ def test_files_from_before_wall_spacing_resume_at_the_default():
     assert program.is_identity(json.dumps(old, sort_keys=True))
     rougher = options.build("dem", vw=[1.0], seeds=1, wall_spacing=1.25, **small)
     assert not rougher.is_identity(json.dumps(old, sort_keys=True))
+
+
+# --- Defaults, and parameters that don't depend on the machine ------------------------
+
+def test_system_config_defaults_are_those_of_dem_params():
+    """A SystemConfig built bare has DemParams's defaults (neighbour slots, the bottom
+    wall's height 2 + 2 r_w, skin, radii, ...), and so has free_grains: one value each."""
+    derived = dem.DemParams().system()
+    bare = dem.SystemConfig(n_grains=derived.n_grains, n_wall=derived.n_wall, lx=derived.lx,
+                            box_z=derived.box_z, law=derived.law, dt=derived.dt)
+    defaulted = sorted(dem.SystemConfig._field_defaults)
+    assert {"max_neighbors", "z_bottom", "skin", "wall_radius"} <= set(defaulted)
+    for name in defaulted:
+        if name == "wall_mass":  # DemParams derives it from lx and the density
+            continue
+        assert getattr(bare, name) == getattr(derived, name), name
+    assert derived.z_bottom == scene_geometry(dem.DemParams().scene())[1]
+    assert derived.z_bottom == pytest.approx(2 + dem.DemParams().wall_grain_diameter)
+    free = inspect.signature(dem.free_grains).parameters
+    assert free["max_neighbors"].default == dem.DemParams().max_neighbors
+    assert free["skin"].default == dem.DemParams().skin
+
+
+def test_too_few_grains_refused_at_the_packing_fraction_of_the_profile():
+    """The packing's height that n_grains must give (4 d) is estimated with the same
+    packing fraction as the velocity profile's height (PACKED_FRACTION)."""
+    lx, p = 10.0, 0.2
+    height = lambda n: n * math.pi / 4 * (1 + p**2 / 3) / (lx * PACKED_FRACTION)  # noqa: E731
+    least = math.ceil(4 * PACKED_FRACTION * lx / (math.pi / 4 * (1 + p**2 / 3)))
+    assert height(least) >= 4 > height(least - 1)
+    ok = dem.DemParams(n_grains=least, lx=lx, polydispersity=p, band_span=1.0)
+    assert ok.profile_bins()[0] == round(height(least))
+    with pytest.raises(ValueError, match=rf"the packing would be {height(least - 1):.2f} "
+                                         rf"diameters high .*need n_grains >= {least}"):
+        dem.DemParams(n_grains=least - 1, lx=lx, polydispersity=p, band_span=1.0)
+
+
+_WITHOUT_KERNEL = """
+import json, os, sys
+import jshear
+from jshear import dem, lammps as jl
+from jshear.dem import kernel
+path, out, kw = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
+assert not kernel.available()
+res = jshear.load(path)
+frames = jl.frames_of(res)
+params = dem.DemParams(contact_kernel="compiled")
+try:
+    jshear.sweep("dem", vw=[1.0], seeds=[0], packings=path, out=out, **kw)
+except ValueError as err:
+    refused = str(err)
+else:
+    refused = None
+print(json.dumps(dict(kernel=res.params["contact_kernel"], frames=list(frames["pos"].shape),
+                      params=params.contact_kernel, refused=refused,
+                      wrote=os.path.exists(out))))
+"""
+
+
+@pytest.mark.skipif(not kernel.available(), reason="the compiled contact kernel is not built")
+def test_a_compiled_run_reads_back_on_a_machine_without_the_kernel(dem_small_file, tmp_path):
+    """Parameters are validated by value only: a file of a contact_kernel="compiled" run
+    loads, gives its frames and its DemParams where the kernel can't load (a missing
+    shared object), and a sweep asking for the compiled kernel there is refused before
+    it writes anything, naming the parameter."""
+    kw = dict(DEM_SMALL, duration=0.2, n_blocks=2, contact_kernel="compiled")
+    path = tmp_path / "compiled.h5"
+    jshear.sweep("dem", vw=[1.0], seeds=[0], packings=dem_small_file, frames=True, out=path,
+                 **kw)
+    env = dict(os.environ, JSHEAR_KERNEL_LIB=os.fspath(tmp_path / "nonexistent.so"))
+    proc = subprocess.run([sys.executable, "-c", _WITHOUT_KERNEL, os.fspath(path),
+                           os.fspath(tmp_path / "refused.h5"), json.dumps(kw)],
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["kernel"] == "compiled" and got["params"] == "compiled"
+    assert got["frames"][1] == DEM_SMALL["n_grains"] + 2 * dem.n_wall_grains(DEM_SMALL["lx"])
+    assert got["refused"] is not None and not got["wrote"]
+    assert got["refused"].startswith("contact_kernel='compiled': the compiled contact kernel "
+                                     "is unavailable (OSError"), got["refused"]
+
+
+def test_free_grains_run_in_float64_and_leave_jax_as_it_was():
+    """free_grains and its run_fn turn jax's 64-bit mode on for their own calls only."""
+    (run, carry), _, _ = _gas(seed=5)
+    _, traj = run(carry, 3)
+    assert carry.state.pos.dtype == np.float64 and traj["pos"].dtype == np.float64
+    assert jnp.ones(2).dtype == jnp.float32 and jnp.arange(3).dtype == jnp.int32

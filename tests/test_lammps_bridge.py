@@ -5,6 +5,8 @@ extra `lammps` (skipped without it); the frame round trips don't."""
 import math
 import sys
 
+import jax
+import jax.numpy as jnp
 import matplotlib
 import numpy as np
 import pytest
@@ -58,6 +60,9 @@ def test_trajectories_agree_with_lammps(packing_file, tmp_path):
                  folder=tmp_path / "run", dump_every=every, n_blocks=2)
     ours = jl.jshear_trajectory(pk, 1.0, steps, every)
     theirs = jl.read_dump(tmp_path / "run" / jl.FILES["dump"])
+    # jshear ran in float64 within its calls; the caller's jax keeps its defaults.
+    assert pk.state.pos.dtype == np.float64 and ours["pos"].dtype == np.float64
+    assert jnp.ones(2).dtype == jnp.float32
     F = len(ours["step"])
     assert np.array_equal(theirs["step"][:F], ours["step"])
     err = _position_error(theirs["pos"][:F], ours["pos"], pk.params.lx)
@@ -106,7 +111,8 @@ def test_a_dump_lammps_wrote_reads_back(packing_file, tmp_path):
     fr = jl.read_dump(tmp_path / jl.FILES["dump"])
     n, nw = pk.params.n_grains, pk.params.n_wall
     cfg = pk.params.system()
-    pos0 = np.asarray(jshear.dem.geometry.positions(cfg, pk.state))
+    with jax.enable_x64(True):  # a low-level function, in float64
+        pos0 = np.asarray(jshear.dem.geometry.positions(cfg, pk.state))
     np.testing.assert_array_equal(fr["pos"][0], pos0)
     np.testing.assert_array_equal(fr["radius"][0, :n], pk.state.radius)
     np.testing.assert_array_equal(fr["vel"][0], pk.state.vel)

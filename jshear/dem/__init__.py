@@ -20,6 +20,7 @@ One module per concept:
 * `records`: what a record interval measures (window averages, profile, bands), frames;
 * `packings`: prepared packings and saved states read back;
 * `model`: the sweep model (`build`, `program`, `MODEL`);
+* `setup`: the forces before the first step, as LAMMPS's setup computes them;
 * `free`: free grains (no walls), for collision tests and LAMMPS checks;
 * `system`: `system(cfg)`, the functions of one system with the config bound.
 """
@@ -30,10 +31,11 @@ from jshear.dem.free import free_grains
 from jshear.dem.model import MODEL, build, program
 from jshear.dem.pairs import Lists, attach_list, pair_capacity, regrow
 from jshear.dem.records import OBSERVABLES, STEP_RECORDS
+from jshear.dem.setup import setup_forces
 from jshear.dem.state import DemCarry, DemState
 from jshear.dem.system import System, system
 
 __all__ = ["DemParams", "SystemConfig", "SceneConfig", "ProfileConfig", "DemState", "DemCarry",
            "Lists", "System", "system", "program", "build", "MODEL", "free_grains",
-           "attach_list", "regrow", "pair_capacity", "carries_friction", "grain_area",
+           "attach_list", "regrow", "pair_capacity", "setup_forces", "carries_friction", "grain_area",
            "n_wall_grains", "OBSERVABLES", "STEP_RECORDS"]

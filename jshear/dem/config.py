@@ -15,26 +15,47 @@ import numpy as np
 
 from jshear._checks import check_bool, check_choice, check_dtype, check_float, check_int
 from jshear.contact import ContactLaw, collision
-from jshear.dem import kernel
 from jshear.dem.kernel import CONTACT_KERNELS
 from jshear.params import normalise, param
 
 WALLS = ("pressure", "fixed")
-# Packing fraction of a relaxed sheared packing (estimate, for the profile's bin count).
+# Packing fraction of a relaxed sheared packing: the estimate of a packing's height
+# (`packed_height`), for the profile's bin count and the check that it is high enough.
 PACKED_FRACTION = 0.82
+# The least estimated height of a packing (in d) that DemParams accepts.
+MIN_LAYERS = 4
 # An overlap above this (in d) is flagged as EXCESS_OVERLAP (a blow-up, or dt too large).
 MAX_OVERLAP = 0.2
+# Defaults shared by DemParams and SystemConfig (one value each).
+PRESSURE = 1.0
+POLYDISPERSITY = 0.2
+WALL_GRAIN_DIAMETER = 1.4
+SKIN = 0.3
+MAX_NEIGHBORS = 8
+
+
+def bottom_wall_z(wall_radius: float) -> float:
+    """z of the bottom wall grains' centre line in the scene's box: 2 + 2 r_w."""
+    return 2.0 + 2 * wall_radius
+
+
+def max_grain_radius(polydispersity: float) -> float:
+    """The largest bulk grain radius, (1 + p) / 2."""
+    return 0.5 * (1 + polydispersity)
 
 
 class SystemConfig(NamedTuple):
     """Static configuration of a system (everything that fixes shapes or the law).
+
+    The defaults are those of `DemParams().system()`, except wall_mass (DemParams
+    derives it from lx and the density: the mass of the top wall's grains).
 
     Attributes:
       n_grains: bulk grains n. n_wall: grains per wall (0: no walls, free grains).
       lx: periodic length in x. box_z: height of the (z-periodic, never reached) box.
       law: ContactLaw. dt: time step. pressure: load on the top wall (per length).
       wall_mass: mass of the top wall. wall_radius: radius of the wall grains.
-      z_bottom: z of the bottom wall grains' centres.
+      z_bottom: z of the bottom wall grains' centres (`bottom_wall_z`).
       skin: neighbour-list skin; rebuild when any particle moved more than skin/2.
       max_neighbors: neighbour slots per grain. max_overlap: an overlap above this
         distance (in d, not a fraction of a radius) is flagged EXCESS_OVERLAP.
@@ -54,14 +75,14 @@ class SystemConfig(NamedTuple):
     box_z: float
     law: ContactLaw
     dt: float
-    pressure: float = 1.0
+    pressure: float = PRESSURE
     wall_mass: float = 1.0
-    wall_radius: float = 0.7
-    z_bottom: float = 3.0
-    skin: float = 0.3
-    max_neighbors: int = 16
+    wall_radius: float = WALL_GRAIN_DIAMETER / 2
+    z_bottom: float = bottom_wall_z(WALL_GRAIN_DIAMETER / 2)
+    skin: float = SKIN
+    max_neighbors: int = MAX_NEIGHBORS
     max_overlap: float = MAX_OVERLAP
-    max_radius: float = 0.6
+    max_radius: float = max_grain_radius(POLYDISPERSITY)
     dtype: str = "float64"
     friction: bool | None = None
     fixed_top: bool = False
@@ -127,12 +148,18 @@ def grain_area(n_grains: int, polydispersity: float) -> float:
     return n_grains * math.pi / 4 * (1 + polydispersity**2 / 3)
 
 
+def packed_height(n_grains: int, polydispersity: float, lx: float) -> float:
+    """Estimated height (d) of a relaxed sheared packing: its grains' area over
+    lx PACKED_FRACTION."""
+    return grain_area(n_grains, polydispersity) / (lx * PACKED_FRACTION)
+
+
 def scene_geometry(sc: SceneConfig):
     """Heights of the deposition strip, the bottom wall's centre line and the box."""
     area = grain_area(sc.n_grains, sc.polydispersity)
     rw = sc.wall_grain_diameter / 2
     h0 = area / (sc.lx * sc.packing_start) + 2 * rw
-    z_bottom = 2.0 + 2 * rw
+    z_bottom = bottom_wall_z(rw)
     box_z = z_bottom + h0 + 2.0 + 4 * rw
     return h0, z_bottom, box_z
 
@@ -196,21 +223,25 @@ class DemParams:
         and base seed must equal these (dt, dtype and skin may differ), and it must hold
         every seed asked for.
       contact_kernel: the contact step's path: "compiled" (the C++ kernel through XLA's
-        FFI, CPU only; a ValueError saying why where it is unavailable), "jax" (the pure-
-        JAX step: the reference, the GPU path) or "auto" (default: compiled on a CPU where
-        the kernel is built, JAX otherwise, with one warning where a CPU run falls back).
-        Both agree to rounding; derivatives are the pure-JAX step's.
+        FFI, CPU only; a sweep raises a ValueError saying why where it is unavailable:
+        the parameters themselves are valid on any machine, so a file's are read back
+        anywhere), "jax" (the pure-JAX step: the reference, the GPU path) or "auto"
+        (default: compiled on a CPU where the kernel is built, JAX otherwise, with one
+        warning where a CPU run falls back). Both agree to rounding; derivatives are the
+        pure-JAX step's.
     """
 
     n_grains: int = param(200, "bulk grains", packing=True)
     lx: float = param(10.0, "periodic length in x (d)", packing=True)
     duration: float = param(20.0, "shear time recorded")
     sample_every: float = param(0.1, "record interval (rounded to whole steps)")
-    polydispersity: float = param(0.2, "diameters uniform in [1 - p, 1 + p]", packing=True)
-    wall_grain_diameter: float = param(1.4, "diameter of the wall grains", packing=True)
+    polydispersity: float = param(POLYDISPERSITY, "diameters uniform in [1 - p, 1 + p]",
+                                  packing=True)
+    wall_grain_diameter: float = param(WALL_GRAIN_DIAMETER, "diameter of the wall grains",
+                                       packing=True)
     wall_spacing: float = param(WALL_SPACING, "mean x spacing of the wall grains (d)",
                                 packing=True)
-    pressure: float = param(1.0, "confining stress on the top wall", packing=True)
+    pressure: float = param(PRESSURE, "confining stress on the top wall", packing=True)
     density: float = param(1.0, "grain density (mass per area)", packing=True)
     mu: float = param(0.3, "Coulomb friction coefficient", packing=True)
     kn: float = param(1e4, "normal stiffness", packing=True)
@@ -221,8 +252,9 @@ class DemParams:
     wall_mass: float | None = param(None, "top wall mass (default: its grains' mass)",
                                     kind="optional float", packing=True)
     dt: float | None = param(None, "time step (default t_c / 50)", kind="optional float")
-    skin: float = param(0.3, "neighbour-list skin")
-    max_neighbors: int = param(8, "contact-candidate slots per grain (grown on overflow)")
+    skin: float = param(SKIN, "neighbour-list skin")
+    max_neighbors: int = param(MAX_NEIGHBORS, "contact-candidate slots per grain (grown on "
+                                              "overflow)")
     dtype: str = param("float64", "float dtype", choices=("float64", "float32"))
     profile_bin: float = param(1.0, "nominal velocity-profile bin width (d)")
     band_span: float = param(5.0, "z span of the local strain rate (d)")
@@ -286,7 +318,11 @@ class DemParams:
             normalise(self, friction=check_bool("friction", self.friction))
         if self.packings is not None:
             normalise(self, packings=os.fspath(self.packings))
-        normalise(self, contact_kernel=kernel.check_choice(self.contact_kernel))
+        # The value only: whether the compiled kernel can run here is the machine's
+        # business, checked where a sweep is built (`jshear.dem.model.build`), so that a
+        # file's parameters are read back on any machine.
+        normalise(self, contact_kernel=check_choice("contact_kernel", self.contact_kernel,
+                                                    CONTACT_KERNELS))
 
         gamma_n, t_c = self.collision()
         dt = t_c / 50 if self.dt is None else self.dt
@@ -294,16 +330,18 @@ class DemParams:
         if dt > t_c / 5:
             raise ValueError(f"dt must be in (0, t_c/5 = {t_c / 5:.4g}] for stable contacts "
                              f"(t_c = {t_c:.4g} is the collision time of a mean pair), got {dt}")
-        r_max = 0.5 * (1 + self.polydispersity)
+        r_max = max_grain_radius(self.polydispersity)
         cutoff = 2 * max(r_max, self.wall_radius) + self.skin
         if self.lx < 3 * cutoff:
             raise ValueError(f"lx must be >= 3 neighbour cutoffs = {3 * cutoff:.3g} "
                              f"(cutoff = 2 r_max + skin), got {self.lx}")
-        layers = grain_area(self.n_grains, self.polydispersity) / (0.8 * self.lx)
-        if layers < 4:
+        layers = packed_height(self.n_grains, self.polydispersity, self.lx)
+        if layers < MIN_LAYERS:
+            least = MIN_LAYERS * PACKED_FRACTION * self.lx / grain_area(1, self.polydispersity)
             raise ValueError(f"n_grains too small for lx = {self.lx}: the packing would be "
-                             f"{layers:.1f} diameters high; need n_grains >= "
-                             f"{int(math.ceil(4 * 0.8 * self.lx / grain_area(1, self.polydispersity)))}")
+                             f"{layers:.2f} diameters high (at packing fraction "
+                             f"{PACKED_FRACTION}), at least {MIN_LAYERS} are needed; need "
+                             f"n_grains >= {int(math.ceil(least))}")
         wall_mass = self.wall_mass
         if wall_mass is None:
             wall_mass = self.n_wall * self.density * math.pi * self.wall_radius**2
@@ -366,7 +404,7 @@ class DemParams:
                             wall_mass=self.wall_mass, wall_radius=self.wall_radius,
                             z_bottom=z_bottom, skin=self.skin,
                             max_neighbors=self.max_neighbors,
-                            max_radius=0.5 * (1 + self.polydispersity), dtype=self.dtype,
+                            max_radius=max_grain_radius(self.polydispersity), dtype=self.dtype,
                             friction=self.friction, contact_kernel=self.contact_kernel)
 
     def shear_system(self) -> SystemConfig:
@@ -388,7 +426,7 @@ class DemParams:
 
     def profile_bins(self):
         """(n_bins, span_bins) of the velocity profile."""
-        height = grain_area(self.n_grains, self.polydispersity) / (self.lx * PACKED_FRACTION)
+        height = packed_height(self.n_grains, self.polydispersity, self.lx)
         return (int(round(height / self.profile_bin)),
                 max(1, int(round(self.band_span / self.profile_bin))))
 
@@ -426,4 +464,4 @@ def _check_resolution(dtype: str, kn: float, pressure: float, coordinate: float)
     if lost > 0.01:
         warnings.warn(f"dtype={dtype!r}: position rounding ({eps * coordinate:.2g}) is "
                       f"{lost:.0%} of the contact overlap under the pressure "
-                      f"({overlap:.2g}); float64 resolves it", RuntimeWarning, stacklevel=6)
+                      f"({overlap:.2g}); float64 resolves it", RuntimeWarning, stacklevel=7)

@@ -5,22 +5,28 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax_md import dataclasses
 
+from jshear import _x64
 from jshear._checks import check_dtype, check_int
 from jshear.contact import ContactLaw
 from jshear.dem import kernel
-from jshear.dem.config import SystemConfig, carries_friction
+from jshear.dem.config import MAX_NEIGHBORS, SKIN, SystemConfig, carries_friction
 from jshear.dem.pairs import attach_list, pair_capacity, slot_history
+from jshear.dem.setup import setup_forces
 from jshear.dem.state import DemState
-from jshear.dem.step import batched_steps, force_kick
+from jshear.dem.step import batched_steps
 
 
+@_x64.scoped
 def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None,
-                density: float = 1.0, max_neighbors: int = 8, skin: float = 0.3,
+                density: float = 1.0, max_neighbors: int = MAX_NEIGHBORS, skin: float = SKIN,
                 dtype: str = "float64", friction: bool | None = None,
                 contact_kernel: str = "auto"):
     """Discs in a periodic box with the DEM engine's contact law and integrator, no walls.
+
+    The forces before the first step are those of the initial positions and velocities
+    with zero history, as LAMMPS's setup computes them (`jshear.dem.setup`). Both this
+    call and `run_fn` run in jax's 64-bit mode within the call (`jshear._x64`).
 
     Args:
       pos, vel: `[n, 2]`; radius: `[n]`; omega: `[n]` (default 0).
@@ -62,12 +68,8 @@ def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None
         status=jnp.zeros((), jnp.int32))
     states = jax.tree_util.tree_map(lambda x: x[None], state)
     carry = attach_list(cfg, states, max_neighbors)
-    # Forces of the initial positions, as LAMMPS's setup, before the first step.
     zero = jnp.zeros((1,), dtype)
-    first, _ = jax.jit(jax.vmap(lambda s, v, ls: force_kick(cfg, s, v, 0.0, ls)))(
-        carry.state, zero, carry.contacts)
-    carry = dataclasses.replace(carry, state=dataclasses.replace(
-        carry.state, force=first.force, torque=first.torque))
+    carry = setup_forces(cfg, carry, zero)
 
     def trajectory(states, _):
         s = jax.tree_util.tree_map(lambda x: x[0], states)
@@ -77,6 +79,7 @@ def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None
     _run = jax.jit(lambda carry, steps: batched_steps(cfg, carry, zero, 0.0, steps, trajectory),
                    static_argnums=1)
 
+    @_x64.scoped
     def run_fn(carry, steps: int):
         return _run(carry, check_int("steps", steps, minimum=1))
 

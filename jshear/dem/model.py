@@ -13,6 +13,7 @@ from jax_md import dataclasses
 
 from jshear import devices as jdevices
 from jshear import params as jparams
+from jshear.dem import kernel
 from jshear.dem import packings as jpackings
 from jshear.dem.config import WALL_SPACING, DemParams, SceneConfig, SystemConfig
 from jshear.dem.pairs import attach_list, grown, regrow
@@ -78,8 +79,14 @@ def _prepare(cfg: SystemConfig, params: DemParams, states, timing: dict, group):
 
 
 def build(vws, params: DemParams, options) -> Program:
-    """The DEM shear scene as a sweep Program (`Model.build`)."""
+    """The DEM shear scene as a sweep Program (`Model.build`).
+
+    Raises:
+      ValueError: bad options; contact_kernel="compiled" where the compiled kernel
+        can't run on this machine (DemParams checks only the value).
+    """
     _check_options(params, options)
+    kernel.check_choice(params.contact_kernel)
     cfg = params.system()
     seeds, P, S = options.seeds, len(vws), len(options.seeds)
     records = options.records

@@ -1,28 +1,18 @@
 """LAMMPS (PyPI `lammps[mpi]`, GRANULAR package) as a reference for the DEM engine.
 
-`open_lammps()` returns a LAMMPS instance or None if the optional extra is absent. The
-PyPI wheel links libmpi from the environment's lib folder, which the dynamic loader does
-not search by default, so it is preloaded here.
+`open_lammps()` is the library's `jshear.lammps.open_lammps`, or None where the optional
+extra is absent or broken (its tests then skip; `--require=lammps` makes that a failure).
 """
 
-import ctypes
-import os
-import sys
+from jshear.lammps import open_lammps as _open_lammps
 
 
 def open_lammps(log="none"):
+    """A LAMMPS instance (`jshear.lammps.open_lammps`), or None if it can't be opened."""
     try:
-        lib = os.path.join(sys.prefix, "lib", "libmpi.so.12")
-        if os.path.exists(lib):
-            ctypes.CDLL(lib, mode=ctypes.RTLD_GLOBAL)
-        import lammps
-        lmp = lammps.lammps(cmdargs=["-log", log, "-screen", "none", "-nocite"])
+        return _open_lammps(log=log)
     except Exception:  # noqa: BLE001  (absent or broken optional extra: skip)
         return None
-    if not lmp.has_package("GRANULAR"):
-        lmp.close()
-        return None
-    return lmp
 
 
 def law_commands(law, dt):

@@ -1,18 +1,15 @@
-"""LAMMPS and OVITO interop: a prepared packing sheared in LAMMPS, frames as files.
-
-A prepared packing (a sweep file's /packings, any seed; or a `DemState`) becomes a LAMMPS
-data file and an input script that reproduce jshear's shear scene (paper section 2.1,
-SPEC "DEM scene"); `run` runs them through LAMMPS's Python module (the optional extra
-`lammps`: ``pip install 'jshear[lammps]'``) and reads LAMMPS's time series back as a
+"""The LAMMPS side of the comparison: a prepared packing as a LAMMPS data file and input
+script that reproduce jshear's shear scene (paper section 2.1, SPEC "DEM scene"), run
+through LAMMPS's Python module (the optional extra `lammps`:
+``pip install 'jshear[lammps]'``), and LAMMPS's time series read back as a
 `jshear.Result` with jshear's record names (stress, stress_top, stress_bottom,
 normal_stress, ekin, ekin_rot, gap, inertial_number, velocity_profile), so that `.mean`,
-`.sem` and the plots work on both. `write_dump` / `write_xyz` write a sweep's frames as
-LAMMPS text dumps and extended XYZ (OVITO reads both); `read_dump` reads a dump (jshear's
-or one LAMMPS wrote) back into frames.
+`.sem` and the plots work on both.
 
 Axes: jshear's (x, z) plane is LAMMPS's 2D (x, y) plane; jshear's z is LAMMPS's y and
 jshear's omega is LAMMPS's omega_z. Particles keep jshear's order: bulk grains are atoms
-1..n (type 1), then the bottom wall's grains (type 2) and the top wall's (type 3).
+1..n (type 1), then the bottom wall's grains (type 2) and the top wall's (type 3): the
+atom types of `jshear.formats`, whose `read_dump` reads the dumps LAMMPS writes.
 
 The scene in LAMMPS, and why:
 
@@ -52,10 +49,11 @@ The scene in LAMMPS, and why:
   below m_i by default. `fix aveforce` + `fix setforce` on grains of their own mass
   (the issue's bridge) has the same problem with the grain mass.
 * Tangential history: a data file can't carry it, so it starts at zero on both sides
-  (`start_state` zeroes the state's history; LAMMPS starts every contact at zero).
-  The forces before the first step are those of the initial positions and velocities
-  with zero history, as LAMMPS's setup computes them (its setup does not advance the
-  history); jshear's start takes the same (`start_state`).
+  (`jshear.lammps.compare.start_state` zeroes the state's history; LAMMPS starts every
+  contact at zero). The forces before the first step are those of the initial
+  positions and velocities with zero history, as LAMMPS's setup computes them (its
+  setup does not advance the history); jshear's start takes the same
+  (`jshear.dem.setup.setup_forces`).
 * Integrator: nve/sphere (disc, I = m r^2 / 2) for the bulk, which orders a step as
   jshear does: half kick with the last forces, drift, forces at the new positions with
   the half-step velocities (also in the dashpots, walls included), second half kick.
@@ -71,35 +69,29 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import dataclasses as _dc
 import math
 import os
 import sys
 import tempfile
 import time as _time
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax_md import dataclasses
 
+from jshear import _x64
 from jshear import io as jio
 from jshear import params as jparams
-from jshear import status as jstatus
-from jshear.dem import packings as jpackings
-from jshear.dem.config import DemParams, scene_geometry
+from jshear.dem.config import scene_geometry
 from jshear.dem.geometry import positions
-from jshear.dem.pairs import attach_list, regrow
-from jshear.dem.scene import scene_fn
-from jshear.dem.step import batched_steps, force_kick
+from jshear.formats import BOTTOM, BULK, TOP, read_dump
+from jshear.formats import float_text as _num
+from jshear.lammps.packing import Packing, read_packing
 from jshear.result import Result
 
 EXTRA_HINT = "pip install 'jshear[lammps]'"
 # A bottom-wall grain's mass: m 2^66 / (m + 2^66) == m exactly for any grain mass m.
 HEAVY_MASS = 2.0**66
-# Atom types.
-BULK, BOTTOM, TOP = 1, 2, 3
 RECORDS = ("stress", "stress_top", "stress_bottom", "normal_stress", "ekin", "ekin_rot",
            "gap", "inertial_number")
 FILES = dict(data="packing.data", masses="masses.txt", input="in.shear",
@@ -107,24 +99,11 @@ FILES = dict(data="packing.data", masses="masses.txt", input="in.shear",
              log="log.lammps")
 
 
-class Packing(NamedTuple):
-    """One prepared packing: what the LAMMPS scene is made of.
-
-    Attributes:
-      state: `DemState` of one system (no batch axis; numpy or jax leaves).
-      params: `DemParams` it was prepared with (dt, dtype, skin may differ).
-      seed: its seed (None if not from a sweep file).
-    """
-
-    state: object
-    params: DemParams
-    seed: int | None = None
-
-
-# -- the lammps module ----------------------------------------------------------------
-
 def open_lammps(log: str = "none", screen: str = "none"):
     """A LAMMPS instance from the `lammps` Python module (with the GRANULAR package).
+
+    Args:
+      log, screen: LAMMPS's -log and -screen (a file name, or "none").
 
     Raises:
       ImportError: the module is not installed (naming the extra), or it has no GRANULAR.
@@ -147,110 +126,6 @@ def open_lammps(log: str = "none", screen: str = "none"):
     return lmp
 
 
-# -- packings -------------------------------------------------------------------------
-
-def read_packing(path, seed: int | None = None, **overrides) -> Packing:
-    """The prepared packing of one seed from a sweep file's /packings.
-
-    Args:
-      path: a DEM sweep file (its preparation ran).
-      seed: which seed (default: the first the file holds).
-      overrides: DemParams fields to change (e.g. dt, max_neighbors); the packing's own
-        parameters (`packing=True` fields) are taken from the file.
-    """
-    saved, seeds, meta = jio.read_packings(path)
-    if seed is None:
-        seed = seeds[0]
-    if seed not in seeds:
-        raise ValueError(f"{os.fspath(path)!r} has no packing for seed {seed}; it holds "
-                         f"seeds {seeds}")
-    names = {f.name for f in _dc.fields(DemParams)}
-    kw = {k: v for k, v in meta.items() if k in names}
-    for key in ("dt", "dtype", "skin"):
-        if f"prepared_{key}" in meta:
-            kw[key] = meta[f"prepared_{key}"]
-    kw.update(overrides)
-    params = DemParams(**kw)
-    cfg = params.system()
-    template = jax.eval_shape(jax.vmap(scene_fn(params.scene(), cfg)),
-                              jax.ShapeDtypeStruct((1, 2), jnp.uint32))
-    states = jpackings.read(cfg, path, template, [seed])
-    state = jax.tree_util.tree_map(lambda x: np.asarray(x[0]), states)
-    return Packing(state, params, int(seed))
-
-
-def start_state(packing: Packing, vw: float):
-    """The state jshear shears from to match LAMMPS: history zeroed (a data file can't
-    carry it), the top wall's z velocity zeroed for walls="fixed", and the forces,
-    torques and wall forces those of the initial positions and velocities with zero
-    history and no drag (LAMMPS's setup; the preparation's last forces had its drag).
-
-    Returns:
-      (cfg, carry): the shear SystemConfig and a `DemCarry` of one member.
-    """
-    params = packing.params
-    cfg = params.shear_system()
-    dtype = jnp.dtype(params.dtype)
-    state = jax.tree_util.tree_map(jnp.asarray, packing.state)
-    state = dataclasses.replace(
-        state, xi=jnp.zeros_like(state.xi), time=jnp.zeros((), state.time.dtype),
-        top_vz=jnp.zeros_like(state.top_vz) if cfg.fixed_top else state.top_vz)
-    states = jax.tree_util.tree_map(lambda x: x[None], state)
-    carry = attach_list(cfg, states, max(params.max_neighbors, state.partner.shape[0]))
-    vws = jnp.full((1,), vw, dtype)
-    # LAMMPS's setup does not advance the history: dt = 0 in the law (the half kick
-    # this computes is not kept).
-    setup = cfg._replace(dt=0.0)
-    first, _ = jax.jit(jax.vmap(lambda s, v, ls: force_kick(setup, s, v, 0.0, ls)))(
-        carry.state, vws, carry.contacts)
-    return cfg, dataclasses.replace(carry, state=dataclasses.replace(
-        carry.state, force=first.force, torque=first.torque, wall_force=first.wall_force))
-
-
-def jshear_trajectory(packing: Packing, vw: float, steps: int, every: int = 1) -> dict:
-    """jshear's trajectory of a packing sheared at vw from `start_state` (what LAMMPS
-    runs from the files of `write_inputs`), sampled every `every` steps.
-
-    Returns:
-      dict of numpy arrays: "step" `[F]` (0, every, ...), "pos" `[F, n_total, 2]` (bulk
-      then wall grains), "vel" `[F, n, 2]`, "omega" `[F, n]`, "top_z" `[F]`.
-    """
-    if steps < 1 or every < 1 or steps % every:
-        raise ValueError(f"steps must be a positive multiple of every, got {steps}, {every}")
-    cfg, carry = start_state(packing, vw)
-    vws = jnp.full((1,), vw, jnp.dtype(packing.params.dtype))
-
-    def snap(states):
-        s = jax.tree_util.tree_map(lambda x: x[0], states)
-        return dict(pos=positions(cfg, s), vel=s.vel, omega=s.omega, top_z=s.top_z)
-
-    run = jax.jit(lambda c: batched_steps(cfg, c, vws, 0.0, every,
-                                          lambda states, obs: jnp.zeros(()))[0])
-    out = [jax.device_get(snap(carry.state))]
-    while len(out) <= steps // every:
-        new = run(carry)
-        code = int(new.state.status[0])
-        if code & jstatus.NEIGHBOR_OVERFLOW:  # rerun the chunk with wider rows
-            carry = regrow(cfg, carry)
-            continue
-        if code:
-            raise jstatus.SimulationError(
-                f"jshear_trajectory: {jstatus.describe(code)} within steps "
-                f"{(len(out) - 1) * every}..{len(out) * every}", code=code)
-        carry = new
-        out.append(jax.device_get(snap(carry.state)))
-    traj = {k: np.stack([o[k] for o in out]) for k in out[0]}
-    traj["step"] = np.arange(len(out)) * every
-    return traj
-
-
-# -- writing the LAMMPS scene ---------------------------------------------------------
-
-def _num(x) -> str:
-    """A float as the shortest string that reads back to the same double."""
-    return repr(float(x))
-
-
 def _particles(packing: Packing, vw: float):
     """Positions `[N, 2]`, velocities `[N, 2]`, omega `[N]`, radius, mass, type of every
     particle (bulk, bottom wall, top wall) as LAMMPS gets them."""
@@ -271,6 +146,7 @@ def _particles(packing: Packing, vw: float):
     return pos, vel, omega, radius, mass, types
 
 
+@_x64.scoped
 def write_data(path, packing: Packing, vw: float):
     """The packing as a LAMMPS data file (atom_style sphere, 2D, walls as atom types 2
     and 3), velocities included (walls at +-vw). Masses in it are approximate (LAMMPS
@@ -295,6 +171,7 @@ def write_data(path, packing: Packing, vw: float):
         f.write("\n".join(lines) + "\n")
 
 
+@_x64.scoped
 def write_masses(path, packing: Packing):
     """Every particle's mass as a LAMMPS atomfile (`variable mass atomfile`): bulk rho pi
     r^2, bottom wall HEAVY_MASS, top wall wall_mass / n_wall."""
@@ -397,6 +274,7 @@ def input_script(packing: Packing, vw: float, duration: float, *,
     return "\n".join(lines) + "\n"
 
 
+@_x64.scoped
 def write_inputs(folder, packing: Packing, vw: float, duration: float, *,
                  sample_every: float | None = None, dump_every: int | None = None) -> str:
     """The data file, masses and input script of the scene in `folder` (created);
@@ -422,6 +300,7 @@ def _cwd(folder):
         os.chdir(old)
 
 
+@_x64.scoped
 def run(packing: Packing, vw: float, duration: float, *, folder=None,
         sample_every: float | None = None, n_blocks: int = 10,
         dump_every: int | None = None) -> Result:
@@ -460,6 +339,7 @@ def run(packing: Packing, vw: float, duration: float, *, folder=None,
             tmp.cleanup()
 
 
+@_x64.scoped
 def sweep(path, vw, duration: float, *, seeds=None, folder=None, n_blocks: int = 10,
           sample_every: float | None = None, **overrides) -> Result:
     """The packings of a sweep file sheared in LAMMPS at every vw, one run each
@@ -562,152 +442,3 @@ def read_output(folder, packing: Packing, vw: float, duration: float, *,
                   block_start=edges[:-1] * tpr, timing={"total_s": wall_s, "shear_s": wall_s},
                   complete=True, chunks_done=1, time_per_record=tpr, n_recorded=n_rec,
                   frames=frames, phases=("prepare", "warmup", "shear"))
-
-
-# -- frames out and in ----------------------------------------------------------------
-
-def frames_of(result, param_index: int = 0, seed_index: int = 0) -> dict:
-    """One member's frames of a DEM Result (saved with frames=True), with what a dump
-    needs besides: "time" `[F]`, "pos" `[F, N, 2]` (bulk then wall grains), "radius"
-    `[F, N]`, "vel" `[F, n, 2]`, "omega" `[F, n]` (bulk), "type" `[N]` (1 bulk, 2 bottom
-    wall, 3 top wall), "lx", "box_z", "vw" (the member's wall speed)."""
-    if not result.frames:
-        raise ValueError("this result has no frames (run the sweep with frames=True)")
-    fr = result.frames
-    pos = np.asarray(fr["pos"][param_index, seed_index])
-    n = np.asarray(fr["vel"]).shape[-2]
-    nw = (pos.shape[1] - n) // 2
-    params = result.params
-    names = {f.name for f in _dc.fields(DemParams)}
-    kw = {k: params[k] for k in names if k in params and k != "packings"}
-    box_z = scene_geometry(DemParams(**kw).scene())[2]
-    omega = np.asarray(fr["omega"][param_index, seed_index])
-    return dict(time=np.asarray(fr["time"]), pos=pos,
-                radius=np.asarray(fr["radius"][param_index, seed_index]),
-                vel=np.asarray(fr["vel"][param_index, seed_index]),
-                omega=omega if omega.shape[-1] else np.zeros(pos.shape[:1] + (n,)),
-                type=np.concatenate([np.full(n, BULK), np.full(nw, BOTTOM), np.full(nw, TOP)]),
-                lx=float(params["lx"]), box_z=float(box_z),
-                vw=float(result.param_values[param_index]))
-
-
-def _all_velocities(frames: dict):
-    """`[F, N, 2]` velocities and `[F, N]` spins of every particle: the bulk grains'
-    own; wall grains (vw, 0) and (-vw, 0) (a frame keeps no wall z velocity), no spin."""
-    types = np.asarray(frames["type"])
-    F, N = np.asarray(frames["pos"]).shape[:2]
-    vel = np.zeros((F, N, 2))
-    omega = np.zeros((F, N))
-    bulk = types == BULK
-    vel[:, bulk] = frames["vel"]
-    omega[:, bulk] = frames["omega"]
-    vw = float(frames.get("vw", 0.0))
-    vel[:, types == BOTTOM, 0] = vw
-    vel[:, types == TOP, 0] = -vw
-    return vel, omega
-
-
-def write_dump(path, frames: dict, dt: float | None = None):
-    """Frames (`frames_of`) as a LAMMPS text dump (OVITO reads it): per frame ITEM: TIME,
-    TIMESTEP (time / dt, or the frame's index without dt), the box (x periodic, y
-    bounded: jshear's z) and columns id type x y z radius vx vy vz omegaz, in full
-    precision (%.17g: `read_dump` gives the same doubles back)."""
-    pos, radius = np.asarray(frames["pos"]), np.asarray(frames["radius"])
-    vel, omega = _all_velocities(frames)
-    types = np.asarray(frames["type"])
-    times = np.asarray(frames["time"], float)
-    F, N = pos.shape[:2]
-    with open(path, "w") as f:
-        for k in range(F):
-            step = k if dt is None else int(round(times[k] / dt))
-            f.write(f"ITEM: TIME\n{_num(times[k])}\nITEM: TIMESTEP\n{step}\n"
-                    f"ITEM: NUMBER OF ATOMS\n{N}\nITEM: BOX BOUNDS pp ff pp\n"
-                    f"0.0 {_num(frames['lx'])}\n0.0 {_num(frames['box_z'])}\n-0.5 0.5\n"
-                    "ITEM: ATOMS id type x y z radius vx vy vz omegaz\n")
-            for i in range(N):
-                f.write(f"{i + 1} {types[i]} {pos[k, i, 0]:.17g} {pos[k, i, 1]:.17g} 0 "
-                        f"{radius[k, i]:.17g} {vel[k, i, 0]:.17g} {vel[k, i, 1]:.17g} 0 "
-                        f"{omega[k, i]:.17g}\n")
-
-
-def write_xyz(path, frames: dict):
-    """Frames (`frames_of`) as extended XYZ (OVITO, ASE): per frame the particle count,
-    a comment line with Lattice (lx, box_z, 1), pbc="T F F", Time and Properties, then
-    one line per particle: species (bulk, bottom, top), position (x, y = jshear's z,
-    0), radius, velocity (3), omega (about z), type (1, 2, 3)."""
-    pos, radius = np.asarray(frames["pos"]), np.asarray(frames["radius"])
-    vel, omega = _all_velocities(frames)
-    types = np.asarray(frames["type"])
-    species = {BULK: "bulk", BOTTOM: "bottom", TOP: "top"}
-    props = "species:S:1:pos:R:3:radius:R:1:velo:R:3:omega:R:1:type:I:1"
-    with open(path, "w") as f:
-        for k in range(pos.shape[0]):
-            f.write(f"{pos.shape[1]}\nLattice=\"{_num(frames['lx'])} 0.0 0.0 0.0 "
-                    f"{_num(frames['box_z'])} 0.0 0.0 0.0 1.0\" Properties={props} "
-                    f"Time={float(frames['time'][k])!r} pbc=\"T F F\"\n")
-            for i in range(pos.shape[1]):
-                f.write(f"{species[int(types[i])]} {pos[k, i, 0]:.17g} {pos[k, i, 1]:.17g} 0 "
-                        f"{radius[k, i]:.17g} {vel[k, i, 0]:.17g} {vel[k, i, 1]:.17g} 0 "
-                        f"{omega[k, i]:.17g} {types[i]}\n")
-
-
-def read_dump(path, dt: float | None = None) -> dict:
-    """A LAMMPS text dump (jshear's `write_dump`, or LAMMPS's own `dump custom` with at
-    least id, type, x, y) back into frames, atoms sorted by id.
-
-    Returns:
-      dict: "step" `[F]`, "time" `[F]` (ITEM: TIME, else step * dt, else absent), "pos"
-      `[F, N, 2]`, "type" `[N]`, and where the dump has them "radius" `[F, N]`, "vel"
-      `[F, n, 2]` and "omega" `[F, n]` of the bulk grains (type 1), "lx", "box_z".
-    """
-    steps, times, frames = [], [], []
-    bounds = None
-    with open(path) as f:
-        lines = f.read().splitlines()
-    i = 0
-    while i < len(lines):
-        item = lines[i].strip()
-        if item == "ITEM: TIME":
-            times.append(float(lines[i + 1]))
-            i += 2
-        elif item == "ITEM: TIMESTEP":
-            steps.append(int(lines[i + 1]))
-            i += 2
-        elif item == "ITEM: NUMBER OF ATOMS":
-            count = int(lines[i + 1])
-            i += 2
-        elif item.startswith("ITEM: BOX BOUNDS"):
-            bounds = np.array([lines[i + 1 + k].split()[:2] for k in range(3)], float)
-            i += 4
-        elif item.startswith("ITEM: ATOMS"):
-            columns = item.split()[2:]
-            table = np.array([lines[i + 1 + k].split() for k in range(count)], float)
-            frames.append(dict(zip(columns, table.T)))
-            i += 1 + count
-        else:
-            raise ValueError(f"{os.fspath(path)!r} line {i + 1}: not a LAMMPS text dump "
-                             f"item: {lines[i]!r}")
-    if not frames:
-        raise ValueError(f"{os.fspath(path)!r} holds no frames")
-    order = [np.argsort(fr["id"]) for fr in frames]
-    col = {name: np.stack([fr[name][o] for fr, o in zip(frames, order)])
-           for name in frames[0]}
-    types = col["type"][0].astype(int)
-    bulk = types == BULK
-    out = dict(step=np.array(steps), pos=np.stack([col["x"], col["y"]], axis=-1),
-               type=types)
-    if len(times) == len(steps):
-        out["time"] = np.array(times)
-    elif dt is not None:
-        out["time"] = np.array(steps) * dt
-    if "radius" in col:
-        out["radius"] = col["radius"]
-    elif "diameter" in col:
-        out["radius"] = 0.5 * col["diameter"]
-    if "vx" in col:
-        out["vel"] = np.stack([col["vx"], col["vy"]], axis=-1)[:, bulk]
-    if "omegaz" in col:
-        out["omega"] = col["omegaz"][:, bulk]
-    if bounds is not None:
-        out["lx"], out["box_z"] = float(bounds[0, 1] - bounds[0, 0]), float(bounds[1, 1])
-    return out
