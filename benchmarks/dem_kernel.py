@@ -15,6 +15,7 @@ shared machine), best of REPEATS rounds of STEPS steps; microseconds per step:
   * how close the kernel's forces come to XLA's on the packing.
 
     python benchmarks/dem_kernel.py                        # all; writes RESULTS.md
+                                                           # (between its markers)
     python benchmarks/dem_kernel.py --worker N LX DTYPE M  # one configuration (JSON)
 
 JSHEAR_KERNEL_LIB picks another build of the kernel (e.g. JSHEAR_NATIVE=1) to compare.
@@ -110,6 +111,37 @@ def measure(n_grains, lx, dtype, members):
     return dict(n=n_grains, dtype=dtype, members=members, pairs=pairs, us=out, agreement=agree)
 
 
+SECTION = "dem-kernel"  # its markers in benchmarks/RESULTS.md: <!-- dem-kernel:start/end -->
+
+
+def section(results, machine, load_before, load_after, cores):
+    """The RESULTS.md section (markdown lines, markers included) of the workers' results
+    (`measure`'s dicts, in run order)."""
+    names = list(results[0]["us"])
+    lines = [f"<!-- {SECTION}:start -->",
+             "**The step's parts** (`python benchmarks/dem_kernel.py`)", "",
+             f"Machine: {machine}; one core (`taskset -c {CORE}`, one-thread XLA), one vmap "
+             f"over the members, cases interleaved, best of {REPEATS} rounds of {STEPS} steps; "
+             "microseconds per step **per member**. Load average (1 min, "
+             f"{cores} cores) {load_before:.2f} before, "
+             f"{load_after:.2f} after: other jobs shared the machine.", "",
+             "| grains | dtype | members | " + " | ".join(names) + " |",
+             "|---|---|---|" + "---|" * len(names)]
+    for r in results:
+        m = r["members"]
+        lines.append(f"| {r['n']} | {r['dtype']} | {m} | "
+                     + " | ".join(f"{r['us'][k] / m:.1f}" for k in names) + " |")
+    lines += ["", "Agreement of the kernel's contact step with XLA's on the packing (max |diff| "
+              "/ max |value|; fraction bitwise equal):", ""]
+    for r in results:
+        if r["members"] == 1:
+            lines.append(f"- {r['n']} grains, {r['dtype']}, {r['pairs']} pairs: " + "; ".join(
+                f"{k} {v['rel']:.1e} ({100 * v['bitwise']:.0f} % equal)"
+                for k, v in r["agreement"].items()))
+    lines += ["", f"<!-- {SECTION}:end -->"]
+    return lines
+
+
 def main():
     if len(sys.argv) == 6 and sys.argv[1] == "--worker":
         n, lx, dtype, m = sys.argv[2:]
@@ -126,29 +158,10 @@ def main():
                                          os.path.abspath(__file__), "--worker", str(n), str(lx),
                                          dtype, str(members)], env=env))
                 print(results[-1], flush=True)
-    names = list(results[0]["us"])
-    lines = ["<!-- dem-kernel:start -->",
-             "## The compiled contact kernel, step by step (`python benchmarks/dem_kernel.py`)",
-             "", f"Machine: {machine()}; one core (`taskset -c {CORE}`, one-thread XLA), one vmap "
-             f"over the members, cases interleaved, best of {REPEATS} rounds of {STEPS} steps; "
-             "microseconds per step **per member**. Load average (1 min, "
-             f"{os.cpu_count()} cores) {load_before:.2f} before, "
-             f"{os.getloadavg()[0]:.2f} after: other jobs shared the machine.", "",
-             "| grains | dtype | members | " + " | ".join(names) + " |",
-             "|---|---|---|" + "---|" * len(names)]
-    for r in results:
-        m = r["members"]
-        lines.append(f"| {r['n']} | {r['dtype']} | {m} | "
-                     + " | ".join(f"{r['us'][k] / m:.1f}" for k in names) + " |")
-    lines += ["", "Agreement of the kernel's contact step with XLA's on the packing (max |diff| "
-              "/ max |value|; fraction bitwise equal):", ""]
-    for r in results:
-        if r["members"] == 1:
-            lines.append(f"- {r['n']} grains, {r['dtype']}, {r['pairs']} pairs: " + "; ".join(
-                f"{k} {v['rel']:.1e} ({100 * v['bitwise']:.0f} % equal)"
-                for k, v in r["agreement"].items()))
-    lines += ["", "<!-- dem-kernel:end -->"]
-    publish("dem-kernel", lines)
+    # Between its markers, in place of the last run's (the section "The compiled contact
+    # kernel (issue 12)" of RESULTS.md holds them).
+    publish(SECTION, section(results, machine(), load_before, os.getloadavg()[0],
+                             os.cpu_count()))
 
 
 if __name__ == "__main__":

@@ -218,10 +218,15 @@ def publish(name, lines):
 def write_section(path, name, text):
     start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
     old = open(path).read() if os.path.exists(path) else "# Benchmark results\n\n"
-    if start in old and end in old:
+    found = (old.count(start), old.count(end))
+    if found == (1, 1) and old.index(start) < old.index(end):
         new = old[:old.index(start)] + text + old[old.index(end) + len(end):]
-    else:
+    elif found == (0, 0):
+        print(f"{path}: no section {name!r} yet, appended at the end")
         new = old.rstrip() + "\n\n" + text + "\n"
+    else:
+        raise ValueError(f"{path}: the markers of section {name!r} are broken ({found[0]} "
+                         f"start and {found[1]} end markers); fix them by hand")
     with open(path, "w") as f:
         f.write(new)
 

@@ -33,10 +33,12 @@ from __future__ import annotations
 
 import json
 import os
+from typing import Iterable, Union
 
 import h5py
 import numpy as np
 
+from jshear import models
 from jshear._version import __version__
 from jshear.program import leaf_names
 from jshear.result import Result
@@ -44,6 +46,9 @@ from jshear.result import Result
 FORMAT = "jshear-sweep"
 FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
+
+# A file path, as `open` takes it.
+FilePath = Union[str, "os.PathLike[str]"]
 
 
 def _attr_value(value):
@@ -74,7 +79,7 @@ def record_bytes(program) -> dict:
                 per_record=sum(_bytes(program, n) for n in program.record_names))
 
 
-def check_out(path):
+def check_out(path: FilePath | None) -> str | None:
     """Refuse an `out` path whose folder does not exist, before anything runs."""
     if path is None:
         return None
@@ -344,7 +349,7 @@ def _read_identity(path: str):
         return None, None
 
 
-def is_sweep_file(path) -> bool:
+def is_sweep_file(path: FilePath) -> bool:
     """Whether `path` is a readable jshear sweep file."""
     return _read_identity(os.fspath(path))[0] is not None
 
@@ -389,7 +394,7 @@ def _open_sweep_file(path, what: str = "sweep file"):
     return f
 
 
-def read_packings(path):
+def read_packings(path: FilePath) -> tuple[dict | list, list[int], dict]:
     """The packings a sweep file keeps: (leaves, seeds, meta), or an error saying why."""
     path = os.fspath(path)
     if not os.path.exists(path):
@@ -441,7 +446,7 @@ def read_result(f: h5py.File) -> Result:
                   phases=[str(p) for p in attrs["phases"]] if "phases" in attrs else None)
 
 
-def load(path) -> Result:
+def load(path: FilePath) -> Result:
     """Read a sweep file written by `jshear.sweep(..., out=path)` into a Result.
 
     A file of an unfinished sweep loads too (`result.complete` is False); its unfinished
@@ -452,7 +457,7 @@ def load(path) -> Result:
         return read_result(f)
 
 
-def as_result(source) -> Result:
+def as_result(source: Result | FilePath) -> Result:
     """A Result as it is, or loaded from a sweep file path."""
     if isinstance(source, Result):
         return source
@@ -476,25 +481,38 @@ def _part_of(path):
                 tuple(int(s) for s in f.attrs["sweep_seeds"]), seeds, bool(f.attrs["complete"]))
 
 
-def merge(paths, out, *, overwrite: bool = False) -> Result:
+def merge(paths: Iterable[FilePath], out: FilePath, *, overwrite: bool = False) -> Result:
     """Join the files of the N parts of a sweep (`sweep(..., part="K/N")`) into one sweep
     file, equal to the one a single sweep of all seeds writes: records, block sums,
     frames and packings side by side along the seed axis, timing summed. The merged file
     is complete and loads as any other; it keeps no checkpoint (there is nothing left to
-    run).
+    run). Where a part's neighbour rows grew in its preparation (the DEM), the model
+    widens the other parts' packings to match (its `pad_packings`): packings are never
+    left out. Nothing is written at `out` unless the merge succeeds.
+
+    Args:
+      paths: the part files, in any order.
+      out: the merged sweep file.
+      overwrite: replace an existing file at `out`.
+
+    Returns:
+      The merged sweep's Result (`load(out)`).
 
     Raises:
-      ValueError: parts of different sweeps, a part missing or given twice, or a part not
-        finished (naming the files and the parts).
+      ValueError: parts of different sweeps, a part missing or given twice, a part not
+        finished (naming the files and the parts), or packings of shapes that the model
+        can't widen to one (naming the files and the shapes).
     """
-    paths = [os.fspath(p) for p in paths]
-    if not paths:
+    part_paths = [os.fspath(p) for p in paths]
+    if not part_paths:
         raise ValueError("merge needs the part files of one sweep")
-    out = check_out(out)
-    if os.path.exists(out) and not overwrite:
-        raise ValueError(f"out={out!r} exists; choose another path or pass overwrite=True")
-    parts = [(p, _part_of(p)) for p in paths]
-    first = paths[0]
+    out_path = check_out(out)
+    if out_path is None:
+        raise ValueError("out: merge needs a file path for the merged sweep, got None")
+    if os.path.exists(out_path) and not overwrite:
+        raise ValueError(f"out={out_path!r} exists; choose another path or pass overwrite=True")
+    parts = [(p, _part_of(p)) for p in part_paths]
+    first = part_paths[0]
     identity, (_, n), sweep_seeds, _, _ = parts[0][1]
     for p, (ident, (k, n_p), all_seeds, _, _) in parts:
         if ident != identity or n_p != n or all_seeds != sweep_seeds:
@@ -502,7 +520,8 @@ def merge(paths, out, *, overwrite: bool = False) -> Result:
                                        dict(ident, seeds=list(all_seeds)))
             raise ValueError(f"{p!r} is a part of another sweep than {first!r} ({why}; parts "
                              f"{n_p} and {n})")
-    by_k, seeds_of = {}, {}
+    by_k: dict[int, str] = {}
+    seeds_of: dict[int, list] = {}
     for p, (_, (k, _), _, part_seeds, complete) in parts:
         if k in by_k:
             raise ValueError(f"part {k}/{n} is given twice: {by_k[k]!r} and {p!r}")
@@ -519,13 +538,17 @@ def merge(paths, out, *, overwrite: bool = False) -> Result:
     if tuple(seeds) != sweep_seeds:
         raise ValueError(f"the parts hold seeds {seeds}, not the sweep's {list(sweep_seeds)}")
     files = [h5py.File(p, "r") for p in ordered]
+    partial = f"{out_path}.merging"
     try:
-        with h5py.File(out, "w") as g:
+        with h5py.File(partial, "w") as g:
             _write_merged(files, g, dict(identity, seeds=list(sweep_seeds)))
+        os.replace(partial, out_path)
     finally:
         for f in files:
             f.close()
-    return load(out)
+        if os.path.exists(partial):
+            os.remove(partial)
+    return load(out_path)
 
 
 def _write_merged(files, g, identity: dict):
@@ -552,20 +575,9 @@ def _write_merged(files, g, identity: dict):
                 out[name] = np.concatenate([f[f"{group}/{name}"][()] for f in files],
                                            axis=_SEED_AXIS)
     if "packings" in f0:
-        leaves = [read_leaves(f["packings"]) for f in files]
-        names = list(leaves[0])
-        shapes_agree = all(isinstance(lv, dict) and
-                           all(lv[k].shape[1:] == leaves[0][k].shape[1:] for k in names)
-                           for lv in leaves)
-        if shapes_agree:  # (parts whose rows grew differently keep their own packings)
-            pk = g.create_group("packings")
-            for k in names:
-                pk.create_dataset(k, data=np.concatenate([lv[k] for lv in leaves]))
-            pk.attrs["leaves"] = np.asarray(names, dtype=h5py.string_dtype())
-            pk.attrs["seeds"] = np.asarray(identity["seeds"])
-            pk.attrs["meta"] = f0["packings"].attrs["meta"]
+        _write_merged_packings(files, g, identity)
     timing = g.create_group("timing")
-    totals = {}
+    totals: dict[str, float | int] = {}
     for f in files:  # seconds and work add up; a time span is the longest part's
         for key, value in f["timing"].attrs.items():
             value = _py(value)
@@ -574,7 +586,77 @@ def _write_merged(files, g, identity: dict):
     timing.attrs.update(totals)
 
 
-def add_timing(path, **values):
+def _packing_leaves(f: h5py.File) -> dict[str, np.ndarray]:
+    """A part's saved packings as {leaf name: [S, ...]} (format 1: names "0", "1", ...)."""
+    if "packings" not in f:
+        raise ValueError(f"{f.filename!r} holds no prepared packings, where the other parts "
+                         f"of its sweep do: the file is damaged; run the part again")
+    saved = read_leaves(f["packings"])
+    return saved if isinstance(saved, dict) else {str(i): x for i, x in enumerate(saved)}
+
+
+def _write_merged_packings(files: list[h5py.File], g: h5py.File, identity: dict) -> None:
+    """The parts' packings side by side along the seed axis. Parts of one sweep hold
+    packings of the same shapes, except where a part's neighbour rows grew during its
+    preparation (the DEM's `partner` rows and the history sized by them): those leaves
+    are widened to the widest part's by the model's `pad_packings(leaves, shapes)` (a
+    part's leaves `{name: [S, ...]}`, the trailing shapes wanted), which adds only empty
+    rows, so that every seed's packing stays what its part prepared.
+
+    Raises:
+      ValueError: the shapes differ and the model can't widen them (naming the files
+        and the shapes), or the parts' packings hold different leaves.
+    """
+    f0 = files[0]
+    leaves = [_packing_leaves(f) for f in files]
+    names = list(leaves[0])
+    layout = "leaves" if "leaves" in f0["packings"].attrs else "n_leaves"
+    for f, lv in zip(files[1:], leaves[1:]):
+        if list(lv) != names:
+            raise ValueError(f"the packings of {f.filename!r} hold the leaves {list(lv)}, those "
+                             f"of {f0.filename!r} {names}: not parts of one sweep")
+
+    def differing() -> dict[str, list[tuple[int, ...]]]:
+        return {k: [tuple(lv[k].shape[1:]) for lv in leaves] for k in names
+                if len({lv[k].shape[1:] for lv in leaves}) > 1}
+    shapes = differing()
+    if shapes:
+        model = str(f0.attrs["model"])
+        pad = models.lookup(model, "pad_packings")
+        ranks_agree = all(len(set(map(len, s))) == 1 for s in shapes.values())
+        if pad is None or not callable(pad) or layout != "leaves" or not ranks_agree:
+            detail = "; ".join(
+                f"{k}: " + ", ".join(f"{list(s)} in {f.filename!r}" for s, f in zip(shp, files))
+                for k, shp in shapes.items())
+            why = (f"the {model!r} model can't widen them (it has no pad_packings)"
+                   if pad is None or not callable(pad) else
+                   "they are of format version 1, which can't be widened"
+                   if layout != "leaves" else "their ranks differ")
+            raise ValueError(f"merge: the parts' packings differ in shape (per seed: {detail}) "
+                             f"and {why}; merging would lose them. Rerun the parts with "
+                             f"rows wide enough for every seed (e.g. a larger max_neighbors)")
+        target = {k: tuple(max(dims) for dims in zip(*shp)) for k, shp in shapes.items()}
+        for i, lv in enumerate(leaves):
+            want = {k: t for k, t in target.items() if lv[k].shape[1:] != t}
+            if want:
+                widened = pad(lv, want)
+                leaves[i] = {k: np.asarray(widened[k]) for k in names}
+        left = differing()
+        if left:
+            raise ValueError(f"merge: the {model!r} model's pad_packings left the packings' "
+                             f"shapes unequal: {left}")
+    pk = g.create_group("packings")
+    for k in names:
+        pk.create_dataset(k, data=np.concatenate([lv[k] for lv in leaves]))
+    if layout == "leaves":
+        pk.attrs["leaves"] = np.asarray(names, dtype=h5py.string_dtype())
+    else:
+        pk.attrs["n_leaves"] = len(names)
+    pk.attrs["seeds"] = np.asarray(identity["seeds"])
+    pk.attrs["meta"] = f0["packings"].attrs["meta"]
+
+
+def add_timing(path: FilePath, **values) -> None:
     """Add entries to a sweep file's timing (e.g. the workers' wall time and the merge's)."""
     with h5py.File(os.fspath(path), "r+") as f:
         f["timing"].attrs.update(values)

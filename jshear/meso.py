@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax_md import dataclasses as jmd_dataclasses
 
-from jshear import observables
+from jshear import _x64, observables
 from jshear import params as jparams
 from jshear import random as jrandom
 from jshear._checks import check_choice, check_dtype, check_int
@@ -172,6 +172,7 @@ def lattice_model(size: int, *, radius: int = 1, boundary: str = "open",
     return MesoModel(init_fn=init_fn, step_fn=step_fn, apply_fn=apply_fn)
 
 
+@_x64.scoped
 def simulate(key, delta, *, steps: int, burn_in: int = 0, size: int = 80, **model_kwargs):
     """Run one lattice for `steps` steps and return the records after `burn_in`.
 

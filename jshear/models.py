@@ -62,6 +62,9 @@ class Model(Protocol):
       default_discard(params) -> transient (time units) left out of plotted averages.
     Optional result extras, called by `Result` (e.g. `Result.profile_z()`):
       profile_z(result), strain(result).
+    Optional file extras, called by `jshear.merge`:
+      pad_packings(leaves, shapes) -> the saved packings `{leaf: [S, ...]}` widened to
+        another part's trailing `shapes` (parts whose capacities grew differently).
     """
 
     def check_axis(self, values) -> np.ndarray: ...

@@ -4,16 +4,20 @@ what it will cost on this machine."""
 from __future__ import annotations
 
 import math
+import os
+from typing import Any
 
 import numpy as np
 
 from jshear import models
 from jshear._checks import check_float, check_int
 from jshear.io import as_result
+from jshear.result import Result
 
 
-def plan(pilot, name: str = "stress", *, target_sem: float, discard: float = 0.0,
-         seeds: int | None = None, duration: float | None = None) -> dict:
+def plan(pilot: Result | str | os.PathLike[str], name: str = "stress", *, target_sem: float,
+         discard: float = 0.0, seeds: int | None = None,
+         duration: float | None = None) -> dict[str, Any]:
     """Seeds and run length for a target standard error of `mean(name)`, from a pilot.
 
     The pilot's error at each parameter value is scaled as 1 / sqrt(seeds x recorded
@@ -48,7 +52,7 @@ def plan(pilot, name: str = "stress", *, target_sem: float, discard: float = 0.0
                          f"(one seed and one block?); run the pilot with seeds >= 2")
     P, S_p = len(res.param_values), len(res.seeds)
     length_name = models.lookup(res.model, "length_param")
-    if length_name is None:
+    if not isinstance(length_name, str):
         raise ValueError(f"plan needs the model {res.model!r} (its run-length parameter)")
     # The run length counts the warm-up (the model's burn-in; the DEM has none, its
     # preparation is apart), in the records' time units.

@@ -1,36 +1,54 @@
 """Figures of the paper from a Result or a sweep file (matplotlib).
 
-Each function takes a `Result` (or a path to a sweep file) and an optional matplotlib
-Axes, draws one panel, and returns the Axes.
+Each panel function takes a `Result` (or a path to a sweep file) and an optional
+matplotlib Axes, draws one panel, and returns the Axes; the figure functions
+(`figures`, `compare`, `profiles_figure`) return their Figures.
 """
 
 from __future__ import annotations
 
 import os
+from typing import TYPE_CHECKING, Any, Iterable, Sequence, Union, cast
 
 import numpy as np
 
 from jshear import models, observables
-from jshear.io import as_result
+from jshear.io import FilePath, as_result
+from jshear.result import Result
+
+if TYPE_CHECKING:
+    from matplotlib.animation import FuncAnimation
+    from matplotlib.axes import Axes
+    from matplotlib.axis import Axis
+    from matplotlib.figure import Figure
+
+# What every function draws from: a Result, or a sweep file's path.
+Source = Union[Result, FilePath]
 
 
-def _result(source):
+def _result(source: Source) -> Result:
     return as_result(source)
 
 
-def _axes(ax):
+def _figure(ax: Axes) -> Figure:
+    """The Figure of an Axes that a function here made (a top-level one)."""
+    return cast("Figure", ax.figure)
+
+
+def _axes(ax: Axes | None) -> Axes:
     if ax is None:
         import matplotlib.pyplot as plt
         _, ax = plt.subplots(figsize=(4.5, 3.5), constrained_layout=True)
     return ax
 
 
-def _axis_label(res) -> str:
+def _axis_label(res: Result) -> str:
     return models.axis_label(res.model, res.param_name)
 
 
-def mean_vs_param(source, name: str, *, ax=None, discard: float = 0.0, label=None,
-                  ylabel=None, logx=None, **plot_kw):
+def mean_vs_param(source: Source, name: str, *, ax: Axes | None = None, discard: float = 0.0,
+                  label: str | None = None, ylabel: str | None = None,
+                  logx: bool | None = None, **plot_kw: Any) -> Axes:
     """A record's mean against the sweep parameter, with standard-error bars."""
     res = _result(source)
     ax = _axes(ax)
@@ -45,7 +63,8 @@ def mean_vs_param(source, name: str, *, ax=None, discard: float = 0.0, label=Non
     return ax
 
 
-def shear_bands(source, *, ax=None, discard: float = 0.0, label=None):
+def shear_bands(source: Source, *, ax: Axes | None = None, discard: float = 0.0,
+                label: str | None = None) -> Axes:
     """Mean number of shear bands n_sb against the sweep parameter (paper Fig. 4a/4b)."""
     ax = mean_vs_param(source, "n_sb", ax=ax, discard=discard, label=label,
                        ylabel=r"$n_{sb}$")
@@ -53,7 +72,8 @@ def shear_bands(source, *, ax=None, discard: float = 0.0, label=None):
     return ax
 
 
-def stress(source, *, ax=None, discard: float = 0.0, label=None):
+def stress(source: Source, *, ax: Axes | None = None, discard: float = 0.0,
+           label: str | None = None) -> Axes:
     """Mean shear stress sigma_xz / sigma_zz with errors (paper Fig. 4c/4d)."""
     ax = mean_vs_param(source, "stress", ax=ax, discard=discard, label=label,
                        ylabel=r"$\sigma_{xz}/\sigma_{zz}$")
@@ -61,8 +81,10 @@ def stress(source, *, ax=None, discard: float = 0.0, label=None):
     return ax
 
 
-def avalanche_distribution(source, *, ax=None, level=None, kind: str = "below",
-                           discard: float = 0.0, bins_per_decade: int = 5, select=None):
+def avalanche_distribution(source: Source, *, ax: Axes | None = None,
+                           level: float | None = None, kind: str = "below",
+                           discard: float = 0.0, bins_per_decade: int = 5,
+                           select: Iterable[int] | None = None) -> Axes:
     """Log-binned avalanche size distribution P(s) per parameter value (Fig. 2/5).
 
     Args:
@@ -85,7 +107,7 @@ def avalanche_distribution(source, *, ax=None, level=None, kind: str = "below",
     return ax
 
 
-def readable_log_ticks(axis):
+def readable_log_ticks(axis: Axis) -> None:
     """Labels at 1, 2 and 5 per decade on a log axis, none on the minor ticks (which
     matplotlib labels, overlapping, when the axis spans less than about a decade)."""
     from matplotlib import ticker
@@ -94,7 +116,8 @@ def readable_log_ticks(axis):
     axis.set_minor_formatter(ticker.NullFormatter())
 
 
-def clip_start_up(ax, time, lines, skip: float, label: str = "start-up peak"):
+def clip_start_up(ax: Axes, time: np.ndarray, lines: Sequence[np.ndarray], skip: float,
+                  label: str = "start-up peak") -> None:
     """Y limits from the lines' values after `time > skip` (1st to 95th percentile,
     padded by 20 %), so a start-up impulse does not flatten the transient; the clipped
     peak is named in a note on the panel.
@@ -116,17 +139,18 @@ def clip_start_up(ax, time, lines, skip: float, label: str = "start-up peak"):
                 ha="right", va="top", fontsize="small")
 
 
-def _param_index(res, value):
+def _param_index(res: Result, value: float) -> int:
     """Index of the sweep value nearest `value` (None: all)."""
     return int(np.argmin(np.abs(res.param_values - float(value))))
 
 
-def _param_label(res, p):
+def _param_label(res: Result, p: int) -> str:
     return f"{_axis_label(res)} = {res.param_values[p]:g}"
 
 
-def transients(source, *, axes=None, names=("ekin", "stress"), against: str = "strain",
-               select=None, start_up: float = 1.0):
+def transients(source: Source, *, axes: Sequence[Axes] | None = None,
+               names: Sequence[str] = ("ekin", "stress"), against: str = "strain",
+               select: Iterable[int] | None = None, start_up: float = 1.0) -> list[Axes]:
     """Seed-mean series from the start of shear for each v_w (paper Fig. 1: E_kin and
     sigma_xz against the shear strain 2 v_w t / gap).
 
@@ -136,6 +160,9 @@ def transients(source, *, axes=None, names=("ekin", "stress"), against: str = "s
       select: indices of the sweep values to draw (default all).
       start_up: the stress panel's y range leaves out the first `start_up` time units
         (the impulse of the walls starting, up to ~20 P), and names its peak.
+
+    Returns:
+      The Axes, one per name.
     """
     res = _result(source)
     if against not in ("strain", "time"):
@@ -145,9 +172,10 @@ def transients(source, *, axes=None, names=("ekin", "stress"), against: str = "s
             raise ValueError(f"transients need the series of {name!r} (series=[{name!r}, ...])")
     if axes is None:
         import matplotlib.pyplot as plt
-        _, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 3.5),
+        _, grid = plt.subplots(1, len(names), figsize=(4.5 * len(names), 3.5),
                                constrained_layout=True, squeeze=False)
-        axes = axes[0]
+        axes = list(grid[0])
+    axes = list(axes)
     n = res.n_recorded
     x_all = res.strain() if against == "strain" else np.broadcast_to(
         res.data["time"], (len(res.param_values), len(res.data["time"])))
@@ -172,8 +200,9 @@ def transients(source, *, axes=None, names=("ekin", "stress"), against: str = "s
     return axes
 
 
-def velocity_profiles(source, *, vw=None, ax=None, samples=3, seed: int = 0,
-                      discard: float = 0.0, mean: bool = True):
+def velocity_profiles(source: Source, *, vw: float | None = None, ax: Axes | None = None,
+                      samples: int = 3, seed: int = 0, discard: float = 0.0,
+                      mean: bool = True) -> Axes:
     """Velocity profiles v_x(z) of one v_w (paper Fig. 3): `samples` instantaneous
     (record-window) profiles of one seed, evenly spaced in time, and the time mean.
 
@@ -209,7 +238,8 @@ def velocity_profiles(source, *, vw=None, ax=None, samples=3, seed: int = 0,
     return ax
 
 
-def ekin_scaling(source, *, ax=None, discard: float = 0.0, label=None):
+def ekin_scaling(source: Source, *, ax: Axes | None = None, discard: float = 0.0,
+                 label: str | None = None) -> Axes:
     """Steady-state E_kin / v_w^2 against v_w with errors (paper Fig. 6)."""
     res = _result(source)
     ax = _axes(ax)
@@ -226,7 +256,8 @@ def ekin_scaling(source, *, ax=None, discard: float = 0.0, label=None):
     return ax
 
 
-def _frame(res, vw, seed, frame):
+def _frame(res: Result, vw: float | None, seed: int,
+           frame: int) -> tuple[int, dict[str, np.ndarray]]:
     if not res.frames:
         raise ValueError("this result has no frames; run the sweep with frames=True")
     p = 0 if vw is None else _param_index(res, vw)
@@ -236,7 +267,7 @@ def _frame(res, vw, seed, frame):
     return p, {k: v[p, seed, frame] if k != "time" else v[frame] for k, v in res.frames.items()}
 
 
-def _colour_values(fr, color_by):
+def _colour_values(fr: dict[str, np.ndarray], color_by: str) -> tuple[np.ndarray, str]:
     if color_by == "vx":
         return fr["vel"][:, 0], r"$v_x$"
     if color_by == "omega":
@@ -246,8 +277,8 @@ def _colour_values(fr, color_by):
     raise ValueError(f"color_by must be 'vx' or 'omega', got {color_by!r}")
 
 
-def snapshot(source, *, vw=None, seed: int = 0, frame: int = -1, color_by: str = "vx",
-             ax=None, cmap="coolwarm"):
+def snapshot(source: Source, *, vw: float | None = None, seed: int = 0, frame: int = -1,
+             color_by: str = "vx", ax: Axes | None = None, cmap: str = "coolwarm") -> Axes:
     """The grains and wall grains of one saved frame, discs to scale, bulk grains
     coloured by v_x or by spin omega (needs frames=True in the sweep)."""
     from matplotlib.collections import PatchCollection
@@ -263,7 +294,9 @@ def snapshot(source, *, vw=None, seed: int = 0, frame: int = -1, color_by: str =
     values, label = _colour_values(fr, color_by)
     n = values.shape[0]
     lx = float(res.params["lx"])
-    circles, colours, walls = [], [], []
+    circles: list[Circle] = []
+    walls: list[Circle] = []
+    colours: list[float] = []
     for i, ((x, z), r) in enumerate(zip(fr["pos"], fr["radius"])):
         for shift in (-lx, 0.0, lx):  # periodic images near the edges
             if -r <= x + shift <= lx + r:
@@ -287,8 +320,8 @@ def snapshot(source, *, vw=None, seed: int = 0, frame: int = -1, color_by: str =
     return ax
 
 
-def animation(source, *, vw=None, seed: int = 0, color_by: str = "vx", path=None,
-              fps: int = 5):
+def animation(source: Source, *, vw: float | None = None, seed: int = 0,
+              color_by: str = "vx", path: FilePath | None = None, fps: int = 5) -> FuncAnimation:
     """A matplotlib animation of one member's saved frames (needs frames=True).
 
     Args:
@@ -305,7 +338,7 @@ def animation(source, *, vw=None, seed: int = 0, color_by: str = "vx", path=None
     n_frames = res.frames["time"].shape[0]
     fig = plt.figure(figsize=(6, 6))
 
-    def draw(k):
+    def draw(k: int) -> list:
         fig.clear()
         snapshot(res, vw=vw, seed=seed, frame=k, color_by=color_by, ax=fig.add_subplot())
         return []
@@ -319,7 +352,8 @@ def animation(source, *, vw=None, seed: int = 0, color_by: str = "vx", path=None
     return anim
 
 
-def compare(dem, meso, *, discard: float = 0.0, meso_discard: float = 0.0):
+def compare(dem: Source, meso: Source, *, discard: float = 0.0,
+            meso_discard: float = 0.0) -> dict[str, Figure]:
     """Side-by-side panels of two models' results, e.g. the DEM (left) and the
     mesoscopic model (right): n_sb (Fig. 4a with 4b), stress (4c with 4d), P(s) (2 with 5).
 
@@ -329,9 +363,11 @@ def compare(dem, meso, *, discard: float = 0.0, meso_discard: float = 0.0):
     """
     import matplotlib.pyplot as plt
     left, right = _result(dem), _result(meso)
-    figs = {}
-    for name, fn in (("compare_fig4_nsb", shear_bands), ("compare_fig4_stress", stress),
-                     ("compare_avalanches", avalanche_distribution)):
+    figs: dict[str, Figure] = {}
+    panels: tuple[tuple[str, Any], ...] = (
+        ("compare_fig4_nsb", shear_bands), ("compare_fig4_stress", stress),
+        ("compare_avalanches", avalanche_distribution))
+    for name, fn in panels:
         fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5), constrained_layout=True)
         fn(left, ax=a, discard=discard)
         fn(right, ax=b, discard=meso_discard)
@@ -341,11 +377,11 @@ def compare(dem, meso, *, discard: float = 0.0, meso_discard: float = 0.0):
     return figs
 
 
-def _model_title(res) -> str:
-    return models.lookup(res.model, "title", res.model)
+def _model_title(res: Result) -> str:
+    return str(models.lookup(res.model, "title", res.model))
 
 
-def profiles_figure(source, *, discard: float = 0.0):
+def profiles_figure(source: Source, *, discard: float = 0.0) -> Figure:
     """Paper Fig. 3: three instantaneous profiles of the slowest v_w (left) and one of
     the fastest (right), each with the time mean. Returns the Figure."""
     import matplotlib.pyplot as plt
@@ -356,8 +392,9 @@ def profiles_figure(source, *, discard: float = 0.0):
     return fig
 
 
-def figures(source, outdir=None, fmt: str = "png", discard: float = 0.0, partner=None,
-            partner_discard: float = 0.0):
+def figures(source: Source, outdir: FilePath | None = None, fmt: str = "png",
+            discard: float = 0.0, partner: Source | None = None,
+            partner_discard: float = 0.0) -> dict[str, Figure]:
     """The paper's figures that a result supports: those its model lists
     (`Model.figures`, kind -> file name) for which the result holds the data. Kinds:
     n_sb and stress against the parameter (Fig. 4), P(s) (Figs. 2, 5), transients
@@ -377,10 +414,11 @@ def figures(source, outdir=None, fmt: str = "png", discard: float = 0.0, partner
     """
     import matplotlib.pyplot as plt
     res = _result(source)
-    names = models.lookup(res.model, "figures", None) or {
+    listed = models.lookup(res.model, "figures", None)
+    names: dict[str, str] = dict(listed) if isinstance(listed, dict) and listed else {
         "n_sb": f"{res.model}_nsb", "stress": f"{res.model}_stress",
         "avalanches": f"{res.model}_avalanches"}
-    panels = []
+    panels: list[tuple[str, Any]] = []
     if "n_sb" in names and "n_sb" in res.blocks:
         panels.append(("n_sb", shear_bands))
     if "stress" in names and "stress" in res.blocks:
@@ -389,18 +427,18 @@ def figures(source, outdir=None, fmt: str = "png", discard: float = 0.0, partner
         panels.append(("avalanches", avalanche_distribution))
     if "ekin" in names and "ekin" in res.blocks:
         panels.append(("ekin", ekin_scaling))
-    figs = {}
+    figs: dict[str, Figure] = {}
     for key, fn in panels:
         fig, ax = plt.subplots(figsize=(4.5, 3.5), constrained_layout=True)
         fn(res, ax=ax, discard=discard)
         figs[names[key]] = fig
     series = [n for n in ("ekin", "stress") if n in res.data]
     if "transients" in names and series and "gap" in res.blocks:
-        figs[names["transients"]] = transients(res, names=series)[0].figure
+        figs[names["transients"]] = _figure(transients(res, names=series)[0])
     if "profiles" in names and "velocity_profile" in res.data and "gap" in res.blocks:
         figs[names["profiles"]] = profiles_figure(res, discard=discard)
     if "snapshot" in names and res.frames:
-        figs[names["snapshot"]] = snapshot(res, vw=res.param_values.min()).figure
+        figs[names["snapshot"]] = _figure(snapshot(res, vw=res.param_values.min()))
     if partner is not None:
         figs.update(compare(res, partner, discard=discard, meso_discard=partner_discard))
     if outdir is not None:

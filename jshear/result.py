@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import json
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
 
 from jshear import models, observables
+
+if TYPE_CHECKING:
+    import xarray
 
 
 class Result:
@@ -31,11 +35,34 @@ class Result:
         arrays "pos" (bulk then wall grains), "radius", "vel", "omega" (bulk grains).
       warmup_time: model time run before the records (a burn-in), not recorded.
       phases: names of the (init, warm-up, run) phases of `timing`.
+      chunks_done: recorded chunks finished. n_recorded: records `[T]` written so far
+        (all of them in a complete result). time_per_record: model time of one record.
     """
 
-    def __init__(self, *, model, param_name, param_values, seeds, params, data, blocks,
-                 block_count, block_start, timing, complete, chunks_done, time_per_record,
-                 n_recorded, frames=None, warmup_time=0.0, phases=None):
+    model: str
+    param_name: str
+    param_values: np.ndarray
+    seeds: np.ndarray
+    params: dict[str, Any]
+    data: dict[str, Any]
+    blocks: dict[str, np.ndarray]
+    block_count: np.ndarray
+    block_start: np.ndarray
+    timing: dict[str, Any]
+    complete: bool
+    chunks_done: int
+    time_per_record: float
+    n_recorded: int
+    frames: dict[str, np.ndarray]
+    warmup_time: float
+    phases: tuple[str, ...]
+
+    def __init__(self, *, model: str, param_name: str, param_values: Any, seeds: Any,
+                 params: dict[str, Any], data: dict[str, Any], blocks: dict[str, np.ndarray],
+                 block_count: Any, block_start: Any, timing: dict[str, Any], complete: bool,
+                 chunks_done: int, time_per_record: float, n_recorded: int,
+                 frames: dict[str, np.ndarray] | None = None, warmup_time: float = 0.0,
+                 phases: Sequence[str] | None = None):
         self.model = model
         self.param_name = param_name
         self.param_values = np.asarray(param_values)
@@ -52,28 +79,28 @@ class Result:
         self.n_recorded = n_recorded
         self.frames = frames or {}
         self.warmup_time = float(warmup_time)
-        self.phases = tuple(phases or models.lookup(model, "phases", ("init", "warmup", "run")))
+        self.phases = tuple(phases or _model_phases(model))
         if "avalanche_sizes" in params.get("observables", ()) and "stress" in data:
             # Pooled over seeds, level = each member's mean (`avalanche_sizes` for others).
             data["avalanche_sizes"] = self.avalanche_sizes()
 
-    def __getattr__(self, name):
+    def __getattr__(self, name: str) -> np.ndarray:
         if name != "param_name" and name == self.__dict__.get("param_name"):
             return self.param_values
         raise AttributeError(name)
 
-    def __repr__(self):
+    def __repr__(self) -> str:
         names = sorted(self.blocks)
         state = "complete" if self.complete else f"partial ({self.chunks_done} chunks)"
         return (f"Result(model={self.model!r}, {self.param_name}={self.param_values.tolist()}, "
                 f"seeds={len(self.seeds)}, records={names}, {state})")
 
     # -- statistics ------------------------------------------------------------------
-    def _check_name(self, name):
+    def _check_name(self, name: str) -> None:
         if name not in self.blocks:
             raise ValueError(f"no record {name!r} in this result; it has {sorted(self.blocks)}")
 
-    def _selected_sums(self, name: str, discard: float):
+    def _selected_sums(self, name: str, discard: float) -> tuple[np.ndarray, np.ndarray]:
         """Block sums `[P, S, B', ...]` and counts `[B']` of the times > discard: whole
         blocks, or (for a stored series) the kept records re-blocked."""
         if discard <= self.block_start[0]:
@@ -93,7 +120,7 @@ class Result:
                              f"block starts: {self.block_start.tolist()}")
         return self.blocks[name][:, :, keep], self.block_count[keep]
 
-    def stats(self, name: str, discard: float = 0.0) -> dict:
+    def stats(self, name: str, discard: float = 0.0) -> dict[str, Any]:
         """Mean and errors of a record over seeds and time (see
         `observables.ensemble_mean_sem`), after discarding times <= `discard`.
 
@@ -145,7 +172,7 @@ class Result:
         return self.stats(name, discard)[keys[kind]]
 
     # -- avalanches ------------------------------------------------------------------
-    def _avalanche_stats(self, discard: float) -> dict:
+    def _avalanche_stats(self, discard: float) -> dict[str, Any]:
         """Mean avalanche size (time units): mean over seeds of each seed's mean size,
         its error the seed scatter (`ensemble_mean_sem` with one block per seed)."""
         per_member = self.avalanche_sizes(discard=discard, pooled=False)
@@ -155,8 +182,9 @@ class Result:
         out["wall_s"] = float(self.timing.get("total_s", np.nan))
         return out
 
-    def avalanche_sizes(self, *, name: str = "stress", level=None, kind: str = "below",
-                        discard: float = 0.0, pooled: bool = True) -> list:
+    def avalanche_sizes(self, *, name: str = "stress", level: float | None = None,
+                        kind: str = "below", discard: float = 0.0,
+                        pooled: bool = True) -> list:
         """Avalanche sizes for each parameter value, pooled over seeds.
 
         Args:
@@ -174,9 +202,9 @@ class Result:
                              f"with series=[{name!r}, ...] (stored series: "
                              f"{sorted(k for k in self.data if k != 'time')})")
         keep = (self.data["time"] > discard) & (np.arange(len(self.data["time"])) < self.n_recorded)
-        out = []
+        out: list = []
         for p in range(len(self.param_values)):
-            sizes = []
+            sizes: list[np.ndarray] = []
             for s in range(len(self.seeds)):
                 series = np.asarray(self.data[name][p, s, keep], dtype=float)
                 if series.size == 0:  # a partial sweep that has recorded nothing yet
@@ -189,9 +217,9 @@ class Result:
         return out
 
     # -- the model's extras ---------------------------------------------------------
-    def _extra(self, name: str):
+    def _extra(self, name: str) -> Callable[..., Any]:
         fn = models.lookup(self.model, name)
-        if fn is None:
+        if not callable(fn):
             raise ValueError(f"{name} is not defined for results of the {self.model!r} model")
         return fn
 
@@ -207,7 +235,7 @@ class Result:
         return self._extra("strain")(self)
 
     # -- export --------------------------------------------------------------------
-    def to_xarray(self):
+    def to_xarray(self) -> xarray.Dataset:
         """The result as an `xarray.Dataset` (the optional extra `xarray`), labelled by the
         model's own sweep axis.
 
@@ -287,7 +315,14 @@ class Result:
         return xr.Dataset(variables, coords=coords, attrs=attrs)
 
 
-def _attr(value):
+def _model_phases(model: str) -> tuple[str, ...]:
+    """The model's phase names (init, warm-up, run); the generic ones for a model that is
+    not registered here."""
+    phases = models.lookup(model, "phases", None)
+    return tuple(phases) if isinstance(phases, (tuple, list)) else ("init", "warmup", "run")
+
+
+def _attr(value: Any) -> Any:
     """A parameter as a netCDF attribute: numbers, strings and numeric arrays as they
     are; booleans 0/1; None "None"; dicts and string lists JSON."""
     if isinstance(value, (bool, np.bool_)):

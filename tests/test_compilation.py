@@ -23,14 +23,18 @@ def test_counter_sees_a_compilation():
 
 def test_second_meso_sweep_compiles_nothing(tmp_path):
     first = jshear.sweep("meso", delta=[0.1, 0.4], seeds=3, out=tmp_path / "a.h5", **MESO)
+    kept = len(compilation._programs)
+    before = compilation.totals()[1]
     # Other seeds, other parameter values, another file: the same static configuration.
     again = jshear.sweep("meso", delta=[0.2, 0.9], seeds=[5, 6, 7], out=tmp_path / "b.h5",
                          **MESO)
     assert first.timing["compilations"] > 0
-    assert again.timing["compilations"] == 0 and again.timing["compile_s"] < 0.05
+    assert again.timing["compilations"] == 0
+    # Nothing in the process compiled, and jshear's kept programs served: none was added.
+    assert compilation.totals()[1] == before and len(compilation._programs) == kept
     # Another static configuration compiles anew (the cache is keyed by it).
     other = jshear.sweep("meso", delta=[0.2], seeds=3, **dict(MESO, L=13))
-    assert other.timing["compilations"] > 0
+    assert other.timing["compilations"] > 0 and len(compilation._programs) > kept
 
 
 def test_second_dem_sweep_compiles_nothing(dem_small_file):
@@ -45,14 +49,20 @@ def test_second_dem_sweep_compiles_nothing(dem_small_file):
     ("dem", dict(vw=[1.0], seeds=[0], **dict(DEM_SMALL, duration=1.0, n_blocks=2,
                                                  max_neighbors=9))),
 ])
-def test_phases_and_compilation_add_up_to_the_total(model, kwargs, dem_small_file):
+def test_phases_and_compilation_fit_in_the_total(model, kwargs, dem_small_file):
     if model == "dem":
         kwargs = dict(kwargs, packings=dem_small_file)
+    before = compilation.totals()[1]
     res = jshear.sweep(model, **kwargs)
     t = res.timing
-    assert t["compilations"] > 0  # a fresh configuration: it compiled, apart from the work
+    # A fresh configuration: it compiled, apart from the work, and every compilation of
+    # its phases is counted (some may come before them, e.g. checking the parameters).
+    assert 0 < t["compilations"] <= compilation.totals()[1] - before
+    assert t["compile_s"] > 0
+    # Each phase's wall time is its own time plus the compile time inside it (nothing
+    # else compiles meanwhile here), and the phases are disjoint spans of the total.
+    assert all(t.get(f"{p}_s", 0.0) >= 0 for p in PHASES), t
     parts = sum(t.get(f"{p}_s", 0.0) for p in PHASES) + t["compile_s"]
-    assert parts == pytest.approx(t["total_s"], rel=0.05), t
-    assert all(t.get(f"{p}_s", 0.0) >= 0 for p in PHASES)
+    assert parts <= t["total_s"], t
     rate = t[f"{res.phases[2]}_{'site_updates' if model == 'meso' else 'particle_steps'}"]
     assert np.isfinite(rate / t[f"{res.phases[2]}_s"])

@@ -3,6 +3,7 @@ observable selection, frames and figures."""
 
 import jax
 import matplotlib
+import matplotlib.figure
 import numpy as np
 import pytest
 
@@ -11,6 +12,14 @@ from conftest import DEM_SCENE
 from jshear import dem, observables, plots
 
 matplotlib.use("Agg")
+
+
+@pytest.fixture
+def x64():
+    """jax's 64-bit mode, for the tests that call the observables on float64 arrays
+    directly (outside jshear's own scoped entry points)."""
+    with jax.enable_x64(True):
+        yield
 
 
 def _bands_numpy(profile, span, cap=3.0):
@@ -46,12 +55,14 @@ def _kinks(n_bins, jumps):
     (_kinks(40, [(10, 1.0), (13, 1.0)]), 1),                # closer than the span: one band
     (np.linspace(-1, 1, 40) + _kinks(40, [(20, 2.0)]), 1),  # a band on a linear background
 ])
+@pytest.mark.usefixtures("x64")
 def test_shear_band_count_synthetic(profile, expected, dtype):
     got = int(observables.shear_band_count(np.asarray(profile, dtype), 5))
     assert got == expected
     assert _bands_numpy(np.asarray(profile, dtype), 5) == expected
 
 
+@pytest.mark.usefixtures("x64")
 def test_shear_band_cap_acts_as_specified():
     # Rates: 2.0 (big step of 10 over 5 bins) and 1.0 (step of 5) on 5 intervals each,
     # 0 elsewhere (35 intervals): gamma_a = 15/35. Uncapped gamma_t = (2 + 0.43)/2 = 1.21
@@ -62,6 +73,7 @@ def test_shear_band_cap_acts_as_specified():
     assert _bands_numpy(profile, 5, cap=3.0) == 2
 
 
+@pytest.mark.usefixtures("x64")
 def test_shear_band_count_matches_numpy_on_random_profiles():
     rng = np.random.default_rng(0)
     for n, span in [(12, 1), (12, 5), (40, 3), (40, 5)]:
@@ -72,6 +84,7 @@ def test_shear_band_count_matches_numpy_on_random_profiles():
         assert len(set(expected)) > 2  # a variety of counts was compared
 
 
+@pytest.mark.usefixtures("x64")
 def test_profile_sums_equal_numpy_histogram(dtype):
     rng = np.random.default_rng(1)
     z = rng.uniform(-1.0, 21.0, 500)  # some outside [0, 20): they go to the end bins
@@ -87,6 +100,7 @@ def test_profile_sums_equal_numpy_histogram(dtype):
     np.testing.assert_allclose(np.asarray(vx_sum), ref_sum, rtol=tol, atol=tol)
 
 
+@pytest.mark.usefixtures("x64")
 def test_window_drop():
     rising = np.linspace(0.0, 1.0, 10)
     assert float(observables.window_drop(rising)) < 0
@@ -97,13 +111,33 @@ def test_window_drop():
 
 
 def test_weighted_block_stats():
-    # n_sb mean over the weighted samples only: sum(values) / sum(weights).
+    """n_sb's mean over the weighted samples only, per seed sum(values) / sum(weights),
+    and its errors, against the numbers worked by hand."""
     values = np.array([[[2.0, 0.0, 6.0], [4.0, 4.0, 4.0]]])   # [P=1, S=2, B=3] sums
     weights = np.array([[[1.0, 0.0, 2.0], [2.0, 2.0, 2.0]]])
     st = observables.ensemble_mean_sem(values, weights)
-    # Seed means: 8/3 and 2; the grand mean is their mean.
-    assert st["mean"][0] == pytest.approx((8 / 3 + 2.0) / 2)
-    assert np.isfinite(st["sem"][0])
+    # Seed 0: blocks 1 and 3 weigh (block means 2 and 3), its mean 8/3; seed 1: 12/6 = 2.
+    # The grand mean is the mean of the seed means.
+    assert st["mean"][0] == pytest.approx(7 / 3, rel=1e-14)
+    # Ensemble: std(8/3, 2; ddof=1) / sqrt(2) = |8/3 - 2| / 2 = 1/3.
+    assert st["sem_ensemble"][0] == pytest.approx(1 / 3, rel=1e-14)
+    # Blocks: seed 0's block means about its mean, (2 - 8/3)^2 + (3 - 8/3)^2 = 5/9, over
+    # (B - 1) B = 2: 5/18; seed 1's are all 2: 0. sqrt(5/18 + 0) / S = sqrt(5/18) / 2.
+    assert st["sem_time"][0] == pytest.approx(np.sqrt(5 / 18) / 2, rel=1e-14)
+    assert st["sem"][0] == pytest.approx(1 / 3, rel=1e-14)  # the larger of the two
+    # Seed 1's blocks spread (means 1 and 3 and 2): now the block estimate is the larger,
+    # sqrt(5/18 + 1/3) / 2 = sqrt(11/18) / 2 against |8/3 - 2| / 2.
+    spread = np.array([[[2.0, 0.0, 6.0], [2.0, 6.0, 4.0]]])
+    st = observables.ensemble_mean_sem(spread, weights)
+    assert st["mean"][0] == pytest.approx(7 / 3, rel=1e-14)
+    assert st["sem_time"][0] == pytest.approx(np.sqrt(11 / 18) / 2, rel=1e-14)
+    assert st["sem"][0] == pytest.approx(np.sqrt(11 / 18) / 2, rel=1e-14)
+    # A seed with no weighted sample at all is left out of the mean and of both errors.
+    none = np.concatenate([weights, np.zeros((1, 1, 3))], axis=1)
+    st = observables.ensemble_mean_sem(np.concatenate([values, np.ones((1, 1, 3))], axis=1),
+                                       none)
+    assert st["mean"][0] == pytest.approx(7 / 3, rel=1e-14)
+    assert st["sem_ensemble"][0] == pytest.approx(1 / 3, rel=1e-14)
 
 
 # --- in a run --------------------------------------------------------------------
@@ -178,18 +212,109 @@ def frames_sweep(dem_small):
     return dem_small
 
 
+def _errorbar_data(ax):
+    """(x, y) of an Axes' one errorbar series."""
+    (container,) = ax.containers
+    line = container.lines[0]
+    return np.asarray(line.get_xdata()), np.asarray(line.get_ydata())
+
+
 def test_figures_from_a_dem_sweep(frames_sweep, tmp_path):
+    """Each figure draws what the result holds: its panels, labels and every line's data
+    against the result's own means, series and distributions; and is saved."""
+    import matplotlib.pyplot as plt
+    res = frames_sweep
     meso = jshear.sweep("meso", delta=[0.01, 0.5], seeds=2, L=20, steps=600, burn_in=100,
                         progress=False)
-    figs = plots.figures(frames_sweep, outdir=tmp_path, partner=meso)
-    for name in ("dem_fig1_transients", "dem_fig2_avalanches", "dem_fig3_profiles",
-                 "dem_fig4a_nsb", "dem_fig4c_stress", "dem_fig6_ekin", "dem_snapshot",
-                 "compare_fig4_nsb", "compare_fig4_stress", "compare_avalanches"):
-        assert name in figs and (tmp_path / f"{name}.png").stat().st_size > 1000
-    plots.animation(frames_sweep, vw=1.0, path=tmp_path / "run.gif")
+    figs = plots.figures(res, outdir=tmp_path, partner=meso)
+    assert sorted(figs) == sorted([
+        "dem_fig1_transients", "dem_fig2_avalanches", "dem_fig3_profiles", "dem_fig4a_nsb",
+        "dem_fig4c_stress", "dem_fig6_ekin", "dem_snapshot", "compare_fig4_nsb",
+        "compare_fig4_stress", "compare_avalanches"])
+    for name, fig in figs.items():
+        assert isinstance(fig, matplotlib.figure.Figure), name
+        assert (tmp_path / f"{name}.png").stat().st_size > 1000, name
+    vw = res.vw
+
+    # Fig. 4: seed- and time-means against v_w, with their errors.
+    for name, record, ylabel in (("dem_fig4a_nsb", "n_sb", r"$n_{sb}$"),
+                                 ("dem_fig4c_stress", "stress", r"$\sigma_{xz}/\sigma_{zz}$")):
+        (ax,) = figs[name].axes
+        assert (ax.get_xlabel(), ax.get_ylabel()) == (r"$v_w$", ylabel)
+        x, y = _errorbar_data(ax)
+        np.testing.assert_array_equal(x, vw)
+        np.testing.assert_allclose(y, res.mean(record), rtol=1e-12)
+    # Fig. 6: E_kin / v_w^2.
+    (ax,) = figs["dem_fig6_ekin"].axes
+    assert (ax.get_xscale(), ax.get_yscale()) == ("log", "log")
+    x, y = _errorbar_data(ax)
+    np.testing.assert_array_equal(x, vw)
+    np.testing.assert_allclose(y, res.mean("ekin") / vw ** 2, rtol=1e-12)
+    # Fig. 2: one log-binned P(s) per v_w, of the sizes pooled over seeds.
+    (ax,) = figs["dem_fig2_avalanches"].axes
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("s", "P(s)") and len(ax.lines) == len(vw)
+    for p, line in enumerate(ax.lines):
+        centers, density, _ = observables.log_binned_pdf(res.avalanche_sizes()[p],
+                                                         bins_per_decade=5)
+        nz = density > 0
+        assert nz.sum() >= 2
+        np.testing.assert_allclose(line.get_xdata(), centers[nz], rtol=1e-12)
+        np.testing.assert_allclose(line.get_ydata(), density[nz], rtol=1e-12)
+    # Fig. 1: the seed-mean series of E_kin and stress against the strain, one per v_w.
+    axes = figs["dem_fig1_transients"].axes
+    assert [a.get_ylabel() for a in axes] == [r"$E_{kin}$", r"$\sigma_{xz}/\sigma_{zz}$"]
+    n, strain = res.n_recorded, res.strain()
+    for ax, name in zip(axes, ("ekin", "stress")):
+        assert ax.get_xlabel() == r"shear strain $\gamma$" and len(ax.lines) == len(vw)
+        for p, line in enumerate(ax.lines):
+            np.testing.assert_array_equal(line.get_xdata(), strain[p, :n])
+            np.testing.assert_allclose(line.get_ydata(), res.data[name][p, :, :n].mean(axis=0),
+                                       rtol=1e-12)
+    # Fig. 3: the slowest v_w (three samples and the mean), the fastest (one and the mean).
+    slow, fast = figs["dem_fig3_profiles"].axes
+    z = res.profile_z()
+    profile = res.mean("velocity_profile")
+    for ax, p, samples in ((slow, 0, 3), (fast, 1, 1)):
+        assert len(ax.lines) == samples + 1 and ax.get_ylabel() == "z (d)"
+        mean_line = ax.lines[-1]
+        np.testing.assert_allclose(mean_line.get_xdata(), profile[p] / vw[p], rtol=1e-12)
+        np.testing.assert_allclose(mean_line.get_ydata(), z[p], rtol=1e-12)
+        for line in ax.lines[:-1]:  # instantaneous profiles of seed 0 at recorded times
+            t = float(line.get_label().removeprefix("t = "))
+            k = int(np.argmin(np.abs(res.data["time"] - t)))
+            np.testing.assert_allclose(line.get_xdata(),
+                                       res.data["velocity_profile"][p, 0, k] / vw[p],
+                                       rtol=1e-12)
+    # The snapshot: the last frame's bulk grains (and their periodic images), coloured by v_x.
+    ax, colorbar = figs["dem_snapshot"].axes
+    last = {k: v[0, 0, -1] for k, v in res.frames.items() if k != "time"}
+    n_bulk = last["vel"].shape[0]
+    bulk, walls = ax.collections
+    colours = np.asarray(bulk.get_array())
+    assert len(bulk.get_paths()) == colours.size >= n_bulk
+    vx = last["vel"][:, 0]
+    assert np.all(np.isin(vx, colours)) and np.all(np.isin(colours, vx))
+    assert len(walls.get_paths()) >= last["pos"].shape[0] - n_bulk
+    assert ax.get_xlim() == (0.0, res.params["lx"]) and colorbar.get_ylabel() == r"$v_x$"
+    # Side by side: the DEM (left) and the mesoscopic model (right).
+    for name, record in (("compare_fig4_nsb", "n_sb"), ("compare_fig4_stress", "stress")):
+        left, right = figs[name].axes
+        assert left.get_title().startswith("DEM: ")
+        assert right.get_title().startswith("mesoscopic model: ")
+        np.testing.assert_allclose(_errorbar_data(left)[1], res.mean(record), rtol=1e-12)
+        np.testing.assert_allclose(_errorbar_data(right)[1], meso.mean(record), rtol=1e-12)
+        np.testing.assert_array_equal(_errorbar_data(right)[0], meso.delta)
+    left, right = figs["compare_avalanches"].axes
+    assert (len(left.lines), len(right.lines)) == (len(vw), len(meso.delta))
+    plt.close("all")
+    plots.animation(res, vw=1.0, path=tmp_path / "run.gif")
     assert (tmp_path / "run.gif").stat().st_size > 1000
+    from PIL import Image
+    with Image.open(tmp_path / "run.gif") as gif:
+        assert gif.n_frames == res.frames["time"].shape[0]  # one image per saved frame
     with pytest.raises(ValueError, match="color_by must be"):
-        plots.snapshot(frames_sweep, color_by="spin")
+        plots.snapshot(res, color_by="spin")
+    plt.close("all")
 
 
 def test_derived_quantities(frames_sweep):

@@ -28,6 +28,14 @@ from jshear.dem.state import DemState
 needs_kernel = pytest.mark.skipif(not kernel.available(),
                                   reason=f"no contact kernel: {kernel.unavailable_reason()}")
 
+@pytest.fixture(autouse=True)
+def _x64():
+    """jax's 64-bit mode for every test here: they build float64 states and call the
+    steps directly, outside jshear's own scoped entry points."""
+    with jax.enable_x64(True):
+        yield
+
+
 MAX_OVERLAP = 0.7  # deeper than any random pair's overlap (one is made deeper: excess)
 LAW = contact.ContactLaw(kn=2.0e5, kt=2.0e5 * 2 / 7, gamma_n=50.0, gamma_t=25.0, mu=0.5)
 RTOL = {"float64": 1e-12, "float32": 2e-5}
@@ -118,19 +126,21 @@ def check(outs, refs, dtype):
 
 
 def regimes(cfg, state, vw, lists):
-    """How many pairs of each kind the configuration holds (guards the coverage)."""
+    """The pairs of each kind in a configuration, as masks `[P]` (from the JAX law's
+    overlaps and forces): touching, separated (listed, not touching), padding, touching
+    a wall grain, sliding (|F_t| at the Coulomb cap mu |F_n|), sticking (below it)."""
     tables = step.partner_tables(cfg, state, vw)
     valid = lists.pair_slot < state.partner.shape[0] * cfg.n_grains
     fx, fz, lever, _, _, overlap, fn = step.pair_terms(
         cfg, state, lists.pair_i, lists.pair_j, valid, tables, state.xi[0], state.xi[1],
         lists.pair_meff)
-    touching = overlap > 0
-    ft = jnp.abs(lever)  # |n x F_t| = |F_t|
-    return dict(touching=int(touching.sum()), separated=int((valid & ~touching).sum()),
-                padding=int((~valid).sum()),
-                wall=int((touching & (lists.pair_j >= cfg.n_grains)).sum()),
-                sliding=int((touching & (ft >= LAW.mu * jnp.abs(fn) * (1 - 1e-9))).sum()),
-                sticking=int((touching & (ft < LAW.mu * jnp.abs(fn) * (1 - 1e-6))).sum()))
+    touching = np.asarray(overlap > 0)
+    ft, cap = np.abs(np.asarray(lever)), LAW.mu * np.abs(np.asarray(fn))  # |n x F_t| = |F_t|
+    valid = np.asarray(valid)
+    return dict(touching=touching, separated=valid & ~touching, padding=~valid,
+                wall=touching & (np.asarray(lists.pair_j) >= cfg.n_grains),
+                sliding=touching & (ft >= cap * (1 - 1e-9)),
+                sticking=touching & (ft < cap * (1 - 1e-6)))
 
 
 @needs_kernel
@@ -147,9 +157,23 @@ def test_kernel_matches_jax(friction, dtype, seed):
 
 
 @needs_kernel
-def test_configurations_cover_every_regime():
-    cov = regimes(*scene(0))
-    assert min(cov.values()) > 3, cov
+@pytest.mark.parametrize("seed", [0, 1])
+def test_kernel_history_in_every_regime(seed):
+    """The kernel's new history, pair by pair, in each regime of the contact law, each
+    one populated (sticking, sliding at the Coulomb cap, against wall grains, listed but
+    apart, padding): the JAX step's to rounding; exactly zero where the grains don't
+    touch (the law resets it; the scene gave those pairs a history)."""
+    cfg, state, vw, lists = scene(seed, excess=seed == 1)
+    masks = regimes(cfg, state, vw, lists)
+    outs, refs = run_both(cfg, state, vw, lists)
+    got, want, before = np.asarray(outs[3]), np.asarray(refs[3]), np.asarray(state.xi)
+    scale = np.max(np.abs(want))
+    for name, mask in masks.items():
+        assert mask.sum() > 3, (name, {k: int(m.sum()) for k, m in masks.items()})
+        np.testing.assert_allclose(got[:, mask], want[:, mask], rtol=0,
+                                   atol=RTOL["float64"] * scale, err_msg=name)
+    assert np.all(got[:, masks["separated"] | masks["padding"]] == 0)
+    assert np.count_nonzero(before[:, masks["separated"]]) > 3
 
 
 def _batch(members):
@@ -281,9 +305,12 @@ def test_fallback_to_jax_with_one_warning(unavailable):
         run, carry = _two_grains("jax")
         _, ref = run(carry, 50)
     np.testing.assert_array_equal(traj["pos"], ref["pos"])
+    # The parameters' validation does not depend on the machine (a file of a kernel run
+    # reads anywhere); where a sweep of them would run, "compiled" is refused.
+    assert dem.DemParams(contact_kernel="compiled").contact_kernel == "compiled"
     with pytest.raises(ValueError, match="contact_kernel='compiled': the compiled contact "
                                          "kernel is unavailable \\(OSError"):
-        dem.DemParams(contact_kernel="compiled")
+        dem.program(vw=[1.0], seeds=1, n_blocks=1, contact_kernel="compiled", **DEM_SCENE_SHORT)
     with pytest.raises(ValueError, match="contact_kernel='compiled'"):
         _two_grains("compiled")
 

@@ -1,7 +1,6 @@
 """The mesoscopic model: against an independent numpy reference, limits, batching."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import TOL
@@ -10,6 +9,15 @@ import jshear
 from jshear import meso
 from jshear.program import member_keys
 from reference import meso_numpy
+
+
+@pytest.fixture(autouse=True)
+def _x64():
+    """jax's 64-bit mode for every test here: they call the rule and the single-member
+    simulation directly (float64 cases; the counter-based generator's 32x32->64-bit
+    multiplies in any dtype), outside jshear's own scoped entry points."""
+    with jax.enable_x64(True):
+        yield
 
 
 def _scan_apply(model, mu0, delta, fresh):
@@ -109,21 +117,6 @@ def test_same_seed_same_result_and_seeds_differ():
     # A seed's series does not depend on which other seeds run beside it.
     c = jshear.sweep("meso", **{**kw, "seeds": [6]})
     np.testing.assert_array_equal(a.data["stress"][:, 1], c.data["stress"][:, 0])
-
-
-def test_step_compiles_once():
-    model = meso.lattice_model(16)
-    traces = []
-
-    @jax.jit
-    def step(state, delta):
-        traces.append(1)
-        return model.step_fn(state, delta)
-
-    state = model.init_fn(jax.random.PRNGKey(0))
-    for d in (0.1, 0.2, 0.3):
-        state, _ = step(state, jnp.float32(d))
-    assert len(traces) == 1
 
 
 @pytest.mark.parametrize("kwargs,match", [

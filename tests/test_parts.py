@@ -1,27 +1,17 @@
 """Job arrays without a Python scheduler: a sweep run as N parts (`part="K/N"`, one
 process or machine each) and merged (`jshear merge`) is the single sweep, bit for bit."""
 
+
 import h5py
 import numpy as np
 import pytest
 from conftest import DEM_SMALL
+from helpers import MESO, assert_same_result
 
 import jshear
 from jshear import cli
-
-MESO = dict(delta=[0.05, 0.4], seeds=5, L=16, steps=400, burn_in=40, n_blocks=4,
-            progress=False)
-
-
-def _assert_same(a, b):
-    assert sorted(a.blocks) == sorted(b.blocks) and sorted(a.data) == sorted(b.data)
-    for name in a.blocks:
-        np.testing.assert_array_equal(a.blocks[name], b.blocks[name], err_msg=name)
-    for name in a.data:
-        if name != "avalanche_sizes":
-            np.testing.assert_array_equal(a.data[name], b.data[name], err_msg=name)
-    np.testing.assert_array_equal(a.seeds, b.seeds)
-    assert a.params == b.params and a.complete and b.complete
+from jshear.dem import packings as jpackings
+from jshear.dem.pairs import pair_capacity
 
 
 def test_meso_parts_merge_to_the_single_sweep(tmp_path):
@@ -31,10 +21,10 @@ def test_meso_parts_merge_to_the_single_sweep(tmp_path):
         part = jshear.sweep("meso", part=f"{k}/3", out=path, **MESO)
         assert len(part.seeds) in (1, 2)
     merged = jshear.merge([paths[1], paths[2], paths[0]], tmp_path / "merged.h5")
-    _assert_same(merged, whole)
+    assert_same_result(merged, whole)
     # The merged file is a finished sweep: the same call loads it, runs nothing.
     again = jshear.sweep("meso", out=tmp_path / "merged.h5", **MESO)
-    _assert_same(again, whole)
+    assert_same_result(again, whole)
 
 
 def test_dem_parts_merge_to_the_single_sweep(tmp_path, dem_small_file):
@@ -49,12 +39,68 @@ def test_dem_parts_merge_to_the_single_sweep(tmp_path, dem_small_file):
     assert cli.main(["merge", str(tmp_path / "p1.h5"), str(tmp_path / "p2.h5"), "--out",
                      str(tmp_path / "dem.h5")]) == 0
     merged = jshear.load(tmp_path / "dem.h5")
-    _assert_same(merged, whole)
+    assert_same_result(merged, whole)
     for name in whole.frames:
         np.testing.assert_array_equal(merged.frames[name], whole.frames[name])
     # Its packings serve as any sweep file's.
     reused = jshear.sweep("dem", **dict(kw, packings=tmp_path / "dem.h5"))
     np.testing.assert_array_equal(reused.data["gap"], whole.data["gap"])
+
+    # Part 2's rows grown by 4 slots, as a neighbour-list regrow in its preparation
+    # leaves them: the merge widens part 1's to match and keeps both.
+    with h5py.File(tmp_path / "p1.h5") as f:
+        narrow = {k: f[f"packings/{k}"][()] for k in ("partner", "xi")}
+        n_total = narrow["partner"].shape[-1] + f["packings/wall_x0"].shape[-1] * 2
+    width = narrow["partner"].shape[1]
+    with h5py.File(tmp_path / "p2.h5", "r+") as f:
+        own = {k: f[f"packings/{k}"][()] for k in f["packings"].attrs["leaves"]}
+        wide = jpackings.pad(own, {"partner": (width + 4, own["partner"].shape[-1]),
+                                         "xi": own["xi"].shape[1:-1]
+                                         + (pair_capacity(width + 4, own["partner"].shape[-1]),)})
+        for k in ("partner", "xi"):
+            del f[f"packings/{k}"]
+            f[f"packings/{k}"] = wide[k]
+    jshear.merge([tmp_path / "p1.h5", tmp_path / "p2.h5"], tmp_path / "grown.h5")
+    with h5py.File(tmp_path / "grown.h5") as f:
+        partner, xi = f["packings/partner"][()], f["packings/xi"][()]
+    assert partner.shape[:2] == (2, width + 4)
+    np.testing.assert_array_equal(partner[:1, :width], narrow["partner"])  # part 1's seed
+    assert np.all(partner[:1, width:] == n_total)  # empty slots: the padding id
+    np.testing.assert_array_equal(xi[:1, :, :narrow["xi"].shape[-1]], narrow["xi"])
+    assert np.all(xi[:1, :, narrow["xi"].shape[-1]:] == 0)
+    np.testing.assert_array_equal(partner[1:], wide["partner"])  # part 2's seed
+    # Both seeds' packings are what their parts prepared: sheared, the single sweep.
+    reused = jshear.sweep("dem", **dict(kw, packings=tmp_path / "grown.h5"))
+    np.testing.assert_array_equal(reused.data["gap"], whole.data["gap"])
+
+
+def test_merge_refuses_packings_it_cannot_widen(tmp_path):
+    """Parts whose packings differ in shape, of a model that can't widen them: a clear
+    error naming the files and the shapes, and no merged file (the packings are not
+    dropped in silence)."""
+    paths = [tmp_path / f"p{k}.h5" for k in (1, 2)]
+    for k, path in enumerate(paths, 1):
+        part = jshear.sweep("meso", part=f"{k}/2", out=path, **MESO)
+        with h5py.File(path, "r+") as f:  # packings as a DEM part keeps them
+            group = f.create_group("packings")
+            group["rows"] = np.zeros((len(part.seeds), 6 + 2 * k, 3), np.int32)
+            group["weights"] = np.ones((len(part.seeds), 2))
+            group.attrs["leaves"] = np.asarray(["rows", "weights"], dtype=h5py.string_dtype())
+            group.attrs["seeds"] = part.seeds
+            group.attrs["meta"] = "{}"
+    with pytest.raises(ValueError, match=r"packings differ in shape \(per seed: rows: \[8, 3\] "
+                                         r"in '.*p1.h5', \[10, 3\] in '.*p2.h5'\) and the "
+                                         r"'meso' model can't widen them"):
+        jshear.merge(paths, tmp_path / "m.h5")
+    assert not (tmp_path / "m.h5").exists() and not list(tmp_path.glob("m.h5*"))
+    # The same shapes merge, side by side.
+    with h5py.File(paths[1], "r+") as f:
+        del f["packings/rows"]
+        f["packings/rows"] = np.zeros((f["packings/weights"].shape[0], 8, 3), np.int32)
+    jshear.merge(paths, tmp_path / "m.h5")
+    with h5py.File(tmp_path / "m.h5") as f:
+        assert f["packings/rows"].shape == (5, 8, 3)
+        assert list(f["packings"].attrs["seeds"]) == [0, 1, 2, 3, 4]
 
 
 def test_merge_refuses_what_does_not_make_one_sweep(tmp_path, capsys):

@@ -7,26 +7,13 @@ import sys
 import h5py
 import numpy as np
 import pytest
+from helpers import assert_same_result
 
 import jshear
 from jshear import io as jio
 
 KW = dict(delta=[0.05, 0.3, 0.7], seeds=3, L=24, steps=1200, burn_in=150, n_blocks=8,
           series=("stress", "n_sb"), progress=False)
-
-
-def _assert_same(a, b):
-    assert sorted(a.blocks) == sorted(b.blocks)
-    for name in a.blocks:
-        np.testing.assert_array_equal(a.blocks[name], b.blocks[name])
-    assert sorted(a.data) == sorted(b.data)
-    for name in a.data:
-        if name == "avalanche_sizes":  # a list of arrays, one per parameter value
-            assert len(a.data[name]) == len(b.data[name])
-            for x, y in zip(a.data[name], b.data[name]):
-                np.testing.assert_array_equal(x, y)
-        else:
-            np.testing.assert_array_equal(a.data[name], b.data[name])
 
 
 def test_hdf5_written_with_parameters_and_loads_back(tmp_path):
@@ -40,7 +27,7 @@ def test_hdf5_written_with_parameters_and_loads_back(tmp_path):
         np.testing.assert_array_equal(f["delta"][()], KW["delta"])
         assert f["series/stress"].shape == (3, 3, 1050)
     loaded = jshear.load(path)
-    _assert_same(res, loaded)
+    assert_same_result(res, loaded)
     np.testing.assert_allclose(loaded.mean("stress"), res.mean("stress"))
     assert loaded.params["L"] == 24 and loaded.params["delta"] == KW["delta"]
     np.testing.assert_array_equal(loaded.delta, KW["delta"])
@@ -62,7 +49,7 @@ def test_resume_equals_uninterrupted(tmp_path):
     assert np.isfinite(part.mean("stress")).all()  # partial results are usable
     resumed = jshear.sweep("meso", out=path, **KW)
     assert resumed.complete
-    _assert_same(full, resumed)
+    assert_same_result(full, resumed)
 
 
 def test_crash_between_write_and_checkpoint_loses_nothing(tmp_path, monkeypatch):
@@ -83,7 +70,7 @@ def test_crash_between_write_and_checkpoint_loses_nothing(tmp_path, monkeypatch)
     monkeypatch.setattr(jio.SweepStore, "commit_chunk", real)
     with h5py.File(path, "r") as f:
         assert f.attrs["chunks_done"] == 2
-    _assert_same(full, jshear.sweep("meso", out=path, **KW))
+    assert_same_result(full, jshear.sweep("meso", out=path, **KW))
 
 
 def _stopped_in_commit(tmp_path, monkeypatch, where):
@@ -130,7 +117,7 @@ def test_stop_at_the_checkpoint_move_resumes_exactly(tmp_path, monkeypatch, when
     real_init = jio.SweepStore.commit_init
     monkeypatch.setattr(jio.SweepStore, "commit_init",
                         lambda self, *a, **k: inits.append(1) or real_init(self, *a, **k))
-    _assert_same(full, jshear.sweep("meso", out=path, **KW))
+    assert_same_result(full, jshear.sweep("meso", out=path, **KW))
     assert not inits  # resumed from the checkpoint, not started again
 
 

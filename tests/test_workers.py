@@ -9,9 +9,8 @@ import sys
 import threading
 import time
 
-import numpy as np
 import pytest
-from test_parts import MESO, _assert_same
+from helpers import MESO, assert_same_result
 
 import jshear
 
@@ -22,12 +21,12 @@ def test_two_workers_equal_one_process(tmp_path):
     single = jshear.sweep("meso", out=tmp_path / "one.h5", **MESO)
     res = jshear.sweep("meso", workers=2, out=tmp_path / "two.h5", progress=False, **{
         k: v for k, v in MESO.items() if k != "progress"})
-    _assert_same(res, single)
+    assert_same_result(res, single)
     assert res.timing["workers"] == 2 and res.timing["merge_s"] >= 0
     assert not os.path.exists(str(tmp_path / "two.h5") + ".parts")  # shards merged, removed
     # Rerun: the finished file loads.
     again = jshear.sweep("meso", workers=2, out=tmp_path / "two.h5", **MESO)
-    _assert_same(again, single)
+    assert_same_result(again, single)
 
 
 def test_any_executor_and_in_memory(dem_small_file):
@@ -36,7 +35,7 @@ def test_any_executor_and_in_memory(dem_small_file):
     single = jshear.sweep("dem", **kw)
     with cf.ThreadPoolExecutor(2) as pool:  # any concurrent.futures.Executor
         res = jshear.sweep("dem", executor=pool, workers=2, **kw)
-    _assert_same(res, single)
+    assert_same_result(res, single)
 
 
 @pytest.mark.parametrize("kwargs,match", [
@@ -80,7 +79,7 @@ def test_a_killed_worker_is_retried_and_nothing_is_lost(tmp_path):
     killer.join()
     assert killed, "no worker was killed: the test did not test the fault"
     assert res.timing["part_retries"] >= 1  # the pool broke and the parts were run again
-    _assert_same(res, single)
+    assert_same_result(res, single)
 
 
 def test_dask_local_cluster(tmp_path):
@@ -95,7 +94,7 @@ def test_dask_local_cluster(tmp_path):
         ran_on = client.run(lambda: os.getpid())  # the worker processes are alive
     assert len(ran_on) == 2 and os.getpid() not in ran_on.values()
     assert res.timing["workers"] == 2
-    _assert_same(res, single)
+    assert_same_result(res, single)
 
 
 def test_a_killed_driver_resumes_every_part(tmp_path):
@@ -124,4 +123,4 @@ def test_a_killed_driver_resumes_every_part(tmp_path):
     kept = [f for f in os.listdir(shards) if f.endswith(".h5")]
     assert len(kept) == 2 and all(jshear.io.is_sweep_file(os.path.join(shards, f)) for f in kept)
     res = jshear.sweep("meso", workers=2, out=out, **LONG)  # the same call resumes
-    _assert_same(res, jshear.sweep("meso", **LONG))
+    assert_same_result(res, jshear.sweep("meso", **LONG))

@@ -211,7 +211,7 @@ MODEL = ModelSpec(
              "profiles": "dem_fig3_profiles", "ekin": "dem_fig6_ekin",
              "snapshot": "dem_snapshot"},
     check_axis=check_vw, build=build, default_discard=default_discard, compare_with="meso",
-    extras={"profile_z": profile_z, "strain": strain},
+    extras={"profile_z": profile_z, "strain": strain, "pad_packings": jpackings.pad},
 )
 
 

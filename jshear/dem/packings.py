@@ -92,3 +92,17 @@ def read(cfg: SystemConfig, path, template, seeds):
     saved = ({k: pick(x) for k, x in saved.items()} if isinstance(saved, dict)
              else [pick(x) for x in saved])
     return adapt_friction(cfg, states_from_saved(cfg, template, saved))
+
+
+def pad(saved: dict, shapes: dict) -> dict:
+    """Saved packings `{leaf: [S, ...]}` widened to the trailing `shapes` of another
+    part's wider rows (`jshear.merge`): the rows' new slots hold the padding id n_total,
+    the per-pair history's new entries zeros (no pair is added, so the pair list and its
+    order stay, and a packing sheared from it is the same)."""
+    out = dict(saved)
+    n_total = saved["pos"].shape[1] + 2 * saved["wall_x0"].shape[-1]
+    for name, shape in shapes.items():
+        x = np.asarray(saved[name])
+        out[name] = np.pad(x, [(0, 0)] + [(0, t - d) for d, t in zip(x.shape[1:], shape)],
+                           constant_values=n_total if name == "partner" else 0)
+    return out
