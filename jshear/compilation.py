@@ -109,8 +109,8 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> str | Non
     Returns:
       The folder in use, or None where it could not be made (no cache then).
     """
-    if jax.config.jax_compilation_cache_dir:  # the user's own setting stands
-        return jax.config.jax_compilation_cache_dir
+    if cache_folder():  # the user's own setting stands
+        return cache_folder()
     if path is None:
         choice = os.environ.get("JSHEAR_COMPILATION_CACHE", "").strip()
         if cache_off(choice):
@@ -123,9 +123,14 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> str | Non
     except OSError:
         return None
     jax.config.update("jax_compilation_cache_dir", folder)
-    if jax.config.jax_persistent_cache_min_compile_time_secs == 1.0:  # jax's default
+    if getattr(jax.config, "jax_persistent_cache_min_compile_time_secs") == 1.0:  # jax's default
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return folder
+
+
+def cache_folder() -> str | None:
+    """jax's persistent compilation cache folder in this process (None: no cache)."""
+    return getattr(jax.config, "jax_compilation_cache_dir") or None
 
 
 def cache_off(choice: str) -> bool:

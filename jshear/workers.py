@@ -185,7 +185,6 @@ def run(model: str, kwargs: dict, *, out, workers=None, executor=None, progress=
 
 
 def _process_pool(n: int) -> cf.ProcessPoolExecutor:
-    import jax
     return cf.ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"),
                                   initializer=_worker_init,
-                                  initargs=(jax.config.jax_compilation_cache_dir or None,))
+                                  initargs=(compilation.cache_folder(),))
