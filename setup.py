@@ -1,8 +1,12 @@
 """Builds the compiled DEM contact kernel (csrc/dem_contact.cc) into the package as
 jshear/dem/_contact_kernel*.so: a plain shared object holding one XLA FFI handler, which
 `jshear.dem.kernel` loads with ctypes and registers with XLA (no Python module in it).
-The FFI headers come from the jaxlib of the build environment (pyproject.toml's
-[build-system] pins the runtime's jax/jaxlib).
+The FFI headers come from the jaxlib of the build environment: pyproject.toml's
+[build-system] asks for one of XLA FFI API 0.1 (jaxlib 0.6.1-0.8.0), which every jaxlib of
+the runtime range registers; `pip install -e . --no-build-isolation` builds against the
+installed one. The object records what it was built against (the FFI API version of the
+headers, and this jaxlib's version as JSHEAR_JAXLIB_VERSION), and `jshear.dem.kernel`
+refuses, with its fallback warning, an object whose FFI API the running jaxlib can't serve.
 
 The extension is optional: where it does not compile, the install goes on without it and
 jshear runs the pure-JAX contact step (`jshear.dem.kernel.unavailable_reason()` says why).
@@ -25,16 +29,22 @@ from setuptools.command.build_ext import build_ext
 class BuildKernel(build_ext):
     def build_extensions(self):
         import jax.ffi
+        import jaxlib.version
         # -fopenmp-simd: the law's loop is vectorised (`#pragma omp simd`, no OpenMP
         # runtime); -fno-math-errno, -fno-trapping-math: sqrt inline and the law's
         # selects if-converted; none of them changes a value (unlike -ffast-math, which
         # must never be used here). -ffp-contract=off: no FMA, the same bits on every CPU.
+        # The XLA headers are included as system headers (-isystem): their own warnings
+        # (exhaustive enum switches with no return after them, api.h and ffi.h) are
+        # XLA's, while every warning of csrc/ shows, and a missing return is an error.
         flags = ["-std=c++17", "-O3", "-fopenmp-simd", "-fno-math-errno",
-                 "-fno-trapping-math", "-ffp-contract=off", "-Wno-return-type"]
+                 "-fno-trapping-math", "-ffp-contract=off", "-Wall", "-Wextra",
+                 "-Werror=return-type", "-isystem", jax.ffi.include_dir()]
         if os.environ.get("JSHEAR_NATIVE") == "1":
             flags.append("-march=native")
+        jaxlib_version = jaxlib.version.__version__
         for ext in self.extensions:
-            ext.include_dirs.append(jax.ffi.include_dir())
+            ext.define_macros.append(("JSHEAR_JAXLIB_VERSION", f'"{jaxlib_version}"'))
             ext.extra_compile_args = flags
         super().build_extensions()
 

@@ -29,6 +29,10 @@
 // Results:
 //   force [M, n, 2], torque [M, n] ([M, 0]), xi [M, 2, P] ([M, 0, P]),
 //   wall_force [M, 2, 2], excess [M] bool.
+//
+// Besides the handler the object exports what it was built against (JshearFfiApiMajor,
+// JshearFfiApiMinor, JshearBuiltWithJaxlib, end of file), which jshear.dem.kernel reads
+// before it registers the handler with the runtime's XLA.
 
 #include <cmath>
 #include <cstdint>
@@ -566,3 +570,21 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
         .Ret<ffi::AnyBuffer>()  // xi
         .Ret<ffi::AnyBuffer>()  // wall_force
         .Ret<ffi::AnyBuffer>());  // excess
+
+// What this object was built against, read by jshear.dem.kernel before it registers the
+// handler, so that a runtime whose XLA can't serve it is never handed it: the XLA FFI API
+// version of the headers compiled in (XLA registers a handler of FFI API 0.1 up to its own
+// version: xla/ffi/ffi_api.cc; jaxlib 0.6.1-0.8.0 ship 0.1, 0.8.1-0.9.0 0.2, 0.9.1-0.10.2
+// 0.3), and the jaxlib those headers came from (setup.py defines it; "unknown" in a build
+// by hand).
+#ifndef JSHEAR_JAXLIB_VERSION
+#define JSHEAR_JAXLIB_VERSION "unknown"
+#endif
+
+extern "C" {
+__attribute__((visibility("default"))) int JshearFfiApiMajor() { return XLA_FFI_API_MAJOR; }
+__attribute__((visibility("default"))) int JshearFfiApiMinor() { return XLA_FFI_API_MINOR; }
+__attribute__((visibility("default"))) const char* JshearBuiltWithJaxlib() {
+  return JSHEAR_JAXLIB_VERSION;
+}
+}

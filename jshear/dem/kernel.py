@@ -19,6 +19,13 @@ Paths (`DemParams.contact_kernel`, `SystemConfig.contact_kernel`):
 
 The shared object is built by `pip install -e .` (setup.py, an optional extension:
 jshear/dem/_contact_kernel*.so); $JSHEAR_KERNEL_LIB names another build of it (a path).
+It says which XLA FFI API version it was built against (`build_info`), and it is handed
+to XLA only where the running jaxlib registers that version (`runtime_ffi_api`): an object
+built against a newer jaxlib's headers than the one installed is unavailable, with the
+reason and the way to rebuild it. (XLA would refuse it too, calling into it to read its
+version; and where jax's CPU backend has not started yet, jax defers the registration,
+and XLA's refusal then fails the backend's start, and with it every jax computation of the
+process.)
 Under `jax.vmap` the call gets every input with the batch in front ("broadcast_all")
 and loops over the members in C++ (one call per step for the whole batch: measured
 faster than "sequential", benchmarks/RESULTS.md).
@@ -29,6 +36,7 @@ from __future__ import annotations
 import ctypes
 import glob
 import os
+import re
 import warnings
 
 import jax
@@ -41,6 +49,13 @@ from jshear.contact import ContactLaw
 CONTACT_KERNELS = ("auto", "compiled", "jax")
 TARGET = "jshear_dem_contact"
 _SYMBOL = "JshearDemContact"
+# XLA registers a handler built against an XLA FFI API version from MIN_FFI_API up to its
+# own, and refuses a newer one (xla/ffi/ffi_api.cc). Every jaxlib from 0.6.1 to 0.10.2
+# registers 0.1; they ship FFI API 0.1 (0.6.1-0.8.0), 0.2 (0.8.1-0.9.0) and 0.3
+# (0.9.1-0.10.2). A different major version is a different ABI.
+MIN_FFI_API = (0, 1)
+REBUILD = ("rebuild it against the installed jaxlib: `pip install -e . --no-build-isolation` "
+           "in a jshear checkout (needs setuptools>=77 and a C++17 compiler), or reinstall jshear")
 _state: dict = {}
 
 
@@ -55,6 +70,58 @@ def library_path() -> str | None:
     return found[0] if found else None
 
 
+def runtime_ffi_api() -> tuple[int, int] | None:
+    """The XLA FFI API version of the running jaxlib, (major, minor): the one of the C API
+    header it ships with (`jax.ffi.include_dir()`/xla/ffi/api/c_api.h, from the XLA it was
+    built with). None where the header is missing."""
+    try:
+        with open(os.path.join(jax.ffi.include_dir(), "xla", "ffi", "api", "c_api.h")) as f:
+            text = f.read()
+    except OSError:
+        return None
+    found = [re.search(rf"^#define XLA_FFI_API_{part} (\d+)", text, re.M)
+             for part in ("MAJOR", "MINOR")]
+    if not all(found):
+        return None
+    return int(found[0].group(1)), int(found[1].group(1))
+
+
+def _version(v) -> str:
+    return f"{v[0]}.{v[1]}"
+
+
+def _build_of(lib) -> dict:
+    """What a loaded kernel object was built against (csrc/dem_contact.cc exports it):
+    {"ffi_api": (major, minor), "jaxlib": version}; a RuntimeError where it doesn't say."""
+    try:
+        major, minor = lib.JshearFfiApiMajor, lib.JshearFfiApiMinor
+        built_with = lib.JshearBuiltWithJaxlib
+    except AttributeError:
+        raise RuntimeError(f"the kernel does not say which XLA FFI API version it was built "
+                           f"against (built by an older jshear); {REBUILD}") from None
+    major.restype = minor.restype = ctypes.c_int
+    major.argtypes = minor.argtypes = built_with.argtypes = []
+    built_with.restype = ctypes.c_char_p
+    return {"ffi_api": (int(major()), int(minor())),
+            "jaxlib": (built_with() or b"unknown").decode("ascii", "replace")}
+
+
+def _check_ffi_api(build: dict):
+    """A RuntimeError where the running jaxlib can't register a handler of `build`'s XLA
+    FFI API version (same major, from MIN_FFI_API to the runtime's)."""
+    runtime = runtime_ffi_api()
+    if runtime is None:  # no header to read: XLA's own check at registration
+        return
+    api = build["ffi_api"]
+    if api[0] != runtime[0] or not MIN_FFI_API <= api <= runtime:
+        import jaxlib.version
+        raise RuntimeError(
+            f"the kernel was built against jaxlib {build['jaxlib']} (XLA FFI API "
+            f"{_version(api)}), and the installed jaxlib {jaxlib.version.__version__} "
+            f"registers XLA FFI API {_version(MIN_FFI_API)} to {_version(runtime)} only; "
+            f"{REBUILD}")
+
+
 def _load() -> bool:
     if "ok" in _state:
         return _state["ok"]
@@ -65,12 +132,22 @@ def _load() -> bool:
                           "reinstall with `pip install -e .` (needs a C++17 compiler)")
         lib = ctypes.CDLL(path)
         fn = getattr(lib, _SYMBOL)
+        build = _build_of(lib)
+        _check_ffi_api(build)  # before XLA sees the handler
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(fn), platform="cpu")
     except Exception as e:  # noqa: BLE001 -- any load failure means: fall back to JAX
         _state.update(ok=False, reason=f"{type(e).__name__}: {e}")
         return False
-    _state.update(ok=True, reason=None, path=path, lib=lib)
+    _state.update(ok=True, reason=None, path=path, lib=lib, build=build)
     return True
+
+
+def build_info() -> dict | None:
+    """The loaded kernel's path and what it was built against: {"path", "ffi_api":
+    (major, minor), "jaxlib"} (None where it is unavailable)."""
+    if not _load():
+        return None
+    return {"path": _state["path"], **_state["build"]}
 
 
 def available() -> bool:
