@@ -22,12 +22,15 @@ import jax
 F = TypeVar("F", bound=Callable)
 
 
-def scope():
-    """A context manager under which jax runs in 64-bit mode (this thread only)."""
+def scope(enabled: bool = True):
+    """A context manager under which jax runs in 64-bit mode (`enabled=False`: out of
+    it), this thread only. jax's own `jax.enable_x64` where it has one (jax >= 0.8), else
+    `jax.experimental.enable_x64` / `disable_x64`."""
     enable = getattr(jax, "enable_x64", None)
-    if enable is None:  # jax before the public context manager
-        from jax.experimental import enable_x64 as enable
-    return enable(True)
+    if enable is not None:
+        return enable(enabled)
+    from jax import experimental  # jax before the public context manager
+    return experimental.enable_x64() if enabled else experimental.disable_x64()
 
 
 def scoped(fn: F) -> F:

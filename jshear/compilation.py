@@ -27,9 +27,22 @@ MAX_PROGRAMS = 64
 _programs: collections.OrderedDict = collections.OrderedDict()
 
 
+# The latest compile events as (start, end) on this clock, the outermost only: jax before
+# 0.10 reports a trace nested in another trace (a scan's body in a jit) as an event of its
+# own, inside the time of the one that holds it, which ends later; that time counts once.
+_spans: collections.deque = collections.deque(maxlen=256)
+
+
 def _listen(event: str, duration: float, **_):
     if event in _EVENTS:
-        _totals["seconds"] += duration
+        end = time.perf_counter()
+        start = end - duration
+        while _spans and _spans[-1][1] > start:  # held by this one: counted again in it
+            held_start, held_end = _spans.pop()
+            _totals["seconds"] -= held_end - held_start
+            start = min(start, held_start)
+        _spans.append((start, end))
+        _totals["seconds"] += end - start
         if event == _EVENTS[-1]:
             _totals["compilations"] += 1
 

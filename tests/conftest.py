@@ -13,6 +13,7 @@ os.environ["JSHEAR_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="jshear-test-ca
 atexit.register(shutil.rmtree, os.environ["JSHEAR_COMPILATION_CACHE"], ignore_errors=True)
 
 import jshear  # noqa: E402
+from jshear import _x64  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
 
@@ -77,7 +78,7 @@ def x64():
     """jax's 64-bit mode for a test that calls jshear's lower-level functions in float64
     (`jshear.sweep` and the other entry points scope it themselves)."""
     import jax
-    with jax.enable_x64(True):
+    with _x64.scope():
         yield
 
 

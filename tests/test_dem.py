@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jshear import _x64
 import jshear
 from conftest import DEM_SMALL, PATHS
 from jshear import contact, dem
@@ -66,7 +67,7 @@ def _pressed_pair(load_fraction, mu=0.3, steps=20000, dtype=np.float64):
         x = x + dt * v
         return (x, v, jnp.stack([xi_x, xi_z])), (x, fx, fn_out)
 
-    with jax.enable_x64(True):  # the law called directly, in float64
+    with _x64.scope():  # the law called directly, in float64
         init = (jnp.zeros((), dtype), jnp.zeros((), dtype), jnp.zeros(2, dtype))
         _, (x, ft, fn_out) = jax.lax.scan(step, init, None, length=steps)
         return np.asarray(x), np.asarray(ft), np.asarray(fn_out), load, law
@@ -96,7 +97,7 @@ def test_tangential_force_never_exceeds_coulomb(dtype):
     a = lambda *s: jnp.asarray(rng.normal(size=s), dtype)
     theta = rng.uniform(0, 2 * np.pi, n)
     r = rng.uniform(0.9, 1.0, n)
-    with jax.enable_x64(True):  # the law called directly (float64 needs x64)
+    with _x64.scope():  # the law called directly (float64 needs x64)
         dx, dz = jnp.asarray(r * np.cos(theta), dtype), jnp.asarray(r * np.sin(theta), dtype)
         fx, fz, _, xi_x, xi_z, _, fn = contact.pair_force(
             law, dx, dz, a(n), a(n), a(n), a(n), 0.5, 0.5, MEAN_MASS / 2, 0.01 * a(n),
@@ -505,7 +506,7 @@ def test_wall_spacing_sets_the_wall_grains():
     from jshear.dem import scene
 
     def wall_x(*args):
-        with jax.enable_x64(True):  # the scene's function called directly, in float64
+        with _x64.scope():  # the scene's function called directly, in float64
             return np.asarray(scene.wall_x(key, *args))
     default = wall_x(19, 20.0, jnp.float64)
     assert default.dtype == np.float64

@@ -7,6 +7,7 @@ import matplotlib.figure
 import numpy as np
 import pytest
 
+from jshear import _x64
 import jshear
 from conftest import DEM_SCENE
 from jshear import dem, observables, plots
@@ -18,7 +19,7 @@ matplotlib.use("Agg")
 def x64():
     """jax's 64-bit mode, for the tests that call the observables on float64 arrays
     directly (outside jshear's own scoped entry points)."""
-    with jax.enable_x64(True):
+    with _x64.scope():
         yield
 
 

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from jax_md import dataclasses
 
+from jshear import _x64
 import jshear
 from jshear import contact, dem
 from jshear.dem import kernel, step
@@ -29,10 +30,10 @@ needs_kernel = pytest.mark.skipif(not kernel.available(),
                                   reason=f"no contact kernel: {kernel.unavailable_reason()}")
 
 @pytest.fixture(autouse=True)
-def _x64():
+def x64_mode():
     """jax's 64-bit mode for every test here: they build float64 states and call the
     steps directly, outside jshear's own scoped entry points."""
-    with jax.enable_x64(True):
+    with _x64.scope():
         yield
 
 

@@ -11,6 +11,7 @@ import matplotlib
 import numpy as np
 import pytest
 
+from jshear import _x64
 import jshear
 from jshear import lammps as jl
 from jshear import plots
@@ -111,7 +112,7 @@ def test_a_dump_lammps_wrote_reads_back(packing_file, tmp_path):
     fr = jl.read_dump(tmp_path / jl.FILES["dump"])
     n, nw = pk.params.n_grains, pk.params.n_wall
     cfg = pk.params.system()
-    with jax.enable_x64(True):  # a low-level function, in float64
+    with _x64.scope():  # a low-level function, in float64
         pos0 = np.asarray(jshear.dem.geometry.positions(cfg, pk.state))
     np.testing.assert_array_equal(fr["pos"][0], pos0)
     np.testing.assert_array_equal(fr["radius"][0, :n], pk.state.radius)

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from conftest import TOL
 
+from jshear import _x64
 import jshear
 from jshear import meso
 from jshear.program import member_keys
@@ -12,11 +13,11 @@ from reference import meso_numpy
 
 
 @pytest.fixture(autouse=True)
-def _x64():
+def x64_mode():
     """jax's 64-bit mode for every test here: they call the rule and the single-member
     simulation directly (float64 cases; the counter-based generator's 32x32->64-bit
     multiplies in any dtype), outside jshear's own scoped entry points."""
-    with jax.enable_x64(True):
+    with _x64.scope():
         yield
 
 

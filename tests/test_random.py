@@ -4,18 +4,19 @@ import jax
 import numpy as np
 import pytest
 
+from jshear import _x64
 from jshear import random as jrandom
 
 
 @pytest.fixture(autouse=True)
 def x64():
     # jshear's sweeps run the generator in jax's 64-bit mode (its uint64 multiplies).
-    with jax.enable_x64(True):
+    with _x64.scope():
         yield
 
 
 def test_refused_outside_64_bit_mode():
-    with jax.enable_x64(False), pytest.raises(RuntimeError, match="64-bit mode"):
+    with _x64.scope(False), pytest.raises(RuntimeError, match="64-bit mode"):
         jrandom.philox4x32([np.uint32(0)] * 4, [np.uint32(0)] * 2)
 
 # Random123's kat_vectors for philox4x32 with 10 rounds: (counter, key, expected).
