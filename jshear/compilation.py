@@ -120,7 +120,11 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> str | Non
         cache), else `default_cache_folder()`. Where jax already has a cache folder, it stands.
 
     Returns:
-      The folder in use, or None where it could not be made (no cache then).
+      The folder in use, or None where the default folder could not be made (no cache
+      then).
+
+    Raises:
+      ValueError: `path` is not a path, or its folder can't be made.
     """
     if cache_folder():  # the user's own setting stands
         return cache_folder()
@@ -130,10 +134,16 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> str | Non
             return None
         folder = choice or default_cache_folder()
     else:
-        folder = os.fspath(path)
+        try:
+            folder = os.fspath(path)
+        except TypeError:
+            raise ValueError(f"path must be a folder's path (str or os.PathLike) or None, "
+                             f"got {path!r}") from None
     try:
         os.makedirs(folder, exist_ok=True)
-    except OSError:
+    except OSError as err:
+        if path is not None:  # asked for by name: say why it can't serve
+            raise ValueError(f"path={folder!r}: can't make the cache folder ({err})") from None
         return None
     jax.config.update("jax_compilation_cache_dir", folder)
     if getattr(jax.config, "jax_persistent_cache_min_compile_time_secs") == 1.0:  # jax's default

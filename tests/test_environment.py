@@ -105,6 +105,23 @@ def test_enable_compilation_cache_is_the_users_opt_in(tmp_path):
     assert out.stdout.strip() == folder, out.stderr[-2000:]
 
 
+def test_enable_compilation_cache_refuses_a_bad_path(tmp_path):
+    script = ("import jshear\n"
+              "for bad in (3, %r):\n"
+              "    try:\n"
+              "        jshear.enable_compilation_cache(bad)\n"
+              "    except ValueError as err:\n"
+              "        print(err)\n")
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    out = subprocess.run([sys.executable, "-c", script % str(blocker / "cache")],
+                         env=_user_env(tmp_path), capture_output=True, text=True, timeout=300)
+    lines = out.stdout.strip().splitlines()
+    assert len(lines) == 2, (out.stdout, out.stderr[-2000:])
+    assert lines[0].startswith("path must be a folder's path") and "got 3" in lines[0]
+    assert lines[1].startswith("path=") and "can't make the cache folder" in lines[1]
+
+
 def test_the_suite_keeps_out_of_the_users_home_cache():
     home = os.path.realpath(os.path.expanduser("~"))
     folder = jax.config.jax_compilation_cache_dir
