@@ -53,7 +53,7 @@ class BuildKernel(build_ext):
 
 
 setup(
-    ext_modules=[Extension("jshear.dem._contact_kernel", ["csrc/dem_contact.cc"],
+    ext_modules=[Extension("jshear.dem._contact_kernel", ["csrc/dem_contact.cc", "csrc/dem_rebuild.cc"],
                            language="c++", optional=True)],
     cmdclass={"build_ext": BuildKernel},
 )

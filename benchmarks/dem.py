@@ -44,11 +44,12 @@ REPEATS = 5
 PRESHEAR = 2.0  # time units of shear before the timed steps
 
 
-def prepare(n_grains, lx, dtype, contact_kernel="auto"):
+def prepare(n_grains, lx, dtype, contact_kernel="auto", skin=None):
     """One packing, relaxed under the pressure and then sheared at v_w = 1 for PRESHEAR
     time units, so that the timed steps see a dense sheared packing's contacts (cached
     in the temp folder across the benchmark's processes). Prepared in float64; float32
-    runs shear it rounded."""
+    runs shear it rounded. skin: the program's (None: the default; a cached packing is
+    given lists of that skin)."""
     import warnings
 
     import jax
@@ -57,14 +58,17 @@ def prepare(n_grains, lx, dtype, contact_kernel="auto"):
 
     from jshear import dem
     from jshear.program import member_keys, member_params
+    extra = {} if skin is None else {"skin": skin}
     prog = dem.program(vw=[1.0], seeds=1, n_grains=n_grains, lx=lx, duration=1.0, n_blocks=1,
-                       dtype=dtype, contact_kernel=contact_kernel)
+                       dtype=dtype, contact_kernel=contact_kernel, **extra)
     keys, params = member_keys(prog), member_params(prog, jnp.dtype(dtype))
     cache = os.path.join(tempfile.gettempdir(),
                          f"jshear-bench-sheared-{n_grains}-{lx:g}-float64.npz")
     if dtype != "float64":  # the float64 packing, rounded
         prepare(n_grains, lx, "float64")
-    if os.path.exists(cache):
+    if os.path.exists(cache) or skin is not None:
+        if not os.path.exists(cache):
+            prepare(n_grains, lx, "float64")
         with np.load(cache) as f:
             leaves = [f[f"arr_{i}"] for i in range(len(f.files))]
         leaves = [x.astype(dtype) if np.issubdtype(x.dtype, np.floating) else x for x in leaves]
@@ -83,24 +87,51 @@ def prepare(n_grains, lx, dtype, contact_kernel="auto"):
     return prog, carry, timing
 
 
-def jshear_case(n_grains, lx, members, group, steps, dtype, contact_kernel):
-    """A compiled chunk of `steps` steps as the sweep runs it: (run, finish), run() -> the
-    seconds of one run (each run goes on from the last), finish() -> its facts."""
+# The paths a worker can time: the pure-JAX step, the compiled kernel (with the compiled
+# rebuild, as a sweep runs it), and the kernel with the JAX rebuild (the step before the
+# compiled rebuild: $JSHEAR_NATIVE_REBUILD=0 while it is traced); "<path>@<skin>" runs it
+# with another neighbour-list skin.
+PATH_KERNEL = {"jax": ("jax", "1"), "compiled": ("compiled", "1"),
+               "compiled-jax-rebuild": ("compiled", "0")}
+
+
+def jshear_case(n_grains, lx, members, group, steps, dtype, path, vw=1.0):
+    """A compiled chunk of `steps` steps as the sweep runs it, at wall speed `vw`: (run,
+    finish), run() -> the seconds of one run (each run goes on from the last), finish()
+    -> its facts."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from jshear.devices import in_groups
-    prog, carry, _ = prepare(n_grains, lx, dtype, contact_kernel)
+    name, _, skin = path.partition("@")  # "compiled@0.2": the path at skin 0.2
+    contact_kernel, native_rebuild = PATH_KERNEL[name]
+    prog, carry, _ = prepare(n_grains, lx, dtype, contact_kernel, float(skin) if skin else None)
     carry = jax.tree_util.tree_map(lambda x: jnp.repeat(x, members, axis=0), carry)
-    vw = jnp.ones((members,), jnp.dtype(dtype))
+    vws = jnp.full((members,), vw, jnp.dtype(dtype))
     n_rec = max(1, steps // prog.steps_per_record)
     # As the sweep runs a chunk: members in groups (None: all vmapped together).
     chunk = in_groups(
         lambda c, v, _: jax.lax.scan(lambda c, _: prog.record_fn(c, v), c, length=n_rec),
         group, members, in_axes=(0, 0, None), out_axes=(0, 1))
-    f = jax.jit(lambda c: chunk(c, vw, None)).lower(carry).compile()
-    state = {"carry": jax.block_until_ready(f(carry))[0]}
+    def compiled(carry):
+        old = os.environ.get("JSHEAR_NATIVE_REBUILD")
+        os.environ["JSHEAR_NATIVE_REBUILD"] = native_rebuild
+        try:
+            return jax.jit(lambda c: chunk(c, vws, None)).lower(carry).compile()
+        finally:
+            os.environ.pop("JSHEAR_NATIVE_REBUILD")
+            if old is not None:
+                os.environ["JSHEAR_NATIVE_REBUILD"] = old
+    f = compiled(carry)
+    out = jax.block_until_ready(f(carry))[0]
+    for _ in range(4):  # rows too narrow (a wider skin, a faster shear): wider, as the sweep
+        if not int(np.asarray(out.state.status).max()):
+            break
+        carry = prog.hooks.grow_fn(carry)
+        f = compiled(carry)
+        out = jax.block_until_ready(f(carry))[0]
+    state = {"carry": out}
 
     def run():
         t = time.perf_counter()
@@ -116,15 +147,15 @@ def jshear_case(n_grains, lx, members, group, steps, dtype, contact_kernel):
     return run, finish
 
 
-def worker(n_grains, lx, members, group, steps, dtype, paths, with_lammps):
-    """The jshear paths (and LAMMPS) on one scene, timed in rounds that run every case
-    once (so that a slow stretch of a shared machine hits them alike); the best round
-    of each counts."""
+def worker(n_grains, lx, members, group, steps, dtype, paths, with_lammps, vw=1.0):
+    """The jshear paths (and LAMMPS) on one scene at wall speed `vw`, timed in rounds
+    that run every case once (so that a slow stretch of a shared machine hits them
+    alike); the best round of each counts."""
     import numpy as np
-    cases = {path: jshear_case(n_grains, lx, members, group, steps, dtype, path)
+    cases = {path: jshear_case(n_grains, lx, members, group, steps, dtype, path, vw)
              for path in paths}
     if with_lammps:
-        lmp = lammps_case(n_grains, lx, steps)
+        lmp = lammps_case(n_grains, lx, steps, vw)
         if lmp is not None:
             cases["lammps"] = lmp
     best = dict.fromkeys(cases, np.inf)
@@ -134,9 +165,9 @@ def worker(n_grains, lx, members, group, steps, dtype, paths, with_lammps):
     return {name: finish(best[name]) for name, (_, finish) in cases.items()}
 
 
-def lammps_case(n_grains, lx, steps):
-    """LAMMPS on the benchmark's packing: (run, finish) as `jshear_case`, or None
-    without the lammps extra."""
+def lammps_case(n_grains, lx, steps, vw=1.0):
+    """LAMMPS on the benchmark's packing, the walls moved at -+vw: (run, finish) as
+    `jshear_case`, or None without the lammps extra."""
     import jax
     import numpy as np
 
@@ -172,7 +203,7 @@ def lammps_case(n_grains, lx, steps):
         lmp.command(cmd)
     for cmd in ["group bulk type 1", "group bottom type 2", "group top type 3",
                 "fix 1 bulk nve/sphere disc", "fix 2 all enforce2d",
-                "fix 3 bottom move linear 1.0 0.0 0.0", "fix 4 top move linear -1.0 0.0 0.0",
+                f"fix 3 bottom move linear {vw!r} 0.0 0.0", f"fix 4 top move linear {-vw!r} 0.0 0.0",
                 "thermo 1000000", "run 0"]:
         lmp.command(cmd)
     times = []
@@ -224,15 +255,26 @@ def main():
     ap.add_argument("--quick", action="store_true", help="800 grains only")
     ap.add_argument("--cores", default="1,2", help="comma-separated: 1, 2 or both")
     ap.add_argument("--section", default="dem", help="RESULTS.md section to write")
-    ap.add_argument("--worker", nargs=7, metavar=("N", "LX", "MEMBERS", "GROUP", "DTYPE",
-                                                  "PATHS", "LAMMPS"))
+    ap.add_argument("--goal", action="store_true",
+                    help="issue 27's four cases only (section dem-goal): float64, one core, "
+                         "8 members at 800 grains and 2 at 3200, v_w = 1 and 10")
+    ap.add_argument("--skins", default=None,
+                    help="comma-separated skins: the default skin's choice (section "
+                         "dem-skin), the goal's cases on the kernel at each skin")
+    ap.add_argument("--group", default="1", help="--skins: the member group (1 or all)")
+    ap.add_argument("--worker", nargs=8, metavar=("N", "LX", "MEMBERS", "GROUP", "DTYPE",
+                                                  "PATHS", "LAMMPS", "VW"))
     args = ap.parse_args()
     if args.worker:
-        n, lx, m, group, dtype, paths, with_lammps = args.worker
+        n, lx, m, group, dtype, paths, with_lammps, vw = args.worker
         group = None if group == "all" else int(group)
         print(json.dumps(worker(int(n), float(lx), int(m), group, args.steps, dtype,
-                                paths.split(","), with_lammps == "1")))
+                                paths.split(","), with_lammps == "1", float(vw))))
         return
+    if args.goal:
+        return goal(args.steps)
+    if args.skins:
+        return skins(args.steps, [float(x) for x in args.skins.split(",")], args.group)
 
     load_before = f"{os.getloadavg()[0]:.2f}"
     scenes = SCENES[:1] if args.quick else SCENES
@@ -246,7 +288,7 @@ def main():
                 for c in cores:
                     r = spawn(["--steps", str(args.steps), "--worker", str(n), str(lx),
                                str(members), group, dtype, ",".join(paths),
-                               "1" if c == "1" else "0"], c == "1")
+                               "1" if c == "1" else "0", "1.0"], c == "1")
                     rows.append((n, lx, dtype, members, group, c, r))
                     print(rows[-1], flush=True)
 
@@ -304,6 +346,83 @@ def main():
     lines += ["", f"<!-- {args.section}:end -->"]
     from meso import publish
     publish(args.section, lines)
+
+
+GOAL_CASES = [(800, 20.0, 8), (3200, 40.0, 2)]  # (grains, lx, members): issue 27's
+GOAL_PATHS = ("compiled", "compiled-jax-rebuild")
+
+
+def goal(steps):
+    """Issue 27's four cases against LAMMPS: float64, one core, each row one process
+    timing the kernel with the compiled rebuild (the sweep's CPU path), the kernel with
+    the JAX rebuild (the step before it) and LAMMPS at the same v_w in rounds; members
+    one at a time (group 1) and all vmapped. Writes the dem-goal section."""
+    load_before = os.getloadavg()[0]
+    rows = []
+    for n, lx, members in GOAL_CASES:
+        for vw in (1.0, 10.0):
+            for group in ("1", "all"):
+                r = spawn(["--steps", str(steps), "--worker", str(n), str(lx), str(members),
+                           group, "float64", ",".join(GOAL_PATHS), "1", str(vw)], True)
+                rows.append((n, members, vw, group, r))
+                print(rows[-1], flush=True)
+    command = " ".join(["python benchmarks/dem.py"] + sys.argv[1:])
+    lines = ["<!-- dem-goal:start -->", f"## DEM against LAMMPS at v_w = 1 and 10 (`{command}`)",
+             "", f"Machine: {machine()}; one core (`taskset -c 0`, one-thread XLA), float64, "
+             f"{steps} steps a round, best of {REPEATS} rounds, compile excluded; each row is "
+             "one process timing its cases in rounds (every case once a round). The packing "
+             f"is `prepare`'s (relaxed, sheared {PRESHEAR:g} time units at v_w = 1), each "
+             "round going on from the last; LAMMPS shears the same packing at the same v_w "
+             "(fix move on both walls, the top wall at fixed height; `neighbor 0.3 bin`, "
+             "`neigh_modify delay 0 every 1 check yes`). Rates: bulk particle-steps per "
+             "second; ratio: to LAMMPS's own loop rate in the same rounds. Load average "
+             f"(1 min, {os.cpu_count()} cores): {load_before:.2f} before, "
+             f"{os.getloadavg()[0]:.2f} after.", "",
+             "| grains | members | v_w | group | kernel + compiled rebuild | ratio | "
+             "kernel + JAX rebuild | ratio | compiled / JAX rebuild | LAMMPS loop rate | "
+             "its Performance line |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for n, members, vw, group, r in rows:
+        ref = r["lammps"]["loop_rate"]
+        a, b = r["compiled"], r["compiled-jax-rebuild"]
+        flag = lambda x: "" if x["status"] == 0 else f" (status {x['status']})"  # noqa: E731
+        lines.append(f"| {n} | {members} | {vw:g} | {group} | {a['rate']:.3g}{flag(a)} | "
+                     f"{a['rate'] / ref:.2f} | {b['rate']:.3g}{flag(b)} | {b['rate'] / ref:.2f} | "
+                     f"{a['rate'] / b['rate']:.2f} | {ref:.3g} | `{r['lammps']['performance']}` |")
+    lines += ["", "<!-- dem-goal:end -->"]
+    from meso import publish
+    publish("dem-goal", lines)
+
+
+def skins(steps, values, group):
+    """The goal's cases on the kernel (compiled contact step and rebuild) at each skin,
+    timed in rounds in one process per case; writes the dem-skin section."""
+    load_before = os.getloadavg()[0]
+    paths = [f"compiled@{v:g}" for v in values]
+    rows = []
+    for n, lx, members in GOAL_CASES:
+        for vw in (1.0, 10.0):
+            r = spawn(["--steps", str(steps), "--worker", str(n), str(lx), str(members), group,
+                       "float64", ",".join(paths), "0", str(vw)], True)
+            rows.append((n, members, vw, r))
+            print(rows[-1], flush=True)
+    command = " ".join(["python benchmarks/dem.py"] + sys.argv[1:])
+    lines = ["<!-- dem-skin:start -->", f"## The neighbour-list skin (`{command}`)", "",
+             f"Machine: {machine()}; one core, float64, the kernel (compiled contact step and "
+             f"rebuild), member group {group}, {steps} steps a round, best of {REPEATS} rounds "
+             "(each round runs every skin once); the packing of `dem.py`'s goal cases, rows "
+             "grown where a skin overflows them (width: slots per grain). Bulk "
+             "particle-steps per second (width). Load average (1 min, "
+             f"{os.cpu_count()} cores): {load_before:.2f} before, {os.getloadavg()[0]:.2f} after.",
+             "", "| grains | members | v_w | " + " | ".join(f"skin {v:g}" for v in values)
+             + " | best |", "|---|---|---|" + "---|" * (len(values) + 1)]
+    for n, members, vw, r in rows:
+        rates = [r[p]["rate"] for p in paths]
+        cells = [f"{r[p]['rate']:.3g} ({r[p]['width']})" for p in paths]
+        lines.append(f"| {n} | {members} | {vw:g} | " + " | ".join(cells)
+                     + f" | {values[rates.index(max(rates))]:g} |")
+    lines += ["", "<!-- dem-skin:end -->"]
+    from meso import publish
+    publish("dem-skin", lines)
 
 
 if __name__ == "__main__":

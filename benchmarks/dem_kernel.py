@@ -11,7 +11,8 @@ shared machine), best of REPEATS rounds of STEPS steps; microseconds per step:
   * the whole step (`batched_steps`, rebuilds included, recording the stress only), and
     the sweep's record interval (`record_fn`: the default records, velocity profile and
     shear bands included, per step);
-  * kick and drift, and a rebuild done at every step (JAX, on both paths);
+  * kick and drift, and a rebuild done at every step (the JAX rebuild and the compiled
+    one, the positions nudged so that XLA can't hoist the rebuild out of the loop);
   * how close the kernel's forces come to XLA's on the packing.
 
     python benchmarks/dem_kernel.py                        # all; writes RESULTS.md
@@ -86,7 +87,16 @@ def measure(n_grains, lx, dtype, members):
             jax.jit(lambda c, prog=prog: prog.record_fn(c, vw)[0]), carry)
     cases["kick and drift"] = (looped(lambda s: jax.vmap(
         lambda s, v: step.kick_drift(cfg, s, v, drag))(s, vw)), states)
-    cases["rebuild (every step)"] = (looped(lambda c: dem.pairs.rebuild(cfg, c)), carry)
+
+    def nudged(rebuild):  # positions moved by a value XLA can't prove zero (it is): else
+        def body(c):      # XLA hoists jax-md's update, which reads only them, out of the loop
+            s = c.state
+            bump = jnp.where(s.status[:, None, None] > 12345, 1e-3, 0.0)
+            return rebuild(dataclasses.replace(c, state=dataclasses.replace(s, pos=s.pos + bump)))
+        return looped(body)
+    cases["rebuild (every step), JAX"] = (nudged(lambda c: dem.pairs.jax_rebuild(cfg, c)), carry)
+    cases["rebuild (every step), compiled"] = (
+        nudged(lambda c: dem.pairs.rebuild(paths["kernel"], c)), carry)
     for f, c in cases.values():
         jax.block_until_ready(f(c))
     best = dict.fromkeys(cases, np.inf)

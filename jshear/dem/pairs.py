@@ -10,6 +10,12 @@ torque lever back (the reaction with the opposite sign). The tangential history 
 `[2, P]` is kept per pair, in that order; at a rebuild it moves to the new pair list by
 partner id. Sorted rows make the force sums independent of when rebuilds happen, so a
 run is the same whether the list is rebuilt every step or rarely, alone or batched.
+
+`rebuild` runs `jax_rebuild` (the reference, the GPU and derivative path), or, where the
+contact step takes the compiled kernel, the same rebuild as compiled C++
+(`jshear.dem.native_rebuild`): the same carry to the bit, ~20x cheaper on a CPU, where
+XLA's code for jax-md's cell-list update made a rebuild cost ~8 ms at 800 grains
+(benchmarks/dem_rebuild.py).
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import numpy as np
 from jax_md import dataclasses, partition
 
 from jshear import status as jstatus
+from jshear.dem import native_rebuild
 from jshear.dem.config import SystemConfig
 from jshear.dem.geometry import box, displacement, min_image, positions
 from jshear.dem.state import DemCarry
@@ -171,18 +178,58 @@ def pair_history(cfg: SystemConfig, partner, xi_slots):
     return jnp.where(valid, flat[:, jnp.where(valid, pair_slot, 0)], 0.0)  # own slots
 
 
+def cutoff(cfg: SystemConfig) -> float:
+    """jax-md's cutoff of the candidates: 2 r_max + skin (r_max: the larger of the bulk
+    and wall grains' radii)."""
+    return float(2 * max(cfg.max_radius, cfg.wall_radius if cfg.n_wall else 0.0) + cfg.skin)
+
+
+_GRIDS: dict = {}
+
+
+def _grid_key(cfg: SystemConfig):
+    return (float(cfg.lx), float(cfg.box_z), str(cfg.dtype), cutoff(cfg))
+
+
 @functools.lru_cache(maxsize=None)
 def neighbor_fn(cfg: SystemConfig):
-    """jax-md's Dense cell-list neighbour function over bulk and wall grains."""
-    cutoff = float(2 * max(cfg.max_radius, cfg.wall_radius if cfg.n_wall else 0.0) + cfg.skin)
-    return partition.neighbor_list(displacement(cfg), box(cfg), cutoff, dr_threshold=0.0,
-                                   capacity_multiplier=1.0,
-                                   format=partition.NeighborListFormat.Dense)
+    """jax-md's Dense cell-list neighbour function over bulk and wall grains (and, for the
+    compiled rebuild, jax-md's numbers of it, `native_rebuild.grid_of`, made with it)."""
+    fns = partition.neighbor_list(displacement(cfg), box(cfg), cutoff(cfg), dr_threshold=0.0,
+                                  capacity_multiplier=1.0,
+                                  format=partition.NeighborListFormat.Dense)
+    _GRIDS.setdefault(_grid_key(cfg), native_rebuild.grid_of(box(cfg), cutoff(cfg)))
+    return fns
+
+
+def grid(cfg: SystemConfig) -> native_rebuild.Grid:
+    """The `native_rebuild.Grid` of `neighbor_fn(cfg)`'s lists (made now where no list
+    of this geometry was made before)."""
+    key = _grid_key(cfg)
+    if key not in _GRIDS:
+        _GRIDS[key] = native_rebuild.grid_of(box(cfg), cutoff(cfg))
+    return _GRIDS[key]
 
 
 def rebuild(cfg: SystemConfig, carry: DemCarry, width: int | None = None) -> DemCarry:
     """New rows of `width` slots (static; None: the states' width) and their pair
-    lists for a batch, each pair's history moved to the same pair in the new list."""
+    lists for a batch, each pair's history moved to the same pair in the new list.
+
+    The compiled rebuild (`native_rebuild`) where the contact step takes the compiled
+    kernel and the handler serves the list (decided at trace time), the JAX rebuild
+    (`jax_rebuild`, the reference) elsewhere: the same carry, integers and bits alike.
+    """
+    states = carry.state
+    history_fits = states.xi.shape[-1] == pair_capacity(states.partner.shape[-2], cfg.n_grains)
+    if history_fits and native_rebuild.uses_native(cfg.contact_kernel,
+                                                   carry.contacts.candidates, grid(cfg)):
+        return _native_rebuild(cfg, width, carry)
+    return jax_rebuild(cfg, carry, width)
+
+
+def jax_rebuild(cfg: SystemConfig, carry: DemCarry, width: int | None = None) -> DemCarry:
+    """`rebuild` in JAX: jax-md's candidate list (`neighbor_fn`), `reach_rows`,
+    `pair_lists`, `remap_history` and the pairs' constants, vmapped over the batch."""
     n, nt = cfg.n_grains, n_total(cfg)
     states, lists = carry.state, carry.contacts
     pos_all = jax.vmap(lambda s: positions(cfg, s))(states)
@@ -207,6 +254,39 @@ def rebuild(cfg: SystemConfig, carry: DemCarry, width: int | None = None) -> Dem
     code = states.status | jnp.where(overflow, jstatus.NEIGHBOR_OVERFLOW, 0).astype(jnp.int32)
     return DemCarry(dataclasses.replace(states, partner=partner, xi=xi, status=code),
                     Lists(nbrs, pair_slot, slot_pair, pair_i, pair_j, meff))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _native_rebuild(cfg: SystemConfig, width: int | None, carry: DemCarry) -> DemCarry:
+    """`jax_rebuild` by the compiled handler, the members of the batch looped over in
+    C++; the carry's structure, jax-md's candidate list included, is the JAX rebuild's.
+    (The history `[n_xi, P]` must be that of rows of the states' width: P =
+    `pair_capacity(W, n)`, as every state's is.)"""
+    n = cfg.n_grains
+    states, lists = carry.state, carry.contacts
+    cand = lists.candidates
+    width = states.partner.shape[-2] if width is None else width
+    pos_all = jax.vmap(lambda s: positions(cfg, s))(states)
+    call = functools.partial(
+        native_rebuild.rebuild_lists, box=box(cfg), grid=grid(cfg),
+        cell_capacity=cand.cell_list_capacity, max_occupancy=cand.max_occupancy,
+        wall_radius=cfg.wall_radius, skin=cfg.skin, width=width,
+        n_pairs=pair_capacity(width, n))
+    idx, error, partner, pair_slot, slot_pair, pair_i, pair_j, meff, xi, flags = jax.vmap(
+        call)(pos_all, states.radius, states.mass, states.partner, states.xi, cand.error.code)
+    nbrs = dataclasses.replace(cand, idx=idx, reference_position=pos_all,
+                               error=partition.PartitionError(error))
+    overflow = ((error.astype(jnp.int32) & _NBR_OVERFLOW_BITS) != 0) | (flags != 0)
+    code = states.status | jnp.where(overflow, jstatus.NEIGHBOR_OVERFLOW, 0).astype(jnp.int32)
+    return DemCarry(dataclasses.replace(states, partner=partner, xi=xi, status=code),
+                    Lists(nbrs, pair_slot, slot_pair, pair_i, pair_j, meff))
+
+
+@_native_rebuild.defjvp
+def _native_rebuild_jvp(cfg, width, primals, tangents):
+    # The handler has no derivative rules: differentiate the JAX rebuild (the values
+    # under differentiation are then its own, the same).
+    return jax.jvp(lambda c: jax_rebuild(cfg, c, width), primals, tangents)
 
 
 def allocate(cfg: SystemConfig, states, width: int) -> Lists:
