@@ -1,15 +1,16 @@
 // The DEM contact step of jshear (LAMMPS gran/hooke/history) as an XLA FFI handler for
 // the CPU, one member after another (a vmapped batch arrives whole, "broadcast_all"):
-//   1. which listed pairs touch (vectorised);
-//   2. the touching pairs' inputs gathered (in a dense packing ~1 listed pair in 3
-//      touches: the law, bound by its divisions and square roots, runs on those only);
+//   1. which listed pairs touch (vectorised), and the touching pairs' inputs compacted,
+//      block by block of the list (in a dense packing ~1 listed pair in 3 touches: the
+//      law, bound by its divisions and square roots, runs on those only);
+//   2. the touching pairs' row order (a counting sort by their lower index);
 //   3. the contact law once per touching pair (vectorised, multiversioned), the new
-//      history, the results put back in the pair list's order (the others exactly 0);
-//   4. forces and torques by a half list (each pair once, the reaction to its higher
-//      index), rows in index order: every grain sums its contributions in ascending
-//      partner order, the order of jshear.dem.step.row_sum over its sorted row, so that a
-//      trajectory does not depend on when the list was rebuilt; and the walls' reaction,
-//      per grain in slot order, then over the grains in index order.
+//      history by pair (the others exactly 0);
+//   4. forces and torques by the half list of the touching pairs in row order (each pair
+//      once, the reaction to its higher index): every grain sums its contributions in
+//      ascending partner order, the order of jshear.dem.step.row_sum over its sorted
+//      row, so that a trajectory does not depend on when the list was rebuilt; and the
+//      walls' reaction, per grain in slot order, then over the grains in index order.
 //
 // The law mirrors jshear.contact.pair_force operation for operation (same expressions,
 // same association), so that float64 results agree with XLA's to the last bit where
@@ -34,6 +35,7 @@
 // JshearFfiApiMinor, JshearBuiltWithJaxlib, end of file), which jshear.dem.kernel reads
 // before it registers the handler with the runtime's XLA.
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -120,26 +122,37 @@ struct Member {
 };
 
 // Scratch of one member's step (reused across calls). The law runs on the touching
-// pairs only, gathered into the first arrays (c < k); its results are then put back in
-// the pair list's order (pfx, pfz, plever, indexed by pair; the padding index P reads 0).
+// pairs only, gathered into the first entries (c < k) of its arrays. Each array starts
+// 576 bytes past a multiple of 4 KiB from the last (stride S): arrays a multiple of
+// 4 KiB apart share the L1 cache's sets, and the law's 15 streams then evict each other
+// (at 3200 grains, P = 12800 pairs: 100 KiB apart, measured 7x the 800-grain law's time
+// for 4x the pairs).
+inline int64_t staggered(int64_t count, int64_t elem) {
+  const int64_t per_page = 4096 / elem;
+  return (count + per_page - 1) / per_page * per_page + 576 / elem;
+}
+
 template <typename T>
 struct Scratch {
   std::vector<T> buf;
   std::vector<int32_t> ibuf;
-  int32_t *over, *idx, *slot, *touch;
+  int64_t S = 0;  // the stride of the float arrays (xi's second row at S)
+  int32_t *over, *idx, *slot, *touch, *ci, *cj, *order, *row_start;
   T *dx, *dz, *dvx, *dvz, *radsum, *rom, *meff, *xi, *xo, *fx, *fz, *lever;
-  T *rdx, *rdz, *pfx, *pfz, *plever, *ax, *az, *al;
+  T *rdx, *rdz, *ax, *az, *al;
   void size(int64_t P, int64_t n) {
-    const size_t need = size_t(20 * (P + 1) + 3 * n);
+    S = staggered(P + 1, sizeof(T));
+    const int64_t Sn = staggered(n, sizeof(T)), SI = staggered(P + 1, 4);
+    const size_t need = size_t(16 * S + 3 * Sn);
     if (buf.size() < need) buf.resize(need);
-    if (ibuf.size() < size_t(4 * (P + 1))) ibuf.resize(4 * (P + 1));
+    if (ibuf.size() < size_t(7 * SI + n + 1)) ibuf.resize(7 * SI + n + 1);
     int32_t* q = ibuf.data();
-    over = q; idx = over + P + 1; slot = idx + P + 1; touch = slot + P + 1;
+    over = q; idx = over + SI; slot = idx + SI; touch = slot + SI;
+    ci = touch + SI; cj = ci + SI; order = cj + SI; row_start = order + SI;
     T* b = buf.data();
-    dx = b; dz = dx + P; dvx = dz + P; dvz = dvx + P; radsum = dvz + P; rom = radsum + P;
-    meff = rom + P; xi = meff + P; xo = xi + 2 * P; fx = xo + 2 * P; fz = fx + P;
-    lever = fz + P; rdx = lever + P; rdz = rdx + P; pfx = rdz + P; pfz = pfx + P + 1;
-    plever = pfz + P + 1; ax = plever + P + 1; az = ax + n; al = az + n;
+    dx = b; dz = dx + S; dvx = dz + S; dvz = dvx + S; radsum = dvz + S; rom = radsum + S;
+    meff = rom + S; xi = meff + S; xo = xi + 2 * S; fx = xo + 2 * S; fz = fx + S;
+    lever = fz + S; rdx = lever + S; rdz = rdx + S; ax = rdz + S; az = ax + Sn; al = az + Sn;
   }
 };
 
@@ -148,7 +161,7 @@ struct Scratch {
 // branch serialises the pairs' long divide/sqrt chains (3x slower with branches).
 template <typename T, bool FRICTION>
 __attribute__((always_inline)) inline bool law_pass(const Law<T>& law, int64_t count,
-                                                    int64_t P, int64_t wn, Scratch<T>& sc) {
+                                                    int64_t S, int64_t wn, Scratch<T>& sc) {
   const int32_t* __restrict pair_slot = sc.slot;
   const T* __restrict meff_ = sc.meff;
   const T* __restrict xi_in = sc.xi;
@@ -196,7 +209,7 @@ __attribute__((always_inline)) inline bool law_pass(const Law<T>& law, int64_t c
     const T vtrx = vtx + dz * wr;
     const T vtrz = vtz - dx * wr;
     T xix = xi_in[p] + vtrx * dt;
-    T xiz = xi_in[P + p] + vtrz * dt;
+    T xiz = xi_in[S + p] + vtrz * dt;
     const bool has_history = (xix * xix + xiz * xiz) != zero;
     const T rsht = (xix * dx + xiz * dz) * rsqinv;
     xix = xix - rsht * dx;
@@ -219,7 +232,7 @@ __attribute__((always_inline)) inline bool law_pass(const Law<T>& law, int64_t c
     pfz[p] = touching ? dz * ccel + fsz : zero;
     plever[p] = touching ? (dx * fsz - dz * fsx) * rinv : zero;
     xi_out[p] = touching ? xix : zero;
-    xi_out[P + p] = touching ? xiz : zero;
+    xi_out[S + p] = touching ? xiz : zero;
   }
   int32_t excess = 0;  // (a separate loop: a bool reduction in the law keeps it scalar)
   for (int64_t p = 0; p < count; ++p) excess |= over[p];
@@ -237,24 +250,24 @@ __attribute__((always_inline)) inline bool law_pass(const Law<T>& law, int64_t c
 #endif
 
 #define JSHEAR_LAW_PASS(NAME, T, FRICTION)                                               \
-  JSHEAR_CLONES bool NAME(const Law<T>& law, int64_t count, int64_t P, int64_t wn,      \
+  JSHEAR_CLONES bool NAME(const Law<T>& law, int64_t count, int64_t S, int64_t wn,      \
                           Scratch<T>& sc) {                                             \
-    return law_pass<T, FRICTION>(law, count, P, wn, sc);                                \
+    return law_pass<T, FRICTION>(law, count, S, wn, sc);                                \
   }
 JSHEAR_LAW_PASS(law_pass_f64, double, true)
 JSHEAR_LAW_PASS(law_pass_f64_normal, double, false)
 JSHEAR_LAW_PASS(law_pass_f32, float, true)
 JSHEAR_LAW_PASS(law_pass_f32_normal, float, false)
 
-inline bool run_law(const Law<double>& law, int64_t count, int64_t P, int64_t wn,
+inline bool run_law(const Law<double>& law, int64_t count, int64_t S, int64_t wn,
                     Scratch<double>& sc) {
-  return law.friction ? law_pass_f64(law, count, P, wn, sc)
-                      : law_pass_f64_normal(law, count, P, wn, sc);
+  return law.friction ? law_pass_f64(law, count, S, wn, sc)
+                      : law_pass_f64_normal(law, count, S, wn, sc);
 }
-inline bool run_law(const Law<float>& law, int64_t count, int64_t P, int64_t wn,
+inline bool run_law(const Law<float>& law, int64_t count, int64_t S, int64_t wn,
                     Scratch<float>& sc) {
-  return law.friction ? law_pass_f32(law, count, P, wn, sc)
-                      : law_pass_f32_normal(law, count, P, wn, sc);
+  return law.friction ? law_pass_f32(law, count, S, wn, sc)
+                      : law_pass_f32_normal(law, count, S, wn, sc);
 }
 
 // Which listed pairs touch: rsq < (r_i + r_j)^2 at the minimum image, as the law tests
@@ -309,67 +322,70 @@ void member_step(const Law<T>& law, int64_t n, int64_t n_wall, int64_t n_total, 
   // The listed pairs come first, the list's padding after them.
   int64_t listed = P;
   while (listed > 0 && m.pair_slot[listed - 1] >= wn) --listed;
-  // 1. Which pairs touch.
-  touch_pass(listed, wn, n_total, law.lx, law.lz, m.pair_i, m.pair_j, m.pair_slot, m.x, m.z,
-             m.radius, sc.rdx, sc.rdz, sc.touch);
-  PROF_MARK(0);
-  // 2. The touching pairs' inputs, gathered in list order (a dense packing lists ~3
-  // pairs for each that touches: the law, bound by its divisions and roots, runs on
-  // those only; the others' force, lever and history are exactly zero).
+  // 1. Which pairs touch, and their inputs, compacted in list order (a dense packing
+  // lists ~3 pairs for each that touches: the law, bound by its divisions and roots,
+  // runs on those only; the others' force, lever and history are exactly zero). In
+  // blocks of the list, so that the touch pass's results are read back from L1 (at 3200
+  // grains the list's arrays no longer fit in L2).
+  constexpr int64_t kBlock = 256;
   int64_t k = 0;
-  for (int64_t p = 0; p < listed; ++p) {
-    sc.idx[k] = int32_t(p);
-    k += sc.touch[p];
-  }
-  for (int64_t c = 0; c < k; ++c) {
-    const int64_t p = sc.idx[c];
-    const int64_t i = m.pair_i[p], j = m.pair_j[p];
-    sc.dx[c] = sc.rdx[p];
-    sc.dz[c] = sc.rdz[p];
-    sc.dvx[c] = m.vx[i] - m.vx[j];
-    sc.dvz[c] = m.vz[i] - m.vz[j];
-    sc.radsum[c] = m.radius[i] + m.radius[j];
-    if (law.friction) {
-      sc.rom[c] = m.radius[i] * m.omega[i] + m.radius[j] * m.omega[j];
-      sc.xi[c] = m.xi[p];
-      sc.xi[P + c] = m.xi[P + p];
+  const int32_t nb = int32_t(n), nt = int32_t(n_total);
+  for (int64_t p0 = 0; p0 < listed; p0 += kBlock) {
+    const int64_t len = std::min(kBlock, listed - p0);
+    touch_pass(len, wn, n_total, law.lx, law.lz, m.pair_i + p0, m.pair_j + p0,
+               m.pair_slot + p0, m.x, m.z, m.radius, sc.rdx, sc.rdz, sc.touch);
+    for (int64_t b = 0; b < len; ++b) {
+      // (a branch here, measured faster than a branch-free compaction and gather)
+      const int32_t p = int32_t(p0 + b), i = m.pair_i[p], j = m.pair_j[p];
+      if (!(sc.touch[b] & (i >= 0) & (i < nb) & (j > i) & (j < nt))) continue;  // (valid
+      sc.idx[k] = p;                                                           // lists'
+      sc.ci[k] = i;                                                            // are)
+      sc.cj[k] = j;
+      sc.dx[k] = sc.rdx[b];
+      sc.dz[k] = sc.rdz[b];
+      sc.dvx[k] = m.vx[i] - m.vx[j];
+      sc.dvz[k] = m.vz[i] - m.vz[j];
+      sc.radsum[k] = m.radius[i] + m.radius[j];
+      if (law.friction) {
+        sc.rom[k] = m.radius[i] * m.omega[i] + m.radius[j] * m.omega[j];
+        sc.xi[k] = m.xi[p];
+        sc.xi[sc.S + k] = m.xi[P + p];
+      }
+      sc.meff[k] = m.meff[p];
+      sc.slot[k] = m.pair_slot[p];
+      ++k;
     }
-    sc.meff[c] = m.meff[p];
-    sc.slot[c] = m.pair_slot[p];
   }
+  PROF_MARK(0);
+  // 2. The touching pairs' row order (for step 4): by their lower index i, and within a
+  // row in slot (= partner) order. The list holds the pairs in slot-major order (slot s
+  // of grain i at s * n + i), so a stable counting sort by i gives it.
+  int32_t* __restrict row_start = sc.row_start;
+  for (int64_t i = 0; i <= n; ++i) row_start[i] = 0;
+  for (int64_t c = 0; c < k; ++c) row_start[sc.ci[c] + 1] += 1;
+  for (int64_t i = 0; i < n; ++i) row_start[i + 1] += row_start[i];
+  for (int64_t c = 0; c < k; ++c) sc.order[row_start[sc.ci[c]]++] = int32_t(c);
   PROF_MARK(1);
-  const bool excess = run_law(law, k, P, wn, sc);
+  const bool excess = run_law(law, k, sc.S, wn, sc);  // (xi's rows S apart in the scratch)
   PROF_MARK(2);
-  // 3. The results by pair (zero for the pairs that don't touch, and the padding).
-  for (int64_t p = 0; p < listed; ++p) {
-    sc.pfx[p] = zero;
-    sc.pfz[p] = zero;
-    sc.plever[p] = zero;
-  }
-  sc.pfx[P] = zero;  // (the padding index; the padding pairs' entries are never read)
-  sc.pfz[P] = zero;
-  sc.plever[P] = zero;
-  if (law.friction)
+  PROF_MARK(3);
+  // 3. The new history by pair (exactly zero for the pairs that don't touch).
+  if (law.friction) {
     for (int64_t p = 0; p < 2 * P; ++p) m.xi_out[p] = zero;
-  for (int64_t c = 0; c < k; ++c) {
-    const int64_t p = sc.idx[c];
-    sc.pfx[p] = sc.fx[c];
-    sc.pfz[p] = sc.fz[c];
-    if (law.friction) {
-      sc.plever[p] = sc.lever[c];
+    for (int64_t c = 0; c < k; ++c) {
+      const int64_t p = sc.idx[c];
       m.xi_out[p] = sc.xo[c];
-      m.xi_out[P + p] = sc.xo[P + c];
+      m.xi_out[P + p] = sc.xo[sc.S + c];
     }
   }
-  PROF_MARK(3);
-  // 4. Forces and torques by a half list: each pair once, from the row of its lower
-  // index, rows in index order, each in slot (= partner) order. Grain i gets the
-  // reactions of its partners k < i (from rows k < i, done before its own) and then its
-  // own pairs (i, j > i): ascending partner order, the order of jshear.dem.step.row_sum
-  // over a sorted row (0 + a is a, and the other slots add exact zeros: the same bits,
-  // so a trajectory does not depend on when the list was rebuilt). The walls' reaction:
-  // per grain over its wall partners in slot order, then over the grains in index order
-  // (jshear.dem.step.wall_sums).
+  // 4. Forces and torques by the half list of the touching pairs in row order (step 2): each
+  // pair once, its reaction to its higher index. Grain i gets the reactions of its
+  // partners k < i (from rows k < i, done before its own) and then its own pairs
+  // (i, j > i): ascending partner order, the order of jshear.dem.step.row_sum over a
+  // sorted row (whose other slots add exact zeros, as the pairs that don't touch would
+  // here): the same bits, so a trajectory does not depend on when the list was rebuilt.
+  // The walls' reaction: per grain over its wall partners in slot order, then over the
+  // grains in index order (jshear.dem.step.wall_sums).
   T* __restrict ax = sc.ax;
   T* __restrict az = sc.az;
   T* __restrict al = sc.al;
@@ -378,46 +394,47 @@ void member_step(const Law<T>& law, int64_t n, int64_t n_wall, int64_t n_total, 
     az[i] = zero;
     al[i] = zero;
   }
-  const int32_t top = int32_t(n + n_wall), end = int32_t(n_total), nb = int32_t(n);
+  const int32_t top = int32_t(n + n_wall);
   T sbx = zero, sbz = zero, stx = zero, stz = zero;
-  for (int64_t i = 0; i < n; ++i) {
-    T fxi = ax[i], fzi = az[i], lvi = al[i];
-    T gbx = zero, gbz = zero, gtx = zero, gtz = zero;
-    bool wall = false;
-    for (int64_t s = 0; s < W; ++s) {
-      const int32_t q = m.partner[s * n + i];
-      if (q <= int32_t(i)) continue;  // the reaction of a pair done in row q
-      if (q >= end) break;            // padding: the rest of the row
-      int32_t sp = m.slot_pair[s * n + i];
-      sp = (sp >= 0) & (sp <= P) ? sp : int32_t(P);
-      const T fx = sc.pfx[sp], fz = sc.pfz[sp], lv = sc.plever[sp];
-      fxi = fxi + fx;
-      fzi = fzi + fz;
-      lvi = lvi + lv;
-      if (q < nb) {
-        ax[q] = ax[q] - fx;
-        az[q] = az[q] - fz;
-        al[q] = al[q] + lv;
-      } else if (q < top) {
-        gbx = gbx + fx;
-        gbz = gbz + fz;
-        wall = true;
-      } else {
-        gtx = gtx + fx;
-        gtz = gtz + fz;
-        wall = true;
-      }
+  T gbx = zero, gbz = zero, gtx = zero, gtz = zero;
+  int32_t wall_row = -1;  // the row whose wall sums gbx ... are open
+  for (int64_t r = 0; r < k; ++r) {
+    const int32_t c = sc.order[r];
+    const int32_t i = sc.ci[c], q = sc.cj[c];
+    const T fx = sc.fx[c], fz = sc.fz[c], lv = law.friction ? sc.lever[c] : zero;
+    ax[i] = ax[i] + fx;
+    az[i] = az[i] + fz;
+    al[i] = al[i] + lv;
+    if (q < nb) {
+      ax[q] = ax[q] - fx;
+      az[q] = az[q] - fz;
+      al[q] = al[q] + lv;
+      continue;
     }
-    m.force[2 * i] = fxi;
-    m.force[2 * i + 1] = fzi;
-    if (law.friction) m.torque[i] = -m.radius[i] * lvi;
-    if (wall) {
-      sbx = sbx + gbx;
-      sbz = sbz + gbz;
-      stx = stx + gtx;
-      stz = stz + gtz;
+    if (i != wall_row) {
+      if (wall_row >= 0) {
+        sbx = sbx + gbx; sbz = sbz + gbz; stx = stx + gtx; stz = stz + gtz;
+      }
+      gbx = zero; gbz = zero; gtx = zero; gtz = zero;
+      wall_row = i;
+    }
+    if (q < top) {
+      gbx = gbx + fx;
+      gbz = gbz + fz;
+    } else {
+      gtx = gtx + fx;
+      gtz = gtz + fz;
     }
   }
+  if (wall_row >= 0) {
+    sbx = sbx + gbx; sbz = sbz + gbz; stx = stx + gtx; stz = stz + gtz;
+  }
+  for (int64_t i = 0; i < n; ++i) {
+    m.force[2 * i] = ax[i];
+    m.force[2 * i + 1] = az[i];
+  }
+  if (law.friction)
+    for (int64_t i = 0; i < n; ++i) m.torque[i] = -m.radius[i] * al[i];
   m.wall[0] = -sbx; m.wall[1] = -sbz; m.wall[2] = -stx; m.wall[3] = -stz;
   *m.excess = excess;
   PROF_MARK(4);
