@@ -59,6 +59,9 @@ def prepare(n_grains, lx, dtype, contact_kernel="auto", skin=None):
     from jshear import dem
     from jshear.program import member_keys, member_params
     extra = {} if skin is None else {"skin": skin}
+    walls = os.environ.get("DEM_BENCH_WALLS", "pressure")  # goal(): "fixed", as LAMMPS's
+    if walls != "pressure":
+        extra["walls"] = walls
     prog = dem.program(vw=[1.0], seeds=1, n_grains=n_grains, lx=lx, duration=1.0, n_blocks=1,
                        dtype=dtype, contact_kernel=contact_kernel, **extra)
     keys, params = member_keys(prog), member_params(prog, jnp.dtype(dtype))
@@ -72,7 +75,12 @@ def prepare(n_grains, lx, dtype, contact_kernel="auto", skin=None):
         with np.load(cache) as f:
             leaves = [f[f"arr_{i}"] for i in range(len(f.files))]
         leaves = [x.astype(dtype) if np.issubdtype(x.dtype, np.floating) else x for x in leaves]
-        return prog, prog.load_fn(leaves, keys, params), {}
+        carry = prog.load_fn(leaves, keys, params)
+        if walls == "fixed":  # the top wall held where the packing left it (as the sweep)
+            from jax_md import dataclasses
+            carry = dataclasses.replace(carry, state=dataclasses.replace(
+                carry.state, top_vz=jnp.zeros_like(carry.state.top_vz)))
+        return prog, carry, {}
     timing = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -87,12 +95,16 @@ def prepare(n_grains, lx, dtype, contact_kernel="auto", skin=None):
     return prog, carry, timing
 
 
-# The paths a worker can time: the pure-JAX step, the compiled kernel (with the compiled
-# rebuild, as a sweep runs it), and the kernel with the JAX rebuild (the step before the
-# compiled rebuild: $JSHEAR_NATIVE_REBUILD=0 while it is traced); "<path>@<skin>" runs it
-# with another neighbour-list skin.
-PATH_KERNEL = {"jax": ("jax", "1"), "compiled": ("compiled", "1"),
-               "compiled-jax-rebuild": ("compiled", "0")}
+# The paths a worker can time: the pure-JAX step; the compiled kernel as a sweep runs it
+# (the contact step, the rebuild and the steps between rebuilds compiled); the kernel with
+# XLA's steps around it ($JSHEAR_NATIVE_STEPS=0 while it is traced); and with the JAX
+# rebuild as well (also $JSHEAR_NATIVE_REBUILD=0: the step before issue 27).
+# "<path>@<skin>" runs a path with another neighbour-list skin.
+PATH_KERNEL = {"jax": ("jax", {}),
+               "compiled": ("compiled", {}),
+               "compiled-xla-steps": ("compiled", {"JSHEAR_NATIVE_STEPS": "0"}),
+               "compiled-jax-rebuild": ("compiled", {"JSHEAR_NATIVE_STEPS": "0",
+                                                     "JSHEAR_NATIVE_REBUILD": "0"})}
 
 
 def jshear_case(n_grains, lx, members, group, steps, dtype, path, vw=1.0):
@@ -105,7 +117,7 @@ def jshear_case(n_grains, lx, members, group, steps, dtype, path, vw=1.0):
 
     from jshear.devices import in_groups
     name, _, skin = path.partition("@")  # "compiled@0.2": the path at skin 0.2
-    contact_kernel, native_rebuild = PATH_KERNEL[name]
+    contact_kernel, env = PATH_KERNEL[name]
     prog, carry, _ = prepare(n_grains, lx, dtype, contact_kernel, float(skin) if skin else None)
     carry = jax.tree_util.tree_map(lambda x: jnp.repeat(x, members, axis=0), carry)
     vws = jnp.full((members,), vw, jnp.dtype(dtype))
@@ -115,14 +127,15 @@ def jshear_case(n_grains, lx, members, group, steps, dtype, path, vw=1.0):
         lambda c, v, _: jax.lax.scan(lambda c, _: prog.record_fn(c, v), c, length=n_rec),
         group, members, in_axes=(0, 0, None), out_axes=(0, 1))
     def compiled(carry):
-        old = os.environ.get("JSHEAR_NATIVE_REBUILD")
-        os.environ["JSHEAR_NATIVE_REBUILD"] = native_rebuild
+        old = {k: os.environ.get(k) for k in env}
+        os.environ.update(env)
         try:
             return jax.jit(lambda c: chunk(c, vws, None)).lower(carry).compile()
         finally:
-            os.environ.pop("JSHEAR_NATIVE_REBUILD")
-            if old is not None:
-                os.environ["JSHEAR_NATIVE_REBUILD"] = old
+            for k, v in old.items():
+                os.environ.pop(k)
+                if v is not None:
+                    os.environ[k] = v
     f = compiled(carry)
     out = jax.block_until_ready(f(carry))[0]
     for _ in range(4):  # rows too narrow (a wider skin, a faster shear): wider, as the sweep
@@ -147,17 +160,17 @@ def jshear_case(n_grains, lx, members, group, steps, dtype, path, vw=1.0):
     return run, finish
 
 
-def worker(n_grains, lx, members, group, steps, dtype, paths, with_lammps, vw=1.0):
+def worker(n_grains, lx, members, group, steps, dtype, paths, with_lammps=(0.3,), vw=1.0):
     """The jshear paths (and LAMMPS) on one scene at wall speed `vw`, timed in rounds
     that run every case once (so that a slow stretch of a shared machine hits them
     alike); the best round of each counts."""
     import numpy as np
     cases = {path: jshear_case(n_grains, lx, members, group, steps, dtype, path, vw)
              for path in paths}
-    if with_lammps:
-        lmp = lammps_case(n_grains, lx, steps, vw)
+    for skin in with_lammps:  # LAMMPS at each of these neighbour skins
+        lmp = lammps_case(n_grains, lx, steps, vw, skin)
         if lmp is not None:
-            cases["lammps"] = lmp
+            cases["lammps" if skin == 0.3 and len(with_lammps) == 1 else f"lammps@{skin:g}"] = lmp
     best = dict.fromkeys(cases, np.inf)
     for _ in range(REPEATS):
         for name, (run, _) in cases.items():
@@ -165,9 +178,10 @@ def worker(n_grains, lx, members, group, steps, dtype, paths, with_lammps, vw=1.
     return {name: finish(best[name]) for name, (_, finish) in cases.items()}
 
 
-def lammps_case(n_grains, lx, steps, vw=1.0):
-    """LAMMPS on the benchmark's packing, the walls moved at -+vw: (run, finish) as
-    `jshear_case`, or None without the lammps extra."""
+def lammps_case(n_grains, lx, steps, vw=1.0, skin=0.3):
+    """LAMMPS on the benchmark's packing, the walls moved at -+vw, neighbour skin `skin`
+    (LAMMPS's default in lj units is 0.3): (run, finish) as `jshear_case`, or None
+    without the lammps extra."""
     import jax
     import numpy as np
 
@@ -187,7 +201,7 @@ def lammps_case(n_grains, lx, steps, vw=1.0):
     box_z = cfg["z_bottom"] + float(state.top_z) + 10
     cmds = ["units lj", "dimension 2", "atom_style sphere", "boundary p p p",
             f"region box block 0 {lx!r} 0 {box_z!r} -0.5 0.5", "create_box 3 box",
-            "neighbor 0.3 bin", "neigh_modify delay 0 every 1 check yes"]
+            f"neighbor {skin!r} bin", "neigh_modify delay 0 every 1 check yes"]
     for cmd in cmds:
         lmp.command(cmd)
     for i in range(n_grains):
@@ -268,8 +282,10 @@ def main():
     if args.worker:
         n, lx, m, group, dtype, paths, with_lammps, vw = args.worker
         group = None if group == "all" else int(group)
+        skins = ([0.3] if with_lammps == "1" else [] if with_lammps == "0"
+                 else [float(x) for x in with_lammps.split(",")])
         print(json.dumps(worker(int(n), float(lx), int(m), group, args.steps, dtype,
-                                paths.split(","), with_lammps == "1", float(vw))))
+                                paths.split(","), skins, float(vw))))
         return
     if args.goal:
         return goal(args.steps)
@@ -349,21 +365,25 @@ def main():
 
 
 GOAL_CASES = [(800, 20.0, 8), (3200, 40.0, 2)]  # (grains, lx, members): issue 27's
-GOAL_PATHS = ("compiled", "compiled-jax-rebuild")
+GOAL_PATHS = ("compiled", "compiled-xla-steps", "compiled-jax-rebuild")
+GOAL_LAMMPS_SKINS = (0.2, 0.3, 0.5)
 
 
 def goal(steps):
     """Issue 27's four cases against LAMMPS: float64, one core, each row one process
-    timing the kernel with the compiled rebuild (the sweep's CPU path), the kernel with
-    the JAX rebuild (the step before it) and LAMMPS at the same v_w in rounds; members
-    one at a time (group 1) and all vmapped. Writes the dem-goal section."""
+    timing in rounds the kernel as the sweep runs it, two earlier states of the CPU path
+    (GOAL_PATHS) and LAMMPS at each of GOAL_LAMMPS_SKINS, all at the same v_w on the same
+    packing with the top wall at fixed height; members one at a time (group 1) and all
+    vmapped. The ratios are to the best LAMMPS skin of the row. Writes dem-goal."""
     load_before = os.getloadavg()[0]
     rows = []
+    os.environ["DEM_BENCH_WALLS"] = "fixed"
     for n, lx, members in GOAL_CASES:
         for vw in (1.0, 10.0):
             for group in ("1", "all"):
                 r = spawn(["--steps", str(steps), "--worker", str(n), str(lx), str(members),
-                           group, "float64", ",".join(GOAL_PATHS), "1", str(vw)], True)
+                           group, "float64", ",".join(GOAL_PATHS),
+                           ",".join(str(x) for x in GOAL_LAMMPS_SKINS), str(vw)], True)
                 rows.append((n, members, vw, group, r))
                 print(rows[-1], flush=True)
     command = " ".join(["python benchmarks/dem.py"] + sys.argv[1:])
@@ -372,22 +392,29 @@ def goal(steps):
              f"{steps} steps a round, best of {REPEATS} rounds, compile excluded; each row is "
              "one process timing its cases in rounds (every case once a round). The packing "
              f"is `prepare`'s (relaxed, sheared {PRESHEAR:g} time units at v_w = 1), each "
-             "round going on from the last; LAMMPS shears the same packing at the same v_w "
-             "(fix move on both walls, the top wall at fixed height; `neighbor 0.3 bin`, "
-             "`neigh_modify delay 0 every 1 check yes`). Rates: bulk particle-steps per "
-             "second; ratio: to LAMMPS's own loop rate in the same rounds. Load average "
-             f"(1 min, {os.cpu_count()} cores): {load_before:.2f} before, "
+             "round going on from the last, the top wall at fixed height in both codes "
+             "(jshear `walls=\"fixed\"`, LAMMPS: fix move on both walls); both walls at "
+             "-+v_w. LAMMPS (gran/hooke/history, nve/sphere disc, `neigh_modify delay 0 "
+             "every 1 check yes`) runs at neighbour skins "
+             + ", ".join(f"{x:g}" for x in GOAL_LAMMPS_SKINS) + " (0.3 is its lj default), "
+             "and the ratios are to its best. Rates: bulk particle-steps per second. "
+             "jshear: the kernel as a sweep runs it (contact step, rebuild and the steps "
+             "between rebuilds compiled); with XLA's steps around the compiled contact "
+             "step and rebuild; and with the JAX rebuild too (the CPU path before issue "
+             f"27). Load average (1 min, {os.cpu_count()} cores): {load_before:.2f} before, "
              f"{os.getloadavg()[0]:.2f} after.", "",
-             "| grains | members | v_w | group | kernel + compiled rebuild | ratio | "
-             "kernel + JAX rebuild | ratio | compiled / JAX rebuild | LAMMPS loop rate | "
-             "its Performance line |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| grains | members | v_w | group | jshear | ratio | XLA steps | ratio | "
+             "JAX rebuild | ratio | LAMMPS best loop rate (skin) | LAMMPS at skin 0.3 | "
+             "its Performance line (best) |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for n, members, vw, group, r in rows:
-        ref = r["lammps"]["loop_rate"]
-        a, b = r["compiled"], r["compiled-jax-rebuild"]
+        lmp = {k: v for k, v in r.items() if k.startswith("lammps")}
+        best_key = max(lmp, key=lambda k: lmp[k]["loop_rate"] or 0)
+        ref = lmp[best_key]["loop_rate"]
         flag = lambda x: "" if x["status"] == 0 else f" (status {x['status']})"  # noqa: E731
-        lines.append(f"| {n} | {members} | {vw:g} | {group} | {a['rate']:.3g}{flag(a)} | "
-                     f"{a['rate'] / ref:.2f} | {b['rate']:.3g}{flag(b)} | {b['rate'] / ref:.2f} | "
-                     f"{a['rate'] / b['rate']:.2f} | {ref:.3g} | `{r['lammps']['performance']}` |")
+        cells = [f"{r[p]['rate']:.3g}{flag(r[p])} | {r[p]['rate'] / ref:.2f}" for p in GOAL_PATHS]
+        lines.append(f"| {n} | {members} | {vw:g} | {group} | " + " | ".join(cells)
+                     + f" | {ref:.3g} ({best_key.split('@')[1]}) | "
+                     f"{lmp['lammps@0.3']['loop_rate']:.3g} | `{lmp[best_key]['performance']}` |")
     lines += ["", "<!-- dem-goal:end -->"]
     from meso import publish
     publish("dem-goal", lines)

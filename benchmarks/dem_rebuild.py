@@ -97,9 +97,12 @@ def measure(n_grains, lx):
 
     @contextlib.contextmanager
     def tracing(rebuild="native"):
-        """While a chunk is traced: the compiled or the JAX rebuild, or none."""
-        old_env, old_drift = os.environ.get("JSHEAR_NATIVE_REBUILD"), step.drift
+        """While a chunk is traced: XLA's steps around the compiled contact step with the
+        compiled or the JAX rebuild, or none; or ("steps") the steps compiled too."""
+        names = ("JSHEAR_NATIVE_REBUILD", "JSHEAR_NATIVE_STEPS")
+        old_env, old_drift = {k: os.environ.get(k) for k in names}, step.drift
         os.environ["JSHEAR_NATIVE_REBUILD"] = "0" if rebuild == "jax" else "1"
+        os.environ["JSHEAR_NATIVE_STEPS"] = "1" if rebuild == "steps" else "0"
         if rebuild == "none":
             def drift(*args):
                 return old_drift(*args)[0], jnp.array(False)
@@ -108,10 +111,10 @@ def measure(n_grains, lx):
             yield
         finally:
             step.drift = old_drift
-            if old_env is None:
-                os.environ.pop("JSHEAR_NATIVE_REBUILD")
-            else:
-                os.environ["JSHEAR_NATIVE_REBUILD"] = old_env
+            for k, v in old_env.items():
+                os.environ.pop(k)
+                if v is not None:
+                    os.environ[k] = v
 
     def chunk(vw, rebuild, records=True, like=None):
         """The sweep's chunk (RECORDS intervals of its record function, every default
@@ -162,7 +165,7 @@ def measure(n_grains, lx):
             c = f(c)
         starts[vw] = grown(c)
     chunks = {(vw, r): chunk(vw, r, like=starts[vw])
-              for vw in vws_all for r in ("jax", "native", "none")}
+              for vw in vws_all for r in ("jax", "native", "none", "steps")}
     chunks.update({(vw, "none, stress only"): chunk(vw, "none", False, starts[vw])
                    for vw in vws_all})
     contacts = {vw: contact_alone(starts[vw]) for vw in vws_all}
@@ -248,11 +251,15 @@ def section(results, machine, load):
               "steps without rebuilds, recording the stress only, less the contact step "
               "(kicks, drift, the rebuild test, energies, status, the loop); records: the "
               "sweep's records (every default one) less the stress only; rebuilds: the chunk "
-              "less the chunk with its rebuild test forced false:", "",
+              "less the chunk with its rebuild test forced false. These are XLA's steps "
+              "around the compiled contact step ($JSHEAR_NATIVE_STEPS=0); compiled steps: "
+              "the chunk as the sweep now runs it (`jshear.dem.native_steps`), and without "
+              "its rebuilds (less rebuilds x the compiled rebuild's cost in the chunk):", "",
               "| grains | v_w | listed / touching pairs | rebuilds / 1000 steps | chunk, "
               "compiled rebuild | contact step | rest | records | rebuilds | ms per rebuild "
               "in the chunk | chunk, JAX rebuild | ms per JAX rebuild | compiled / JAX | "
-              "same carry |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "same carry | chunk, compiled steps | without rebuilds |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         for vw in ("1", "10"):
             us = {k.split(", ", 1)[1]: v for k, v in r["us_per_step"].items()
@@ -270,7 +277,9 @@ def section(results, machine, load):
                 f"{cpu['none'] - cpu['none, stress only']:.1f} | "
                 f"{cpu['native'] - cpu['none']:.1f} | {per['native']:.2f} | "
                 f"{cpu['jax']:.1f} ({us['jax'][0]:.1f}) | {per['jax']:.2f} | "
-                f"{cpu['jax'] / cpu['native']:.2f} | {r[f'same carry v_w={vw}']} |")
+                f"{cpu['jax'] / cpu['native']:.2f} | {r[f'same carry v_w={vw}']} | "
+                f"{cpu['steps']:.1f} ({us['steps'][0]:.1f}) | "
+                f"{cpu['steps'] - (cpu['native'] - cpu['none']):.1f} |")
     lines += ["", f"<!-- {SECTION}:end -->"]
     return lines
 

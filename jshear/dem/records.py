@@ -8,10 +8,11 @@ import math
 import jax
 import jax.numpy as jnp
 
-from jshear import observables
+from jshear import observables as jobservables
+from jshear.dem import native_steps
 from jshear.dem.config import ProfileConfig, SystemConfig
 from jshear.dem.geometry import positions
-from jshear.dem.step import batched_steps
+from jshear.dem.step import observables
 
 STEP_RECORDS = ("stress", "stress_top", "stress_bottom", "normal_stress", "ekin", "ekin_rot",
                 "gap")
@@ -40,33 +41,26 @@ def records_fn(cfg: SystemConfig, n_sub: int, names, prof: ProfileConfig, densit
     """
     dtype = jnp.dtype(cfg.dtype)
     profile = "velocity_profile" in names or "n_sb" in names
-    step_names = [k for k in names if k in STEP_RECORDS]
-    for extra in (["gap"] if "inertial_number" in names else []) + (["stress"] if "n_sb" in names else []):
-        if extra not in step_names:
-            step_names.append(extra)
-    z_lo = cfg.z_bottom + cfg.wall_radius
-    bins = jax.vmap(observables.profile_sums, (0, 0, None, 0, None))
     inertial_scale = 2.0 / math.sqrt(cfg.pressure / density)  # gamma_dot = 2 v_w / gap, d = 1
 
     def record_fn(carry, vw):
-        def step_record(st, obs):
-            out = {k: obs[k] for k in step_names}
-            if profile:
-                out["vx_sum"], out["count"] = bins(st.pos[..., 1], st.vel[..., 0], z_lo,
-                                                   st.top_z - cfg.wall_radius, prof.n_bins)
-            return out
-        carry, obs = batched_steps(cfg, carry, vw, 0.0, n_sub, step_record)
+        # The steps (compiled where the contact step is, `native_steps`) give each step's
+        # walls' force, energies and top wall height, and the profile's binned sums.
+        carry, rows, sums = native_steps.steps(cfg, carry, vw, 0.0, n_sub,
+                                               prof.n_bins if profile else 0)
+        wall_force = rows[..., :4].reshape(rows.shape[:-1] + (2, 2))
+        obs = observables(cfg, wall_force, rows[..., 4], rows[..., 5], rows[..., 6])
         rec = {k: jnp.mean(obs[k], axis=0) for k in names if k in STEP_RECORDS}
         if "inertial_number" in names:
             rec["inertial_number"] = jnp.mean(inertial_scale * vw / obs["gap"], axis=0)
         if profile:
-            v_profile = obs["vx_sum"].sum(axis=0) / jnp.maximum(obs["count"].sum(axis=0), 1.0)
+            v_profile = sums[:, :, 0].sum(axis=0) / jnp.maximum(sums[:, :, 1].sum(axis=0), 1.0)
             if "velocity_profile" in names:
                 rec["velocity_profile"] = v_profile
             if "n_sb" in names:
-                bands = jax.vmap(observables.shear_band_count, (0, None, None))(
+                bands = jax.vmap(jobservables.shear_band_count, (0, None, None))(
                     v_profile, prof.span_bins, prof.cap)
-                event = observables.window_drop(obs["stress"]) > prof.plastic_drop
+                event = jobservables.window_drop(obs["stress"]) > prof.plastic_drop
                 rec["n_sb"] = jnp.where(event, bands, 0).astype(dtype)
                 rec["plastic_events"] = event.astype(dtype)
         return carry, rec

@@ -242,15 +242,22 @@ def force_kick(cfg: SystemConfig, state, vw, drag, lists):
     ekin, ekin_rot = kinetic_energy(state)
     state = dataclasses.replace(state, status=status(cfg, state, excess_overlap,
                                                      ekin + ekin_rot))
+    return state, observables(cfg, wall_force, ekin, ekin_rot, state.top_z)
+
+
+def observables(cfg: SystemConfig, wall_force, ekin, ekin_rot, top_z) -> dict:
+    """A step's observables from the walls' force `[..., 2, 2]`, the kinetic energies and
+    the top wall's height (any leading shape): the wall stresses (shear force / (lx P)),
+    their mean, the normal stress, the energies and the gap."""
     scale = 1.0 / (cfg.lx * cfg.pressure)
     obs = dict(
-        stress_top=wall_force[1, 0] * scale,
-        stress_bottom=-wall_force[0, 0] * scale,
-        normal_stress=0.5 * (wall_force[1, 1] - wall_force[0, 1]) / cfg.lx,
-        ekin=ekin, ekin_rot=ekin_rot, gap=state.top_z - cfg.z_bottom,
+        stress_top=wall_force[..., 1, 0] * scale,
+        stress_bottom=-wall_force[..., 0, 0] * scale,
+        normal_stress=0.5 * (wall_force[..., 1, 1] - wall_force[..., 0, 1]) / cfg.lx,
+        ekin=ekin, ekin_rot=ekin_rot, gap=top_z - cfg.z_bottom,
     )
     obs["stress"] = 0.5 * (obs["stress_top"] + obs["stress_bottom"])
-    return state, obs
+    return obs
 
 
 def drift(cfg: SystemConfig, carry: DemCarry, vw, drag):

@@ -1,0 +1,535 @@
+// The DEM shear steps between two neighbour-list rebuilds as one XLA FFI call for the CPU
+// (jshear.dem.native_steps): what jshear.dem.step.batched_steps does between two
+// rebuilds, and the per-step values the sweep's records are made of, for a batch whose
+// members are looped over here ("broadcast_all"). Each member goes on from its own step
+// t until its list must be rebuilt (a particle moved more than skin / 2 since the list
+// was made) or the chunk's n_steps are done; the caller rebuilds and calls again. Every
+// step, as jshear.dem.step (velocity Verlet, LAMMPS's nve/sphere):
+//   finish:  the contact step at the drifted positions (dem_contact_core.h), drag,
+//            second half kick, time, the top wall's half kick, energies, status, and the
+//            step's record row (wall force, energies, top wall height, velocity-profile
+//            sums);
+//   drift:   (of the next step) half kick with the last forces, drift, wrap, the walls
+//            moved, and the rebuild test.
+// A member's `phase` says where it stands: 0 after a whole step (its next is a drift), 1
+// drifted (its next is a finish). Expressions and their association are those of
+// jshear.dem.step, without FMA (-ffp-contract=off); XLA may contract some, and sums its
+// reductions (the energies) in another order: agreement to rounding, not to the bit
+// (tests/test_native_steps.py). The forces keep the partner-order sums, so a trajectory
+// does not depend on when the list is rebuilt.
+//
+// Buffers (a leading batch of M members on every one; updated in place, each output
+// aliasing its input):
+//   pos, vel, force [M, n, 2]; omega, torque, inertia [M, n] ([M, 0] without friction);
+//   radius, mass [M, n]; wall_x0 [M, 2, n_wall]; wall_offset [M, 2]; top_z, top_vz,
+//   time [M]; wall_force [M, 2, 2]; xi [M, 2, P] ([M, 0, P]); status [M] int32;
+//   pair_i, pair_j, pair_slot [M, P] int32, pair_meff [M, P]; reference [M, n_total, 2]
+//   (the list's positions); vw [M]; t, phase [M] int32; need [M] bool (out only);
+//   rows [M, n_steps, 7] (wall force bottom x, z, top x, z, ekin, ekin_rot, top_z);
+//   profile [M, n_steps, 2, n_bins] (sum of v_x, count per bin; n_bins >= 1, unused
+//   where attribute with_profile is false).
+
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+#include "dem_contact_core.h"
+
+namespace {
+
+template <typename T>
+struct Scene {
+  Law<T> law;
+  int64_t n, n_wall, n_total, P, W, n_steps, n_bins;
+  T pressure, wall_mass, z_bottom, wall_radius, half_skin_sq, drag;
+  bool moves_top, with_profile;
+  int32_t bit_non_finite, bit_escaped, bit_excess;
+};
+
+// jnp.mod(a, b) for b > 0: C's fmod (exact), moved into [0, b) as XLA's floored mod.
+template <typename T>
+inline T floored_mod(T a, T b) {
+  T r = std::fmod(a, b);
+  return (r != T(0) && ((r < T(0)) != (b < T(0)))) ? r + b : r;
+}
+
+// jshear.dem.geometry.wrap: pos - side floor(pos / side), folded into [0, side).
+template <typename T>
+inline T wrap(T p, T side) {
+  const T folded = p - side * std::floor(p / side);
+  return folded < T(0) ? folded + side : folded;
+}
+
+// One member's views, every pointer into the in-place buffers.
+template <typename T>
+struct State {
+  T *pos, *vel, *omega, *force, *torque, *wall_offset, *top_z, *top_vz, *time, *wall_force,
+      *xi;
+  const T *radius, *mass, *inertia, *wall_x0, *meff, *reference, *vw;
+  int32_t *status, *t, *phase;
+  const int32_t *pair_i, *pair_j, *pair_slot;
+  bool* need;
+  T *rows, *profile;
+};
+
+// Partner tables of the contact step (jshear.dem.step.partner_tables), and per-call
+// arrays for the vectorised passes: each grain's mass and the box side per component of
+// the interleaved [n, 2] arrays, the squares of the step's velocities and spins, and the
+// profile's bin of each grain.
+template <typename T>
+struct Tables {
+  std::vector<T> buf;
+  std::vector<int32_t> ibuf;
+  T *x, *z, *vx, *vz, *radius, *omega, *mass2, *side2, *sq, *sq_rot;
+  int32_t* bin;
+  void size(int64_t nt, int64_t n) {
+    const int64_t s = staggered(nt, sizeof(T)), s2 = staggered(2 * n, sizeof(T));
+    if (buf.size() < size_t(7 * s + 3 * s2)) buf.resize(7 * s + 3 * s2);
+    if (ibuf.size() < size_t(n)) ibuf.resize(n);
+    x = buf.data(); z = x + s; vx = z + s; vz = vx + s; radius = vz + s; omega = radius + s;
+    sq_rot = omega + s; mass2 = sq_rot + s; side2 = mass2 + s2; sq = side2 + s2;
+    bin = ibuf.data();
+  }
+};
+
+// The vectorised passes over a member's grains, compiled for several instruction sets
+// as the contact law (elementwise: every clone gives the same bits; no reduction in
+// them, whose order would depend on the vector width).
+template <typename T>
+__attribute__((always_inline)) inline void kick_drift_impl(
+    int64_t n2, T half, T dt, T* __restrict vel, const T* __restrict force,
+    const T* __restrict mass2, T* __restrict pos, const T* __restrict side2) {
+#pragma omp simd
+  for (int64_t k = 0; k < n2; ++k) {
+    const T v = vel[k] + half * force[k] / mass2[k];
+    vel[k] = v;
+    pos[k] = wrap(pos[k] + dt * v, side2[k]);
+  }
+}
+
+template <typename T>
+__attribute__((always_inline)) inline void moved_impl(int64_t n2, const T* __restrict pos,
+                                                      const T* __restrict ref,
+                                                      const T* __restrict side2,
+                                                      T* __restrict sq) {
+#pragma omp simd
+  for (int64_t k = 0; k < n2; ++k) {
+    const T d = min_image(pos[k] - ref[k], side2[k]);
+    sq[k] = d * d;
+  }
+}
+
+template <typename T>
+__attribute__((always_inline)) inline void drag_kick_impl(
+    int64_t n2, T half, T drag, T* __restrict vel, T* __restrict force,
+    const T* __restrict mass2, T* __restrict sq) {
+#pragma omp simd
+  for (int64_t k = 0; k < n2; ++k) {
+    const T f = force[k] - (mass2[k] * drag) * vel[k];
+    force[k] = f;
+    const T v = vel[k] + half * f / mass2[k];
+    vel[k] = v;
+    sq[k] = v * v;
+  }
+}
+
+template <typename T>
+__attribute__((always_inline)) inline void spin_kick_impl(
+    int64_t n, T half, T* __restrict omega, const T* __restrict torque,
+    const T* __restrict inertia, T* __restrict sq_rot) {
+#pragma omp simd
+  for (int64_t i = 0; i < n; ++i) {
+    const T w = omega[i] + half * torque[i] / inertia[i];
+    omega[i] = w;
+    sq_rot[i] = inertia[i] * w * w;
+  }
+}
+
+template <typename T>
+__attribute__((always_inline)) inline void bins_impl(int64_t n, const T* __restrict pos,
+                                                     T z_lo, T z_hi, int32_t n_bins,
+                                                     int32_t* __restrict bin) {
+  const T nb = T(n_bins);
+#pragma omp simd
+  for (int64_t i = 0; i < n; ++i) {
+    const T rel = (pos[2 * i + 1] - z_lo) / (z_hi - z_lo);
+    const T f = std::floor(rel * nb);
+    // jnp.clip(floor(rel n_bins).astype(int32), 0, n_bins - 1); NaN to 0
+    bin[i] = f >= T(0) ? (f < nb ? int32_t(f) : n_bins - 1) : 0;
+  }
+}
+
+#define JSHEAR_STEP_PASSES(T)                                                              \
+  JSHEAR_CLONES void kick_drift_pass(int64_t n2, T half, T dt, T* vel, const T* force,      \
+                                     const T* mass2, T* pos, const T* side2) {              \
+    kick_drift_impl<T>(n2, half, dt, vel, force, mass2, pos, side2);                        \
+  }                                                                                         \
+  JSHEAR_CLONES void moved_pass(int64_t n2, const T* pos, const T* ref, const T* side2,     \
+                                T* sq) {                                                    \
+    moved_impl<T>(n2, pos, ref, side2, sq);                                                 \
+  }                                                                                         \
+  JSHEAR_CLONES void drag_kick_pass(int64_t n2, T half, T drag, T* vel, T* force,           \
+                                    const T* mass2, T* sq) {                                \
+    drag_kick_impl<T>(n2, half, drag, vel, force, mass2, sq);                               \
+  }                                                                                         \
+  JSHEAR_CLONES void spin_kick_pass(int64_t n, T half, T* omega, const T* torque,           \
+                                    const T* inertia, T* sq_rot) {                          \
+    spin_kick_impl<T>(n, half, omega, torque, inertia, sq_rot);                             \
+  }                                                                                         \
+  JSHEAR_CLONES void bins_pass(int64_t n, const T* pos, T z_lo, T z_hi, int32_t n_bins,     \
+                               int32_t* bin) {                                              \
+    bins_impl<T>(n, pos, z_lo, z_hi, n_bins, bin);                                          \
+  }
+JSHEAR_STEP_PASSES(double)
+JSHEAR_STEP_PASSES(float)
+
+template <typename T>
+void fill_tables(const Scene<T>& sc, const State<T>& s, bool friction, Tables<T>& tb) {
+  const int64_t n = sc.n, nw = sc.n_wall;
+  const T lx = sc.law.lx, vw = *s.vw;
+  for (int64_t i = 0; i < n; ++i) {
+    tb.x[i] = s.pos[2 * i];
+    tb.z[i] = s.pos[2 * i + 1];
+    tb.vx[i] = s.vel[2 * i];
+    tb.vz[i] = s.vel[2 * i + 1];
+    tb.radius[i] = s.radius[i];
+    tb.omega[i] = friction ? s.omega[i] : T(0);
+  }
+  for (int64_t w = 0; w < 2; ++w) {
+    const T off = s.wall_offset[w], zw = w == 0 ? sc.z_bottom : *s.top_z;
+    const T vx = w == 0 ? vw : -vw, vz = w == 0 ? T(0) : *s.top_vz;
+    for (int64_t k = 0; k < nw; ++k) {
+      const int64_t q = n + w * nw + k;
+      tb.x[q] = floored_mod(s.wall_x0[w * nw + k] + off, lx);
+      tb.z[q] = zw;
+      tb.vx[q] = vx;
+      tb.vz[q] = vz;
+      tb.radius[q] = sc.wall_radius;
+      tb.omega[q] = T(0);
+    }
+  }
+}
+
+// jshear.dem.step.top_accel.
+template <typename T>
+inline T top_accel(const Scene<T>& sc, const State<T>& s) {
+  const T f = s.wall_force[3] - sc.pressure * sc.law.lx - sc.wall_mass * sc.drag * *s.top_vz;
+  return f / sc.wall_mass;
+}
+
+// jshear.dem.step.kick_drift, then drift's rebuild test (any particle, walls included,
+// moved more than skin / 2 from the list's positions, at the minimum image).
+template <typename T>
+bool drift(const Scene<T>& sc, const State<T>& s, bool friction, Tables<T>& tb) {
+  const int64_t n = sc.n, nw = sc.n_wall;
+  const T dt = sc.law.dt, half = T(0.5) * dt, lx = sc.law.lx, lz = sc.law.lz;
+  kick_drift_pass(2 * n, half, dt, s.vel, s.force, tb.mass2, s.pos, tb.side2);
+  if (friction) spin_kick_pass(n, half, s.omega, s.torque, s.inertia, tb.sq_rot);
+  if (sc.moves_top) *s.top_vz = *s.top_vz + T(0.5) * dt * top_accel(sc, s);
+  *s.top_z = *s.top_z + dt * *s.top_vz;
+  s.wall_offset[0] = s.wall_offset[0] + dt * *s.vw;
+  s.wall_offset[1] = s.wall_offset[1] + dt * -*s.vw;
+  moved_pass(2 * n, s.pos, s.reference, tb.side2, tb.sq);
+  bool moved = false;
+  for (int64_t i = 0; i < n; ++i) moved |= tb.sq[2 * i] + tb.sq[2 * i + 1] > sc.half_skin_sq;
+  for (int64_t w = 0; w < 2 && nw; ++w) {
+    const T zw = w == 0 ? sc.z_bottom : *s.top_z;
+    for (int64_t k = 0; k < nw; ++k) {
+      const int64_t q = n + w * nw + k;
+      const T dx = min_image(floored_mod(s.wall_x0[w * nw + k] + s.wall_offset[w], lx) -
+                             s.reference[2 * q], lx);
+      const T dz = min_image(zw - s.reference[2 * q + 1], lz);
+      moved |= dx * dx + dz * dz > sc.half_skin_sq;
+    }
+  }
+  return moved;
+}
+
+// jshear.dem.step.force_kick at step t (after the contact step), its record row and
+// velocity-profile sums (jshear.dem.records, jshear.observables.profile_sums).
+template <typename T>
+void finish(const Scene<T>& sc, const State<T>& s, bool friction, bool excess, int64_t t,
+            Tables<T>& tb) {
+  const int64_t n = sc.n;
+  const T dt = sc.law.dt, half = T(0.5) * dt;
+  drag_kick_pass(2 * n, half, sc.drag, s.vel, s.force, tb.mass2, tb.sq);
+  T ekin = T(0), ekin_rot = T(0);
+  for (int64_t i = 0; i < n; ++i) ekin = ekin + s.mass[i] * (tb.sq[2 * i] + tb.sq[2 * i + 1]);
+  if (friction) {
+    spin_kick_pass(n, half, s.omega, s.torque, s.inertia, tb.sq_rot);
+    for (int64_t i = 0; i < n; ++i) ekin_rot = ekin_rot + tb.sq_rot[i];
+  }
+  *s.time = *s.time + dt;
+  if (sc.moves_top) *s.top_vz = *s.top_vz + T(0.5) * dt * top_accel(sc, s);
+  ekin = T(0.5) * ekin;
+  ekin_rot = T(0.5) * ekin_rot;
+  bool escaped = false;
+  if (sc.n_wall) {
+    const T lo = sc.z_bottom, hi = *s.top_z;
+    for (int64_t i = 0; i < n; ++i) {
+      const T z = s.pos[2 * i + 1];
+      escaped |= (z < lo) | (z > hi);
+    }
+  }
+  int32_t code = *s.status;
+  if (!(std::isfinite(ekin + ekin_rot) && std::isfinite(*s.top_z))) code |= sc.bit_non_finite;
+  if (escaped) code |= sc.bit_escaped;
+  if (excess) code |= sc.bit_excess;
+  *s.status = code;
+  T* row = s.rows + t * 7;
+  for (int c = 0; c < 4; ++c) row[c] = s.wall_force[c];
+  row[4] = ekin;
+  row[5] = ekin_rot;
+  row[6] = *s.top_z;
+  if (!sc.with_profile) return;
+  T* vx_sum = s.profile + t * 2 * sc.n_bins;
+  T* count = vx_sum + sc.n_bins;
+  for (int64_t b = 0; b < sc.n_bins; ++b) vx_sum[b] = count[b] = T(0);
+  bins_pass(n, s.pos, sc.z_bottom + sc.wall_radius, *s.top_z - sc.wall_radius,
+            int32_t(sc.n_bins), tb.bin);
+  for (int64_t i = 0; i < n; ++i) {
+    const int32_t b = tb.bin[i];
+    vx_sum[b] = vx_sum[b] + s.vel[2 * i];
+    count[b] = count[b] + T(1);
+  }
+}
+
+// One member: from its step t until a rebuild is due or the chunk is done.
+template <typename T>
+void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Tables<T>& tb) {
+  const bool friction = sc.law.friction;
+  *s.need = false;
+  int64_t t = *s.t;
+  if (t >= sc.n_steps) return;
+  tb.size(sc.n_total, sc.n);
+  for (int64_t i = 0; i < sc.n; ++i) {
+    tb.mass2[2 * i] = tb.mass2[2 * i + 1] = s.mass[i];
+    tb.side2[2 * i] = sc.law.lx;
+    tb.side2[2 * i + 1] = sc.law.lz;
+  }
+  if (*s.phase == 0) {
+    *s.phase = 1;
+    if (drift(sc, s, friction, tb)) {
+      *s.need = true;
+      return;
+    }
+  }
+  Member<T> m;
+  m.x = tb.x; m.z = tb.z; m.vx = tb.vx; m.vz = tb.vz; m.radius = tb.radius;
+  m.omega = tb.omega;
+  m.pair_i = s.pair_i; m.pair_j = s.pair_j; m.pair_slot = s.pair_slot; m.meff = s.meff;
+  m.xi = s.xi; m.partner = nullptr; m.slot_pair = nullptr;
+  m.force = s.force; m.torque = friction ? s.torque : nullptr;
+  m.xi_out = friction ? s.xi : nullptr; m.wall = s.wall_force;
+  bool excess = false;
+  m.excess = &excess;
+  for (;;) {
+    fill_tables(sc, s, friction, tb);
+    member_step<T>(sc.law, sc.n, sc.n_wall, sc.n_total, sc.P, sc.W, m, scratch);
+    finish(sc, s, friction, excess, t, tb);
+    ++t;
+    if (t >= sc.n_steps) {
+      *s.phase = 0;
+      break;
+    }
+    if (drift(sc, s, friction, tb)) {
+      *s.need = true;
+      break;
+    }
+  }
+  *s.t = int32_t(t);
+}
+
+struct Buffers {
+  ffi::AnyBuffer pos, vel, omega, force, torque, radius, mass, inertia, wall_x0, wall_offset,
+      top_z, top_vz, time, wall_force, xi, status, pair_i, pair_j, pair_slot, meff, reference,
+      vw, t, phase, rows, profile;
+};
+
+template <typename T>
+ffi::Error run(const Scene<T>& scene_in, const Buffers& in, ffi::Result<ffi::AnyBuffer>* out,
+               ffi::AnyBuffer need) {
+  Scene<T> sc = scene_in;
+  const auto pd = in.pair_i.dimensions();
+  sc.P = pd.back();
+  sc.n = in.radius.dimensions().back();
+  sc.n_total = sc.n + 2 * sc.n_wall;
+  const int64_t M = batch_of(in.radius, 1);
+  if (batch_of(in.pair_i, 1) != M || batch_of(in.pos, 2) != M || batch_of(in.vw, 0) != M ||
+      batch_of(in.rows, 2) != M)
+    return ffi::Error::InvalidArgument("dem_steps: every input must have the batch in front");
+  if (member_size(in.reference, 2) != 2 * sc.n_total)
+    return ffi::Error::InvalidArgument("dem_steps: reference must be [n_total, 2]");
+  if (member_size(in.rows, 2) != 7 * sc.n_steps ||
+      member_size(in.profile, 3) != 2 * sc.n_steps * sc.n_bins)
+    return ffi::Error::InvalidArgument("dem_steps: bad record buffers");
+  if (sc.law.friction && (member_size(in.omega, 1) != sc.n || member_size(in.xi, 2) != 2 * sc.P))
+    return ffi::Error::InvalidArgument("dem_steps: friction needs omega and xi");
+  thread_local Scratch<T> scratch;
+  thread_local Tables<T> tables;
+  // Outputs alias their inputs (jshear.dem.native_steps): write through the outputs.
+  auto f = [&](int k, int64_t size) { return out[k]->template reinterpret_data<T>() + size; };
+  auto g = [&](int k, int64_t size) {
+    return out[k]->template reinterpret_data<int32_t>() + size;
+  };
+  const int64_t n = sc.n, nw = sc.n_wall, P = sc.P;
+  const int64_t n_rot = sc.law.friction ? n : 0, n_xi = sc.law.friction ? 2 * P : 0;
+  for (int64_t k = 0; k < M; ++k) {
+    State<T> s;
+    s.pos = f(0, k * 2 * n); s.vel = f(1, k * 2 * n); s.omega = f(2, k * n_rot);
+    s.force = f(3, k * 2 * n); s.torque = f(4, k * n_rot); s.wall_offset = f(5, k * 2);
+    s.top_z = f(6, k); s.top_vz = f(7, k); s.time = f(8, k); s.wall_force = f(9, k * 4);
+    s.xi = f(10, k * n_xi); s.status = g(11, k); s.t = g(12, k); s.phase = g(13, k);
+    s.rows = f(14, k * 7 * sc.n_steps); s.profile = f(15, k * 2 * sc.n_steps * sc.n_bins);
+    s.radius = in.radius.reinterpret_data<T>() + k * n;
+    s.mass = in.mass.reinterpret_data<T>() + k * n;
+    s.inertia = in.inertia.reinterpret_data<T>() + k * n_rot;
+    s.wall_x0 = in.wall_x0.reinterpret_data<T>() + k * 2 * nw;
+    s.meff = in.meff.reinterpret_data<T>() + k * P;
+    s.reference = in.reference.reinterpret_data<T>() + k * 2 * sc.n_total;
+    s.vw = in.vw.reinterpret_data<T>() + k;
+    s.pair_i = in.pair_i.reinterpret_data<int32_t>() + k * P;
+    s.pair_j = in.pair_j.reinterpret_data<int32_t>() + k * P;
+    s.pair_slot = in.pair_slot.reinterpret_data<int32_t>() + k * P;
+    s.need = need.reinterpret_data<bool>() + k;
+    member_steps<T>(sc, s, scratch, tables);
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error dem_steps_impl(
+    double kn, double kt, double gamma_n, double gamma_t, double mu, bool limit_damping,
+    double dt, double lx, double lz, double max_overlap, int64_t n_wall, bool friction,
+    int64_t width, int64_t n_steps, int64_t n_bins, bool with_profile, double pressure,
+    double wall_mass, double z_bottom, double wall_radius, double skin, double drag,
+    bool moves_top, int64_t bit_non_finite, int64_t bit_escaped, int64_t bit_excess,
+    ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omega, ffi::AnyBuffer force,
+    ffi::AnyBuffer torque, ffi::AnyBuffer wall_offset, ffi::AnyBuffer top_z,
+    ffi::AnyBuffer top_vz, ffi::AnyBuffer time, ffi::AnyBuffer wall_force, ffi::AnyBuffer xi,
+    ffi::AnyBuffer status, ffi::AnyBuffer t, ffi::AnyBuffer phase, ffi::AnyBuffer rows,
+    ffi::AnyBuffer profile, ffi::AnyBuffer radius, ffi::AnyBuffer mass,
+    ffi::AnyBuffer inertia, ffi::AnyBuffer wall_x0, ffi::AnyBuffer pair_i,
+    ffi::AnyBuffer pair_j, ffi::AnyBuffer pair_slot, ffi::AnyBuffer meff,
+    ffi::AnyBuffer reference, ffi::AnyBuffer vw, ffi::Result<ffi::AnyBuffer> o_pos,
+    ffi::Result<ffi::AnyBuffer> o_vel, ffi::Result<ffi::AnyBuffer> o_omega,
+    ffi::Result<ffi::AnyBuffer> o_force, ffi::Result<ffi::AnyBuffer> o_torque,
+    ffi::Result<ffi::AnyBuffer> o_wall_offset, ffi::Result<ffi::AnyBuffer> o_top_z,
+    ffi::Result<ffi::AnyBuffer> o_top_vz, ffi::Result<ffi::AnyBuffer> o_time,
+    ffi::Result<ffi::AnyBuffer> o_wall_force, ffi::Result<ffi::AnyBuffer> o_xi,
+    ffi::Result<ffi::AnyBuffer> o_status, ffi::Result<ffi::AnyBuffer> o_t,
+    ffi::Result<ffi::AnyBuffer> o_phase, ffi::Result<ffi::AnyBuffer> o_rows,
+    ffi::Result<ffi::AnyBuffer> o_profile, ffi::Result<ffi::AnyBuffer> o_need) {
+  for (auto* b : {&status, &t, &phase, &pair_i, &pair_j, &pair_slot})
+    if (b->element_type() != ffi::DataType::S32)
+      return ffi::Error::InvalidArgument("dem_steps: index arrays must be int32");
+  const auto dtype = pos.element_type();
+  for (auto* b : {&vel, &omega, &force, &torque, &wall_offset, &top_z, &top_vz, &time,
+                  &wall_force, &xi, &rows, &profile, &radius, &mass, &inertia, &wall_x0,
+                  &meff, &reference, &vw})
+    if (b->element_type() != dtype)
+      return ffi::Error::InvalidArgument("dem_steps: mixed float dtypes");
+  if (o_need->element_type() != ffi::DataType::PRED)
+    return ffi::Error::InvalidArgument("dem_steps: need must be bool");
+  // The outputs alias these inputs, in this order (jshear.dem.native_steps).
+  ffi::Result<ffi::AnyBuffer> outs[] = {o_pos,    o_vel,        o_omega,  o_force,
+                                        o_torque, o_wall_offset, o_top_z, o_top_vz,
+                                        o_time,   o_wall_force, o_xi,     o_status,
+                                        o_t,      o_phase,      o_rows,   o_profile};
+  Buffers in{pos,      vel,    omega,      force,      torque, radius,  mass,
+             inertia,  wall_x0, wall_offset, top_z,    top_vz, time,    wall_force,
+             xi,       status, pair_i,     pair_j,     pair_slot, meff, reference,
+             vw,       t,      phase,      rows,       profile};
+  auto scene = [&](auto zero) {
+    using T = decltype(zero);
+    Scene<T> sc;
+    sc.law = Law<T>{T(kn), T(kt), T(gamma_n), T(gamma_t), T(mu), T(dt), T(lx), T(lz),
+                    T(max_overlap), limit_damping, friction};
+    sc.n_wall = n_wall; sc.W = width; sc.n_steps = n_steps; sc.n_bins = n_bins;
+    sc.pressure = T(pressure); sc.wall_mass = T(wall_mass); sc.z_bottom = T(z_bottom);
+    sc.wall_radius = T(wall_radius);
+    const T half_skin = T(skin) / T(2);
+    sc.half_skin_sq = half_skin * half_skin;
+    sc.drag = T(drag); sc.moves_top = moves_top; sc.with_profile = with_profile;
+    sc.bit_non_finite = int32_t(bit_non_finite); sc.bit_escaped = int32_t(bit_escaped);
+    sc.bit_excess = int32_t(bit_excess);
+    return sc;
+  };
+  if (dtype == ffi::DataType::F64) return run<double>(scene(0.0), in, outs, *o_need);
+  if (dtype == ffi::DataType::F32) return run<float>(scene(0.0f), in, outs, *o_need);
+  return ffi::Error::InvalidArgument("dem_steps: float32 or float64 only");
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(
+    JshearDemSteps, dem_steps_impl,
+    ffi::Ffi::Bind()
+        .Attr<double>("kn")
+        .Attr<double>("kt")
+        .Attr<double>("gamma_n")
+        .Attr<double>("gamma_t")
+        .Attr<double>("mu")
+        .Attr<bool>("limit_damping")
+        .Attr<double>("dt")
+        .Attr<double>("lx")
+        .Attr<double>("lz")
+        .Attr<double>("max_overlap")
+        .Attr<int64_t>("n_wall")
+        .Attr<bool>("friction")
+        .Attr<int64_t>("width")
+        .Attr<int64_t>("n_steps")
+        .Attr<int64_t>("n_bins")
+        .Attr<bool>("with_profile")
+        .Attr<double>("pressure")
+        .Attr<double>("wall_mass")
+        .Attr<double>("z_bottom")
+        .Attr<double>("wall_radius")
+        .Attr<double>("skin")
+        .Attr<double>("drag")
+        .Attr<bool>("moves_top")
+        .Attr<int64_t>("bit_non_finite")
+        .Attr<int64_t>("bit_escaped")
+        .Attr<int64_t>("bit_excess")
+        .Arg<ffi::AnyBuffer>()   // pos (aliased by the 1st output)
+        .Arg<ffi::AnyBuffer>()   // vel
+        .Arg<ffi::AnyBuffer>()   // omega
+        .Arg<ffi::AnyBuffer>()   // force
+        .Arg<ffi::AnyBuffer>()   // torque
+        .Arg<ffi::AnyBuffer>()   // wall_offset
+        .Arg<ffi::AnyBuffer>()   // top_z
+        .Arg<ffi::AnyBuffer>()   // top_vz
+        .Arg<ffi::AnyBuffer>()   // time
+        .Arg<ffi::AnyBuffer>()   // wall_force
+        .Arg<ffi::AnyBuffer>()   // xi
+        .Arg<ffi::AnyBuffer>()   // status
+        .Arg<ffi::AnyBuffer>()   // t
+        .Arg<ffi::AnyBuffer>()   // phase
+        .Arg<ffi::AnyBuffer>()   // rows
+        .Arg<ffi::AnyBuffer>()   // profile (aliased by the 16th output)
+        .Arg<ffi::AnyBuffer>()   // radius
+        .Arg<ffi::AnyBuffer>()   // mass
+        .Arg<ffi::AnyBuffer>()   // inertia
+        .Arg<ffi::AnyBuffer>()   // wall_x0
+        .Arg<ffi::AnyBuffer>()   // pair_i
+        .Arg<ffi::AnyBuffer>()   // pair_j
+        .Arg<ffi::AnyBuffer>()   // pair_slot
+        .Arg<ffi::AnyBuffer>()   // pair_meff
+        .Arg<ffi::AnyBuffer>()   // reference
+        .Arg<ffi::AnyBuffer>()   // vw
+        .Ret<ffi::AnyBuffer>()   // pos
+        .Ret<ffi::AnyBuffer>()   // vel
+        .Ret<ffi::AnyBuffer>()   // omega
+        .Ret<ffi::AnyBuffer>()   // force
+        .Ret<ffi::AnyBuffer>()   // torque
+        .Ret<ffi::AnyBuffer>()   // wall_offset
+        .Ret<ffi::AnyBuffer>()   // top_z
+        .Ret<ffi::AnyBuffer>()   // top_vz
+        .Ret<ffi::AnyBuffer>()   // time
+        .Ret<ffi::AnyBuffer>()   // wall_force
+        .Ret<ffi::AnyBuffer>()   // xi
+        .Ret<ffi::AnyBuffer>()   // status
+        .Ret<ffi::AnyBuffer>()   // t
+        .Ret<ffi::AnyBuffer>()   // phase
+        .Ret<ffi::AnyBuffer>()   // rows
+        .Ret<ffi::AnyBuffer>()   // profile
+        .Ret<ffi::AnyBuffer>());  // need

@@ -1,0 +1,152 @@
+"""The shear steps as one compiled call (jshear.dem.native_steps, csrc/dem_steps.cc)
+against the reference (`reference_steps`: jshear.dem.step.batched_steps), on the small
+scene's sheared packings: the same trajectory and records to rounding at slow and fast
+shear, bitwise independent of the batch and of the chunk's length (its rebuilds fall
+elsewhere), the status flags, the derivative path and the switch."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax_md import dataclasses
+
+from jshear import _x64, dem
+from jshear import status as jstatus
+from jshear.dem import kernel, native_steps
+from jshear.program import member_keys, member_params
+
+pytestmark = pytest.mark.skipif(not native_steps.available(),
+                                reason=f"no compiled steps: {native_steps.unavailable_reason()}")
+
+SCENE = dict(n_grains=60, lx=8.0, packing_start=0.45, relax_ekin=1e-6, duration=1.0,
+             sample_every=0.1)
+N_BINS = 12
+
+
+@pytest.fixture(autouse=True)
+def x64_mode():
+    with _x64.scope():
+        yield
+
+
+@pytest.fixture(scope="module")
+def start(dem_small_file):
+    """(cfg, carry): both seeds of the small sweep's packings, ready to shear."""
+    with _x64.scope():
+        prog = dem.program(vw=[1.0], seeds=[0, 1], n_blocks=1,
+                           **dict(SCENE, packings=dem_small_file))
+        cfg = dem.DemParams(**dict(SCENE, packings=str(dem_small_file),
+                                   contact_kernel="compiled")).shear_system()
+        carry = prog.init_fn(member_keys(prog), member_params(prog, jnp.float64), {})
+        return cfg, carry
+
+
+def run(cfg, carry, vw, n_steps, native=True):
+    fn = native_steps._steps if native else native_steps.reference_steps
+    return jax.jit(lambda c, v: fn(cfg, 0.0, n_steps, N_BINS, c, v))(carry, jnp.asarray(vw))
+
+
+# The physical state (the rows, the pair list and the history's place in it depend on
+# when the list was last rebuilt; the history itself follows its pairs).
+PHYSICAL = ("pos", "vel", "omega", "force", "torque", "wall_offset", "top_z", "top_vz",
+            "wall_force", "time", "status")
+
+
+def leaves(state):
+    return [np.asarray(getattr(state, name)) for name in PHYSICAL]
+
+
+@pytest.mark.parametrize("vw", [0.1, 10.0])
+def test_matches_the_reference(start, vw):
+    """2000 steps (with rebuilds: more at v_w = 10) on the compiled call and on the
+    reference with the same compiled contact step and with the pure-JAX one: the same
+    positions, records and profile sums to rounding (chaos grows the last-bit
+    differences: the kernel's own test allows 1e-9 on positions)."""
+    cfg, carry = start
+    vws = [vw, vw]
+    got_c, got_rows, got_prof = run(cfg, carry, vws, 2000)
+    for path in ("compiled", "jax"):
+        c = cfg._replace(contact_kernel=path)
+        ref_c, ref_rows, ref_prof = run(c, carry, vws, 2000, native=False)
+        np.testing.assert_allclose(got_c.state.pos, ref_c.state.pos, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(got_c.state.vel, ref_c.state.vel, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(got_rows, ref_rows, rtol=0,
+                                   atol=1e-8 * float(np.max(np.abs(ref_rows))))
+        # a grain near a bin edge may fall in the neighbouring bin: compare the counts' sum
+        np.testing.assert_array_equal(got_prof[..., 1, :].sum(-1), ref_prof[..., 1, :].sum(-1))
+        np.testing.assert_allclose(got_prof[..., 0, :].sum(-1), ref_prof[..., 0, :].sum(-1),
+                                   rtol=0, atol=1e-8 * cfg.n_grains * vw)
+        assert np.array_equal(np.asarray(got_c.state.status), np.asarray(ref_c.state.status))
+    stress = got_rows[:, 0, 2]  # the top wall's x force: it sheared
+    assert np.std(stress) > 0.01
+    assert int(np.max(np.asarray(got_c.state.status))) == 0
+
+
+def test_member_alone_or_in_a_batch_bitwise(start):
+    """A member's trajectory and records are the same bits alone and beside a member at
+    another v_w (whose rebuilds make the batch rebuild it at other steps)."""
+    cfg, carry = start
+    first = jax.tree_util.tree_map(lambda x: x[:1], carry)
+    alone = run(cfg, first, [0.3], 1500)
+    both = run(cfg, carry, [0.3, 10.0], 1500)
+    for a, b in zip(leaves(alone[0].state), leaves(both[0].state)):
+        assert a[0].tobytes() == b[0].tobytes()
+    assert np.asarray(alone[1])[:, 0].tobytes() == np.asarray(both[1])[:, 0].tobytes()
+    assert np.asarray(alone[2])[:, 0].tobytes() == np.asarray(both[2])[:, 0].tobytes()
+
+
+def test_chunks_bitwise(start):
+    """1200 steps in one call or as 700 then 500 (a fresh list at the split, as a
+    resume makes): the same bits."""
+    cfg, carry = start
+    whole = run(cfg, carry, [1.0, 3.0], 1200)
+    first = run(cfg, carry, [1.0, 3.0], 700)
+    prog_carry = dem.pairs.attach_list(cfg, first[0].state, first[0].state.partner.shape[-2])
+    second = run(cfg, prog_carry, [1.0, 3.0], 500)
+    for a, b in zip(leaves(whole[0].state), leaves(second[0].state)):
+        assert a.tobytes() == b.tobytes()
+    rows = np.concatenate([np.asarray(first[1]), np.asarray(second[1])])
+    assert rows.tobytes() == np.asarray(whole[1]).tobytes()
+
+
+def test_status_flags(start):
+    """A grain put above the top wall is flagged ESCAPED; a NaN velocity NON_FINITE."""
+    cfg, carry = start
+    s = carry.state
+    pos = s.pos.at[0, 0, 1].set(s.top_z[0] + 5.0)
+    vel = s.vel.at[1, 3, 0].set(jnp.nan)
+    bad = dataclasses.replace(carry, state=dataclasses.replace(s, pos=pos, vel=vel))
+    out = np.asarray(run(cfg, bad, [1.0, 1.0], 20)[0].state.status)
+    assert out[0] & jstatus.ESCAPED
+    assert out[1] & jstatus.NON_FINITE
+
+
+def test_derivatives_are_the_references(start):
+    """Forward-mode derivatives of the records with respect to the velocities: the
+    custom JVP differentiates the reference."""
+    cfg, carry = start
+    vw = jnp.asarray([1.0, 1.0])
+
+    def f(native):
+        fn = native_steps._steps if native else native_steps.reference_steps
+
+        def rows(vel):
+            c = dataclasses.replace(carry, state=dataclasses.replace(carry.state, vel=vel))
+            return fn(cfg, 0.0, 50, 0, c, vw)[1]
+        return jax.jit(lambda v, t: jax.jvp(rows, (v,), (t,)))(
+            carry.state.vel, jnp.full_like(carry.state.vel, 1e-3))
+    (p_n, t_n), (p_r, t_r) = f(True), f(False)
+    np.testing.assert_allclose(p_n, p_r, rtol=0, atol=1e-9 * float(np.max(np.abs(p_r))))
+    np.testing.assert_array_equal(t_n, t_r)
+    assert float(np.max(np.abs(t_r))) > 0
+
+
+def test_switch_and_fallback(monkeypatch, start):
+    cfg, _ = start
+    assert native_steps.uses_native(cfg)
+    assert not native_steps.uses_native(cfg._replace(contact_kernel="jax"))
+    monkeypatch.setenv("JSHEAR_NATIVE_STEPS", "0")
+    assert not native_steps.uses_native(cfg)
+    assert kernel.uses_compiled(cfg.contact_kernel)
