@@ -282,10 +282,10 @@ def main():
     if args.worker:
         n, lx, m, group, dtype, paths, with_lammps, vw = args.worker
         group = None if group == "all" else int(group)
-        skins = ([0.3] if with_lammps == "1" else [] if with_lammps == "0"
+        lammps_skins = ([0.3] if with_lammps == "1" else [] if with_lammps == "0"
                  else [float(x) for x in with_lammps.split(",")])
         print(json.dumps(worker(int(n), float(lx), int(m), group, args.steps, dtype,
-                                paths.split(","), skins, float(vw))))
+                                paths.split(","), lammps_skins, float(vw))))
         return
     if args.goal:
         return goal(args.steps)

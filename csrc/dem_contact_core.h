@@ -12,6 +12,7 @@
 #include <string>
 #include <vector>
 
+#include "ffi_batch.h"
 #include "xla/ffi/api/ffi.h"
 
 #ifdef JSHEAR_PROFILE
@@ -410,19 +411,5 @@ void member_step(const Law<T>& law, int64_t n, int64_t n_wall, int64_t n_total, 
   PROF_MARK(4);
 }
 
-// Leading batch of a buffer whose trailing `rank` dims are one member's.
-int64_t batch_of(const ffi::AnyBuffer& b, size_t rank) {
-  auto d = b.dimensions();
-  int64_t m = 1;
-  for (size_t k = 0; k + rank < d.size(); ++k) m *= d[k];
-  return m;
-}
-
-int64_t member_size(const ffi::AnyBuffer& b, size_t rank) {
-  auto d = b.dimensions();
-  int64_t s = 1;
-  for (size_t k = d.size() - rank; k < d.size(); ++k) s *= d[k];
-  return s;
-}
 
 }  // namespace

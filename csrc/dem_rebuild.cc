@@ -57,6 +57,7 @@
 #include <limits>
 #include <vector>
 
+#include "ffi_batch.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -376,19 +377,6 @@ bool member_rebuild(const Geometry<T>& g, int64_t n, int64_t nt, int64_t C, int6
   return true;
 }
 
-int64_t batch_of(const ffi::AnyBuffer& b, size_t rank) {
-  auto d = b.dimensions();
-  int64_t m = 1;
-  for (size_t k = 0; k + rank < d.size(); ++k) m *= d[k];
-  return m;
-}
-
-int64_t member_size(const ffi::AnyBuffer& b, size_t rank) {
-  auto d = b.dimensions();
-  int64_t s = 1;
-  for (size_t k = d.size() - rank; k < d.size(); ++k) s *= d[k];
-  return s;
-}
 
 int64_t dim_from_end(const ffi::AnyBuffer& b, size_t k) {
   auto d = b.dimensions();

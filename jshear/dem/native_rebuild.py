@@ -21,7 +21,6 @@ the batch in front ("broadcast_all") and loops over the members in C++.
 
 from __future__ import annotations
 
-import ctypes
 import os
 from typing import NamedTuple
 
@@ -34,7 +33,8 @@ from jshear.dem import kernel
 
 TARGET = "jshear_dem_rebuild"
 _SYMBOL = "JshearDemRebuild"
-_state: dict = {}
+_HANDLER = kernel.Companion(TARGET, _SYMBOL, "csrc/dem_rebuild.cc")
+_state = _HANDLER._state  # (the tests clear it to load again)
 
 
 def library_path() -> str | None:
@@ -44,34 +44,7 @@ def library_path() -> str | None:
 
 
 def _load() -> bool:
-    if "ok" in _state:
-        return _state["ok"]
-    own = os.environ.get("JSHEAR_REBUILD_LIB")
-    try:
-        if own:
-            lib = ctypes.CDLL(own)
-            build_of = getattr(kernel, "_build_of", None)
-            check = getattr(kernel, "_check_ffi_api", None)
-            if build_of is not None and check is not None:
-                check(build_of(lib))  # before XLA sees the handler, as the kernel's
-            path = own
-        else:
-            if not kernel.available():  # which checked the object's build
-                raise RuntimeError(f"the contact kernel is unavailable "
-                                   f"({kernel.unavailable_reason()})")
-            path = kernel.library_path()
-            lib = ctypes.CDLL(path)  # the object the kernel loaded (the same handle)
-        try:
-            fn = getattr(lib, _SYMBOL)
-        except AttributeError:
-            raise RuntimeError(f"{path} has no {_SYMBOL} (built without "
-                               f"csrc/dem_rebuild.cc)") from None
-        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(fn), platform="cpu")
-    except Exception as e:  # noqa: BLE001 -- any failure means: the JAX rebuild
-        _state.update(ok=False, reason=f"{type(e).__name__}: {e}")
-        return False
-    _state.update(ok=True, reason=None, path=path, lib=lib)
-    return True
+    return _HANDLER.load(os.environ.get("JSHEAR_REBUILD_LIB"))
 
 
 def available() -> bool:

@@ -19,7 +19,6 @@ the reference (`reference_steps`, the pure-JAX batched_steps) is differentiated.
 
 from __future__ import annotations
 
-import ctypes
 import functools
 import os
 
@@ -39,44 +38,23 @@ from jshear.dem.step import batched_steps
 TARGET = "jshear_dem_steps"
 _SYMBOL = "JshearDemSteps"
 N_ROW = 7  # per step: wall force (bottom x, z, top x, z), ekin, ekin_rot, top_z
-_state: dict = {}
 
 # The state's leaves the handler updates in place, in its order (its outputs alias them).
 UPDATED = ("pos", "vel", "omega", "force", "torque", "wall_offset", "top_z", "top_vz",
            "time", "wall_force", "xi", "status")
 
 
-def _load() -> bool:
-    if "ok" in _state:
-        return _state["ok"]
-    try:
-        if not kernel.available():  # which checked the object's build
-            raise RuntimeError(f"the contact kernel is unavailable "
-                               f"({kernel.unavailable_reason()})")
-        path = kernel.library_path()
-        lib = ctypes.CDLL(path)
-        try:
-            fn = getattr(lib, _SYMBOL)
-        except AttributeError:
-            raise RuntimeError(f"{path} has no {_SYMBOL} (built without "
-                               f"csrc/dem_steps.cc)") from None
-        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(fn), platform="cpu")
-    except Exception as e:  # noqa: BLE001 -- any failure means: the JAX steps
-        _state.update(ok=False, reason=f"{type(e).__name__}: {e}")
-        return False
-    _state.update(ok=True, reason=None, lib=lib)
-    return True
+_HANDLER = kernel.Companion(TARGET, _SYMBOL, "csrc/dem_steps.cc")
 
 
 def available() -> bool:
     """Whether the compiled steps loaded and are registered with XLA (CPU only)."""
-    return _load()
+    return _HANDLER.available()
 
 
 def unavailable_reason() -> str | None:
     """Why `available()` is False (None where it is True)."""
-    _load()
-    return _state.get("reason")
+    return _HANDLER.unavailable_reason()
 
 
 def uses_native(cfg: SystemConfig) -> bool:
