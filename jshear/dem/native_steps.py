@@ -65,6 +65,8 @@ def uses_native(cfg: SystemConfig) -> bool:
 
 def _call(cfg: SystemConfig, drag: float, n_steps: int, n_bins: int, with_profile: bool,
           states, lists, vw, t, phase, rows, profile):
+    if not available():
+        raise RuntimeError(f"jshear compiled steps unavailable: {unavailable_reason()}")
     law, friction = cfg.law, carries_friction(cfg)
     updated = [getattr(states, name) for name in UPDATED] + [t, phase, rows, profile]
     inputs = updated + [states.radius, states.mass, states.inertia, states.wall_x0,
