@@ -5,7 +5,8 @@ energies, the top wall's height, the velocity profile's binned sums) as its outp
 
 Why: with the contact step and the rebuild compiled, what XLA ran around them (kicks,
 drift, the rebuild test, energies, status, the records, the loop and its copies) was
-~30 % of a step on a CPU (benchmarks/RESULTS.md, "dem-rebuild"). Here each member runs
+21 % of a step at 800 grains and 31 % at 3200 on a CPU; with this call a step costs
+0.85x and 0.82x (benchmarks/RESULTS.md, "The neighbour-list rebuild"). Here each member runs
 in C++ from its step t until its list must be rebuilt or the chunk is done; the loop
 around the calls rebuilds (`jshear.dem.pairs.rebuild`) and calls again. Each member has
 its own rebuilds (a batch rebuilds all its members when any needs it; the forces' partner
