@@ -22,7 +22,7 @@ process CPU time and wall time.
     python benchmarks/dem_rebuild.py --worker N LX   # one scene (JSON)
 
 --publish writes the section into benchmarks/RESULTS.md ("dem-rebuild"). The compiled
-rebuild's handler comes from the contact kernel's object, or $JSHEAR_REBUILD_LIB.
+rebuild's handler comes from the contact kernel's object ($JSHEAR_KERNEL_LIB: another build).
 """
 
 from __future__ import annotations

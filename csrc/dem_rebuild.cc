@@ -47,8 +47,8 @@
 //   xi [M, n_xi, P], flags [M] int32 (1: a row holds more than W, 2: the pair list does not
 //   fit).
 //
-// Linked into the contact kernel's shared object (setup.py); built alone (by hand, for
-// development) with -DJSHEAR_REBUILD_STANDALONE it exports the build information itself.
+// Linked into the contact kernel's shared object (setup.py), which says what it was
+// built against (csrc/dem_contact.cc).
 
 #include <algorithm>
 #include <cmath>
@@ -58,6 +58,7 @@
 #include <vector>
 
 #include "ffi_batch.h"
+#include "round_even.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -100,24 +101,6 @@ inline T quick_image(T d, T side, T half) {
 
 inline int32_t wrap_cell(int32_t c, int32_t cells) {  // jnp.mod for c in [-1, cells]
   return c < 0 ? c + cells : (c >= cells ? c - cells : c);
-}
-
-// round half to even of |y| < 2^52 (2^23), branch-free, as csrc/dem_contact.cc.
-template <typename T>
-struct RoundConst;
-template <>
-struct RoundConst<double> {
-  static constexpr double two_m = 4503599627370496.0;
-};
-template <>
-struct RoundConst<float> {
-  static constexpr float two_m = 8388608.0f;
-};
-template <typename T>
-inline T round_even(T y) {
-  const T c = std::copysign(RoundConst<T>::two_m, y);
-  const T t = std::copysign((y + c) - c, y);
-  return std::fabs(y) < RoundConst<T>::two_m ? t : y;
 }
 
 // jshear.dem.geometry.min_image: d - side * round(d / side). Where |d| < 0.49 side the
@@ -536,18 +519,3 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
         .Ret<ffi::AnyBuffer>()   // pair_meff
         .Ret<ffi::AnyBuffer>()   // xi
         .Ret<ffi::AnyBuffer>());  // flags
-
-#ifdef JSHEAR_REBUILD_STANDALONE
-// Built alone, the object says what it was built against itself (in the package's
-// object, csrc/dem_contact.cc does).
-#ifndef JSHEAR_JAXLIB_VERSION
-#define JSHEAR_JAXLIB_VERSION "unknown"
-#endif
-extern "C" {
-__attribute__((visibility("default"))) int JshearFfiApiMajor() { return XLA_FFI_API_MAJOR; }
-__attribute__((visibility("default"))) int JshearFfiApiMinor() { return XLA_FFI_API_MINOR; }
-__attribute__((visibility("default"))) const char* JshearBuiltWithJaxlib() {
-  return JSHEAR_JAXLIB_VERSION;
-}
-}
-#endif

@@ -11,8 +11,9 @@
 //            sums);
 //   drift:   (of the next step) half kick with the last forces, drift, wrap, the walls
 //            moved, and the rebuild test.
-// A member's `phase` says where it stands: 0 after a whole step (its next is a drift), 1
-// drifted (its next is a finish). Expressions and their association are those of
+// A member's `need` says where it stands: false after a whole step (its next is a drift),
+// true drifted and its list rebuilt since (its next is a finish): every call ends a
+// member there, or at the chunk's end. Expressions and their association are those of
 // jshear.dem.step, without FMA (-ffp-contract=off); XLA may contract some, and sums its
 // reductions (the energies) in another order: agreement to rounding, not to the bit
 // (tests/test_native_steps.py). The forces keep the partner-order sums, so a trajectory
@@ -24,7 +25,7 @@
 //   radius, mass [M, n]; wall_x0 [M, 2, n_wall]; wall_offset [M, 2]; top_z, top_vz,
 //   time [M]; wall_force [M, 2, 2]; xi [M, 2, P] ([M, 0, P]); status [M] int32;
 //   pair_i, pair_j, pair_slot [M, P] int32, pair_meff [M, P]; reference [M, n_total, 2]
-//   (the list's positions); vw [M]; t, phase [M] int32; need [M] bool (out only);
+//   (the list's positions); vw [M]; t [M] int32; need [M] bool;
 //   rows [M, n_steps, 7] (wall force bottom x, z, top x, z, ekin, ekin_rot, top_z);
 //   profile [M, n_steps, 2, n_bins] (sum of v_x, count per bin; n_bins >= 1, unused
 //   where attribute with_profile is false).
@@ -66,7 +67,7 @@ struct State {
   T *pos, *vel, *omega, *force, *torque, *wall_offset, *top_z, *top_vz, *time, *wall_force,
       *xi;
   const T *radius, *mass, *inertia, *wall_x0, *meff, *reference, *vw;
-  int32_t *status, *t, *phase;
+  int32_t *status, *t;
   const int32_t *pair_i, *pair_j, *pair_slot;
   bool* need;
   T *rows, *profile;
@@ -183,30 +184,48 @@ __attribute__((always_inline)) inline void bins_impl(int64_t n, const T* __restr
 JSHEAR_STEP_PASSES(double)
 JSHEAR_STEP_PASSES(float)
 
+// The tables' entries that a call's steps don't change: radii, the wall grains' spin
+// (none) and x velocity, the bottom wall's height and z velocity, each grain's mass per
+// component and the box side per component (of the [n, 2] arrays).
+template <typename T>
+void fill_constants(const Scene<T>& sc, const State<T>& s, Tables<T>& tb) {
+  const int64_t n = sc.n, nw = sc.n_wall;
+  for (int64_t i = 0; i < n; ++i) {
+    tb.radius[i] = s.radius[i];
+    tb.mass2[2 * i] = tb.mass2[2 * i + 1] = s.mass[i];
+    tb.side2[2 * i] = sc.law.lx;
+    tb.side2[2 * i + 1] = sc.law.lz;
+  }
+  for (int64_t q = n; q < sc.n_total; ++q) {
+    const bool bottom = q < n + nw;
+    tb.radius[q] = sc.wall_radius;
+    tb.omega[q] = T(0);
+    tb.vx[q] = bottom ? *s.vw : -*s.vw;
+    if (bottom) {
+      tb.z[q] = sc.z_bottom;
+      tb.vz[q] = T(0);
+    }
+  }
+}
+
+// The moving entries at the step's positions and velocities.
 template <typename T>
 void fill_tables(const Scene<T>& sc, const State<T>& s, bool friction, Tables<T>& tb) {
   const int64_t n = sc.n, nw = sc.n_wall;
-  const T lx = sc.law.lx, vw = *s.vw;
+  const T lx = sc.law.lx;
   for (int64_t i = 0; i < n; ++i) {
     tb.x[i] = s.pos[2 * i];
     tb.z[i] = s.pos[2 * i + 1];
     tb.vx[i] = s.vel[2 * i];
     tb.vz[i] = s.vel[2 * i + 1];
-    tb.radius[i] = s.radius[i];
     tb.omega[i] = friction ? s.omega[i] : T(0);
   }
-  for (int64_t w = 0; w < 2; ++w) {
-    const T off = s.wall_offset[w], zw = w == 0 ? sc.z_bottom : *s.top_z;
-    const T vx = w == 0 ? vw : -vw, vz = w == 0 ? T(0) : *s.top_vz;
-    for (int64_t k = 0; k < nw; ++k) {
-      const int64_t q = n + w * nw + k;
-      tb.x[q] = floored_mod(s.wall_x0[w * nw + k] + off, lx);
-      tb.z[q] = zw;
-      tb.vx[q] = vx;
-      tb.vz[q] = vz;
-      tb.radius[q] = sc.wall_radius;
-      tb.omega[q] = T(0);
-    }
+  for (int64_t w = 0; w < 2; ++w)
+    for (int64_t k = 0; k < nw; ++k)
+      tb.x[n + w * nw + k] = floored_mod(s.wall_x0[w * nw + k] + s.wall_offset[w], lx);
+  for (int64_t k = 0; k < nw; ++k) {
+    tb.z[n + nw + k] = *s.top_z;
+    tb.vz[n + nw + k] = *s.top_vz;
   }
 }
 
@@ -298,22 +317,18 @@ void finish(const Scene<T>& sc, const State<T>& s, bool friction, bool excess, i
 template <typename T>
 void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Tables<T>& tb) {
   const bool friction = sc.law.friction;
-  *s.need = false;
   int64_t t = *s.t;
-  if (t >= sc.n_steps) return;
+  if (t >= sc.n_steps) {
+    *s.need = false;
+    return;
+  }
   tb.size(sc.n_total, sc.n);
-  for (int64_t i = 0; i < sc.n; ++i) {
-    tb.mass2[2 * i] = tb.mass2[2 * i + 1] = s.mass[i];
-    tb.side2[2 * i] = sc.law.lx;
-    tb.side2[2 * i + 1] = sc.law.lz;
+  fill_constants(sc, s, tb);
+  if (!*s.need && drift(sc, s, friction, tb)) {  // after a whole step: drift first
+    *s.need = true;
+    return;
   }
-  if (*s.phase == 0) {
-    *s.phase = 1;
-    if (drift(sc, s, friction, tb)) {
-      *s.need = true;
-      return;
-    }
-  }
+  *s.need = false;
   Member<T> m;
   m.x = tb.x; m.z = tb.z; m.vx = tb.vx; m.vz = tb.vz; m.radius = tb.radius;
   m.omega = tb.omega;
@@ -328,10 +343,7 @@ void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Ta
     member_step<T>(sc.law, sc.n, sc.n_wall, sc.n_total, sc.P, sc.W, m, scratch);
     finish(sc, s, friction, excess, t, tb);
     ++t;
-    if (t >= sc.n_steps) {
-      *s.phase = 0;
-      break;
-    }
+    if (t >= sc.n_steps) break;
     if (drift(sc, s, friction, tb)) {
       *s.need = true;
       break;
@@ -343,12 +355,11 @@ void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Ta
 struct Buffers {
   ffi::AnyBuffer pos, vel, omega, force, torque, radius, mass, inertia, wall_x0, wall_offset,
       top_z, top_vz, time, wall_force, xi, status, pair_i, pair_j, pair_slot, meff, reference,
-      vw, t, phase, rows, profile;
+      vw, t, need, rows, profile;
 };
 
 template <typename T>
-ffi::Error run(const Scene<T>& scene_in, const Buffers& in, ffi::Result<ffi::AnyBuffer>* out,
-               ffi::AnyBuffer need) {
+ffi::Error run(const Scene<T>& scene_in, const Buffers& in, ffi::Result<ffi::AnyBuffer>* out) {
   Scene<T> sc = scene_in;
   const auto pd = in.pair_i.dimensions();
   sc.P = pd.back();
@@ -379,7 +390,7 @@ ffi::Error run(const Scene<T>& scene_in, const Buffers& in, ffi::Result<ffi::Any
     s.pos = f(0, k * 2 * n); s.vel = f(1, k * 2 * n); s.omega = f(2, k * n_rot);
     s.force = f(3, k * 2 * n); s.torque = f(4, k * n_rot); s.wall_offset = f(5, k * 2);
     s.top_z = f(6, k); s.top_vz = f(7, k); s.time = f(8, k); s.wall_force = f(9, k * 4);
-    s.xi = f(10, k * n_xi); s.status = g(11, k); s.t = g(12, k); s.phase = g(13, k);
+    s.xi = f(10, k * n_xi); s.status = g(11, k); s.t = g(12, k);
     s.rows = f(14, k * 7 * sc.n_steps); s.profile = f(15, k * 2 * sc.n_steps * sc.n_bins);
     s.radius = in.radius.reinterpret_data<T>() + k * n;
     s.mass = in.mass.reinterpret_data<T>() + k * n;
@@ -391,7 +402,7 @@ ffi::Error run(const Scene<T>& scene_in, const Buffers& in, ffi::Result<ffi::Any
     s.pair_i = in.pair_i.reinterpret_data<int32_t>() + k * P;
     s.pair_j = in.pair_j.reinterpret_data<int32_t>() + k * P;
     s.pair_slot = in.pair_slot.reinterpret_data<int32_t>() + k * P;
-    s.need = need.reinterpret_data<bool>() + k;
+    s.need = out[13]->template reinterpret_data<bool>() + k;
     member_steps<T>(sc, s, scratch, tables);
   }
   return ffi::Error::Success();
@@ -406,7 +417,7 @@ ffi::Error dem_steps_impl(
     ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omega, ffi::AnyBuffer force,
     ffi::AnyBuffer torque, ffi::AnyBuffer wall_offset, ffi::AnyBuffer top_z,
     ffi::AnyBuffer top_vz, ffi::AnyBuffer time, ffi::AnyBuffer wall_force, ffi::AnyBuffer xi,
-    ffi::AnyBuffer status, ffi::AnyBuffer t, ffi::AnyBuffer phase, ffi::AnyBuffer rows,
+    ffi::AnyBuffer status, ffi::AnyBuffer t, ffi::AnyBuffer need, ffi::AnyBuffer rows,
     ffi::AnyBuffer profile, ffi::AnyBuffer radius, ffi::AnyBuffer mass,
     ffi::AnyBuffer inertia, ffi::AnyBuffer wall_x0, ffi::AnyBuffer pair_i,
     ffi::AnyBuffer pair_j, ffi::AnyBuffer pair_slot, ffi::AnyBuffer meff,
@@ -417,9 +428,9 @@ ffi::Error dem_steps_impl(
     ffi::Result<ffi::AnyBuffer> o_top_vz, ffi::Result<ffi::AnyBuffer> o_time,
     ffi::Result<ffi::AnyBuffer> o_wall_force, ffi::Result<ffi::AnyBuffer> o_xi,
     ffi::Result<ffi::AnyBuffer> o_status, ffi::Result<ffi::AnyBuffer> o_t,
-    ffi::Result<ffi::AnyBuffer> o_phase, ffi::Result<ffi::AnyBuffer> o_rows,
-    ffi::Result<ffi::AnyBuffer> o_profile, ffi::Result<ffi::AnyBuffer> o_need) {
-  for (auto* b : {&status, &t, &phase, &pair_i, &pair_j, &pair_slot})
+    ffi::Result<ffi::AnyBuffer> o_need, ffi::Result<ffi::AnyBuffer> o_rows,
+    ffi::Result<ffi::AnyBuffer> o_profile) {
+  for (auto* b : {&status, &t, &pair_i, &pair_j, &pair_slot})
     if (b->element_type() != ffi::DataType::S32)
       return ffi::Error::InvalidArgument("dem_steps: index arrays must be int32");
   const auto dtype = pos.element_type();
@@ -428,17 +439,17 @@ ffi::Error dem_steps_impl(
                   &meff, &reference, &vw})
     if (b->element_type() != dtype)
       return ffi::Error::InvalidArgument("dem_steps: mixed float dtypes");
-  if (o_need->element_type() != ffi::DataType::PRED)
+  if (need.element_type() != ffi::DataType::PRED)
     return ffi::Error::InvalidArgument("dem_steps: need must be bool");
   // The outputs alias these inputs, in this order (jshear.dem.native_steps).
   ffi::Result<ffi::AnyBuffer> outs[] = {o_pos,    o_vel,        o_omega,  o_force,
                                         o_torque, o_wall_offset, o_top_z, o_top_vz,
                                         o_time,   o_wall_force, o_xi,     o_status,
-                                        o_t,      o_phase,      o_rows,   o_profile};
+                                        o_t,      o_need,       o_rows,   o_profile};
   Buffers in{pos,      vel,    omega,      force,      torque, radius,  mass,
              inertia,  wall_x0, wall_offset, top_z,    top_vz, time,    wall_force,
              xi,       status, pair_i,     pair_j,     pair_slot, meff, reference,
-             vw,       t,      phase,      rows,       profile};
+             vw,       t,      need,       rows,       profile};
   auto scene = [&](auto zero) {
     using T = decltype(zero);
     Scene<T> sc;
@@ -454,8 +465,8 @@ ffi::Error dem_steps_impl(
     sc.bit_excess = int32_t(bit_excess);
     return sc;
   };
-  if (dtype == ffi::DataType::F64) return run<double>(scene(0.0), in, outs, *o_need);
-  if (dtype == ffi::DataType::F32) return run<float>(scene(0.0f), in, outs, *o_need);
+  if (dtype == ffi::DataType::F64) return run<double>(scene(0.0), in, outs);
+  if (dtype == ffi::DataType::F32) return run<float>(scene(0.0f), in, outs);
   return ffi::Error::InvalidArgument("dem_steps: float32 or float64 only");
 }
 
@@ -503,7 +514,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
         .Arg<ffi::AnyBuffer>()   // xi
         .Arg<ffi::AnyBuffer>()   // status
         .Arg<ffi::AnyBuffer>()   // t
-        .Arg<ffi::AnyBuffer>()   // phase
+        .Arg<ffi::AnyBuffer>()   // need
         .Arg<ffi::AnyBuffer>()   // rows
         .Arg<ffi::AnyBuffer>()   // profile (aliased by the 16th output)
         .Arg<ffi::AnyBuffer>()   // radius
@@ -529,7 +540,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
         .Ret<ffi::AnyBuffer>()   // xi
         .Ret<ffi::AnyBuffer>()   // status
         .Ret<ffi::AnyBuffer>()   // t
-        .Ret<ffi::AnyBuffer>()   // phase
+        .Ret<ffi::AnyBuffer>()   // need
         .Ret<ffi::AnyBuffer>()   // rows
-        .Ret<ffi::AnyBuffer>()   // profile
-        .Ret<ffi::AnyBuffer>());  // need
+        .Ret<ffi::AnyBuffer>());  // profile

@@ -343,12 +343,14 @@ def test_derivatives_are_those_of_the_jax_rebuild():
 @pytest.fixture
 def no_handler(monkeypatch):
     """The compiled rebuild as if its shared object were missing."""
-    saved = dict(native_rebuild._state)
-    monkeypatch.setenv("JSHEAR_REBUILD_LIB", "/nonexistent/libjshear_missing.so")
-    native_rebuild._state.clear()
+    kernel.available()  # the kernel itself loaded before (as in a session that used it)
+    state = native_rebuild._HANDLER.state
+    saved = dict(state)
+    monkeypatch.setenv("JSHEAR_KERNEL_LIB", "/nonexistent/libjshear_missing.so")
+    state.clear()
     yield
-    native_rebuild._state.clear()
-    native_rebuild._state.update(saved)
+    state.clear()
+    state.update(saved)
 
 
 @pytest.mark.usefixtures("x64")

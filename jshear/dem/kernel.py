@@ -148,25 +148,21 @@ class Companion:
     """A further handler of the kernel's shared object (the compiled rebuild, the steps):
     registered with XLA the first time it is asked for, where the kernel itself loaded
     (which checked the object's build); `available()` and `unavailable_reason()` as the
-    kernel's. `path`: another object holding it (its build is checked the same way)."""
+    kernel's."""
 
     def __init__(self, target: str, symbol: str, source: str):
         self.target, self.symbol, self.source = target, symbol, source
-        self._state: dict = {}
+        self.state: dict = {}
 
-    def load(self, path: str | None = None) -> bool:
-        if "ok" in self._state:
-            return self._state["ok"]
+    def load(self) -> bool:
+        if "ok" in self.state:
+            return self.state["ok"]
         try:
-            if path:
-                lib = ctypes.CDLL(path)
-                _check_ffi_api(_build_of(lib))  # before XLA sees the handler
-            else:
-                if not available():
-                    raise RuntimeError(f"the contact kernel is unavailable "
-                                       f"({unavailable_reason()})")
-                path = library_path()
-                lib = ctypes.CDLL(path)  # the object the kernel loaded (the same handle)
+            if not available():
+                raise RuntimeError(f"the contact kernel is unavailable "
+                                   f"({unavailable_reason()})")
+            path = library_path()
+            lib = ctypes.CDLL(path)  # the object the kernel loaded (the same handle)
             try:
                 fn = getattr(lib, self.symbol)
             except AttributeError:
@@ -174,9 +170,9 @@ class Companion:
                                    f"{self.source})") from None
             jax.ffi.register_ffi_target(self.target, jax.ffi.pycapsule(fn), platform="cpu")
         except Exception as e:  # noqa: BLE001 -- any failure means: the JAX path
-            self._state.update(ok=False, reason=f"{type(e).__name__}: {e}")
+            self.state.update(ok=False, reason=f"{type(e).__name__}: {e}")
             return False
-        self._state.update(ok=True, reason=None, path=path, lib=lib)
+        self.state.update(ok=True, reason=None)
         return True
 
     def available(self) -> bool:
@@ -184,7 +180,7 @@ class Companion:
 
     def unavailable_reason(self) -> str | None:
         self.load()
-        return self._state.get("reason")
+        return self.state.get("reason")
 
 
 def build_info() -> dict | None:

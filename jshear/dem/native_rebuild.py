@@ -14,8 +14,7 @@ handler is found and the list's geometry is one it serves (`supports`: a cell li
 least 3 cells a side); elsewhere, and under differentiation (a custom JVP), the JAX
 rebuild runs. $JSHEAR_NATIVE_REBUILD=0 turns it off (for comparisons; read when a step is
 traced). The handler lives in the contact kernel's shared object
-(`kernel.library_path()`); $JSHEAR_REBUILD_LIB names another object holding it (a build by
-hand, with -DJSHEAR_REBUILD_STANDALONE). Under `jax.vmap` the call gets every input with
+(`kernel.library_path()`: $JSHEAR_KERNEL_LIB names another build of it). Under `jax.vmap` the call gets every input with
 the batch in front ("broadcast_all") and loops over the members in C++.
 """
 
@@ -34,28 +33,16 @@ from jshear.dem import kernel
 TARGET = "jshear_dem_rebuild"
 _SYMBOL = "JshearDemRebuild"
 _HANDLER = kernel.Companion(TARGET, _SYMBOL, "csrc/dem_rebuild.cc")
-_state = _HANDLER._state  # (the tests clear it to load again)
-
-
-def library_path() -> str | None:
-    """The shared object holding the handler: $JSHEAR_REBUILD_LIB, else the contact
-    kernel's (None where there is none)."""
-    return os.environ.get("JSHEAR_REBUILD_LIB") or kernel.library_path()
-
-
-def _load() -> bool:
-    return _HANDLER.load(os.environ.get("JSHEAR_REBUILD_LIB"))
 
 
 def available() -> bool:
     """Whether the compiled rebuild loaded and is registered with XLA (CPU only)."""
-    return _load()
+    return _HANDLER.available()
 
 
 def unavailable_reason() -> str | None:
     """Why `available()` is False (None where it is True)."""
-    _load()
-    return _state.get("reason")
+    return _HANDLER.unavailable_reason()
 
 
 def enabled() -> bool:
@@ -129,8 +116,8 @@ def rebuild_lists(pos, radius, mass, old_partner, old_xi, old_error, *, box, gri
       slot_pair `[W, n]`, pair_i, pair_j `[P]` int32, pair_meff `[P]`, xi `[n_xi, P]`,
       flags int32: 1 a row holds more than W, 2 the pair list does not fit).
     """
-    if not _load():
-        raise RuntimeError(f"jshear compiled rebuild unavailable: {_state['reason']}")
+    if not available():
+        raise RuntimeError(f"jshear compiled rebuild unavailable: {unavailable_reason()}")
     dtype = jnp.result_type(pos)
     if dtype not in (jnp.float32, jnp.float64):
         raise TypeError(f"float32 or float64 only, got {dtype}")

@@ -65,16 +65,15 @@ def uses_native(cfg: SystemConfig) -> bool:
 
 
 def _call(cfg: SystemConfig, drag: float, n_steps: int, n_bins: int, with_profile: bool,
-          states, lists, vw, t, phase, rows, profile):
+          states, lists, vw, t, need, rows, profile):
     if not available():
         raise RuntimeError(f"jshear compiled steps unavailable: {unavailable_reason()}")
     law, friction = cfg.law, carries_friction(cfg)
-    updated = [getattr(states, name) for name in UPDATED] + [t, phase, rows, profile]
+    updated = [getattr(states, name) for name in UPDATED] + [t, need, rows, profile]
     inputs = updated + [states.radius, states.mass, states.inertia, states.wall_x0,
                         lists.pair_i, lists.pair_j, lists.pair_slot, lists.pair_meff,
                         lists.candidates.reference_position, vw]
     out_types = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in updated]
-    out_types.append(jax.ShapeDtypeStruct(t.shape, jnp.bool_))
     call = jax.ffi.ffi_call(TARGET, out_types, vmap_method="broadcast_all",
                             input_output_aliases={k: k for k in range(len(updated))})
     f64 = np.float64
@@ -102,22 +101,23 @@ def _native_steps(cfg: SystemConfig, drag: float, n_steps: int, n_bins: int, car
     rows = jnp.zeros((m, n_steps, N_ROW), dtype)
     profile = jnp.zeros((m, n_steps, 2, max(n_bins, 1)), dtype)
     t = jnp.zeros((m,), jnp.int32)
-    phase = jnp.zeros((m,), jnp.int32)
+    # A member that needs a list is drifted (its list is rebuilt before its next call);
+    # one that does not is after a whole step (its next is a drift), or done.
     need = jnp.zeros((m,), jnp.bool_)
     vw = jnp.asarray(vw, dtype)
 
     def body(c):
-        carry, t, phase, need, rows, profile = c
+        carry, t, need, rows, profile = c
         carry = jax.lax.cond(jnp.any(need), lambda c: rebuild(cfg, c), lambda c: c, carry)
         outs = _call(cfg, drag, n_steps, max(n_bins, 1), with_profile, carry.state,
-                     carry.contacts, vw, t, phase, rows, profile)
+                     carry.contacts, vw, t, need, rows, profile)
         k = len(UPDATED)
         states = dataclasses.replace(carry.state, **dict(zip(UPDATED, outs[:k])))
-        t, phase, rows, profile, need = outs[k:]
-        return DemCarry(states, carry.contacts), t, phase, need, rows, profile
+        t, need, rows, profile = outs[k:]
+        return DemCarry(states, carry.contacts), t, need, rows, profile
 
-    carry, _, _, _, rows, profile = jax.lax.while_loop(
-        lambda c: jnp.any(c[1] < n_steps), body, (carry, t, phase, need, rows, profile))
+    carry, _, _, rows, profile = jax.lax.while_loop(
+        lambda c: jnp.any(c[1] < n_steps), body, (carry, t, need, rows, profile))
     rows = jnp.swapaxes(rows, 0, 1)
     return carry, rows, (jnp.swapaxes(profile, 0, 1) if with_profile else None)
 
