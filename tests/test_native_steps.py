@@ -150,3 +150,14 @@ def test_switch_and_fallback(monkeypatch, start):
     monkeypatch.setenv("JSHEAR_NATIVE_STEPS", "0")
     assert not native_steps.uses_native(cfg)
     assert kernel.uses_compiled(cfg.contact_kernel)
+
+
+def test_bad_arguments_are_named(start):
+    cfg, carry = start
+    vw = jnp.ones((2,))
+    with pytest.raises(ValueError, match="n_steps must be an int >= 1"):
+        native_steps.steps(cfg, carry, vw, 0.0, 0)
+    with pytest.raises(ValueError, match="n_bins must be an int >= 0"):
+        native_steps.steps(cfg, carry, vw, 0.0, 10, -1)
+    with pytest.raises(TypeError, match="drag must be a Python float"):
+        jax.jit(lambda d: native_steps.steps(cfg, carry, vw, d, 10))(0.0)

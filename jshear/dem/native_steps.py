@@ -166,8 +166,13 @@ def steps(cfg: SystemConfig, carry: DemCarry, vw, drag: float, n_steps: int, n_b
       n_bins]`: sum of v_x and count per bin after each step (None where n_bins = 0)),
       by the compiled call where `uses_native(cfg)`, else by `reference_steps`.
     """
-    if n_steps < 1:
-        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
+        raise ValueError(f"n_steps must be an int >= 1 (static), got {n_steps!r}")
+    if isinstance(n_bins, bool) or not isinstance(n_bins, (int, np.integer)) or n_bins < 0:
+        raise ValueError(f"n_bins must be an int >= 0 (0: no profile), got {n_bins!r}")
+    if isinstance(drag, jax.core.Tracer):
+        raise TypeError("drag must be a Python float (static: the compiled steps take it "
+                        "as an attribute), got a traced value")
     if uses_native(cfg):
         return _steps(cfg, float(drag), int(n_steps), int(n_bins), carry, vw)
     return reference_steps(cfg, float(drag), int(n_steps), int(n_bins), carry, vw)
