@@ -30,8 +30,10 @@ from jshear.plan import plan  # noqa: E402
 from jshear.program import Program  # noqa: E402
 from jshear.result import Result  # noqa: E402
 from jshear.status import SimulationError  # noqa: E402
+from jshear.stopping import SweepStopped  # noqa: E402
+from jshear.commits import WriteError  # noqa: E402
 
-__all__ = ["sweep", "plan", "load", "merge", "use_cpu_devices", "enable_compilation_cache", "Result", "Program", "SimulationError", "models",
+__all__ = ["sweep", "plan", "load", "merge", "use_cpu_devices", "enable_compilation_cache", "Result", "Program", "SimulationError", "SweepStopped", "WriteError", "models",
            "observables", "status", "__version__"]
 
 

@@ -176,6 +176,11 @@ def main(argv=None) -> int:
         except (ValueError, RuntimeError, jshear.SimulationError) as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
+        except jshear.WriteError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 1
+        except jshear.SweepStopped as stop:  # what to do is said on stderr already
+            return stop.exit_code
         print(res)
         for name in sorted(res.blocks):
             mean, sem = res.mean(name), res.sem(name)

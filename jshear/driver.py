@@ -9,8 +9,11 @@ The driver knows nothing of the physics, nor any model by name: it runs the
 * scans it over a chunk of whole time blocks, then on the host checks every member's
   status, accumulates block sums, writes the chunk and a checkpoint of the state to the
   store (HDF5, or an in-memory HDF5 for `out=None`), and ticks the progress bar;
-* resumes from the store's checkpoint: an interrupted sweep loses at most the chunk in
-  flight, and a resumed sweep equals an uninterrupted one (same keys, same order).
+* resumes from the store's checkpoint: a sweep killed at any instant loses at most the
+  chunk in flight (`jshear.io.SweepStore`), and a resumed sweep equals an uninterrupted
+  one (same keys, same order);
+* stops gracefully on SIGTERM or SIGINT (`jshear.stopping`): the chunk in flight is
+  finished and committed, then `SweepStopped` says how to resume.
 """
 
 from __future__ import annotations
@@ -26,9 +29,12 @@ import numpy as np
 from jshear import compilation
 from jshear import devices as jdevices
 from jshear import io as jio
+from jshear import commits
 from jshear import status as jstatus
 from jshear._checks import check_int
-from jshear.program import Program, member_keys, member_params, overflowed, until_fits
+from jshear.program import (Program, member_keys, member_params, overflowed, saved_leaves,
+                            until_fits)
+from jshear.stopping import Signals
 from jshear.result import Result
 
 # A chunk's records are held in memory at once (on the device and on the host):
@@ -106,9 +112,35 @@ def run_program(program: Program, *, out=None, progress: bool = True, resume: bo
     dtype = jnp.dtype(program.config.get("dtype", "float32"))  # of the sweep axis values
     with jio.SweepStore.open(out, program, resume=resume, overwrite=overwrite) as store:
         if not store.complete:
-            _drive(program, store, progress=progress, max_chunks=max_chunks, dtype=dtype,
-                   on_chunk=on_chunk, devices=devices)
+            with Signals() as signals:
+                try:
+                    _drive(program, store, progress=progress, max_chunks=max_chunks,
+                           dtype=dtype, on_chunk=on_chunk, devices=devices, signals=signals)
+                except commits.WriteError as err:
+                    raise _write_failed(program, store, err) from err
         return store.to_result()
+
+
+def _committed(program: Program, store) -> str:
+    if store.warmup_chunks_done < program.n_warmup_chunks:
+        return (f"{store.warmup_chunks_done} of its {program.n_warmup_chunks} warm-up chunks "
+                f"and none of its {program.n_chunks} recorded chunks")
+    return f"{store.chunks_done} of its {program.n_chunks} chunks"
+
+
+def _resume_hint(store) -> str:
+    if store._temp is not None:
+        return "nothing is kept with out=None: give out=<file> to make a sweep resumable"
+    return (f"{store.path!r} keeps them: run the same call again (the same jshear.sweep "
+            f"arguments, or the same command line) to resume")
+
+
+def _write_failed(program: Program, store, err: commits.WriteError) -> commits.WriteError:
+    """The WriteError to raise: what failed, what the file keeps, how to go on."""
+    message = (f"{err}. The sweep stopped with {_committed(program, store)} committed; "
+               f"{_resume_hint(store)} once the cause is mended (free space, quota, a "
+               f"writable folder)")
+    return commits.write_error(message, err, err.filename)
 
 
 class _Chunks:
@@ -167,7 +199,8 @@ class _Chunks:
         return out
 
 
-def _drive(program: Program, store, *, progress, max_chunks, dtype, on_chunk, devices):
+def _drive(program: Program, store, *, progress, max_chunks, dtype, on_chunk, devices,
+           signals: Signals):
     from tqdm import tqdm
 
     init_phase, warm_phase, run_phase = program.phases
@@ -180,17 +213,28 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype, on_chunk, de
     chunk_len = program.chunk_len
     work_per_record = program.steps_per_record * program.work_per_step * M
     chunks = _Chunks(program, params, timing, devices)
-    t0 = time.perf_counter()
+    t0, total_before = time.perf_counter(), timing.get("total_s", 0)
+
+    def clock():  # the seconds of every call so far, saved with each commit
+        timing["total_s"] = total_before + time.perf_counter() - t0
+
+    def stop_if_asked():
+        if signals.signum is not None:
+            raise signals.stopped(f"the sweep has {_committed(program, store)} committed; "
+                                  f"{_resume_hint(store)}")
 
     if store.state is None:
         with compilation.Stopwatch(timing, init_phase), jdevices.running_on(chunks.devices):
             carry = jax.block_until_ready(program.init_fn(keys, params, timing))
         _check_status(program, carry, "after initialisation")
         with compilation.Stopwatch(timing, "io"):
-            _write_frame(program, store, 0, carry)
-            packing_fn = program.hooks.packing_fn
-            store.commit_init(program.save_fn(carry),
-                              packings=None if packing_fn is None else packing_fn(carry))
+            packings = None
+            if program.hooks.packing_fn is not None:
+                tree, meta = program.hooks.packing_fn(carry)
+                packings = (saved_leaves(tree), meta)
+            clock()
+            store.commit_init(saved_leaves(program.save_fn(carry)), _frame(program, carry),
+                              packings)
     else:
         with compilation.Stopwatch(timing, "load"), jdevices.running_on(chunks.devices):
             carry = program.load_fn(store.state, keys, params)
@@ -201,6 +245,7 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype, on_chunk, de
                disable=not progress, unit="chunk")
     ran = 0
     try:
+        stop_if_asked()
         while store.warmup_chunks_done < program.n_warmup_chunks:
             if max_chunks is not None and ran >= max_chunks:
                 return
@@ -211,11 +256,13 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype, on_chunk, de
             _add(timing, f"{warm_phase}_{unit}", n_active * work_per_record)
             _check_status(program, carry, f"in warm-up chunk {k}")
             with compilation.Stopwatch(timing, "io"):
-                store.commit_warmup(k + 1, program.save_fn(carry))
+                clock()
+                store.commit_warmup(k + 1, saved_leaves(program.save_fn(carry)))
             ran += 1
             bar.update(1)
             if on_chunk is not None:
                 on_chunk(store.warmup_chunks_done + store.chunks_done)
+            stop_if_asked()
 
         while store.chunks_done < program.n_chunks:
             if max_chunks is not None and ran >= max_chunks:
@@ -232,16 +279,17 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype, on_chunk, de
             _check_records(program, records, n_active, r0)
 
             with compilation.Stopwatch(timing, "io"):
+                clock()
                 _store_chunk(program, store, k, records, carry)
             ran += 1
             bar.update(1)
             if on_chunk is not None:
                 on_chunk(store.warmup_chunks_done + store.chunks_done)
+            stop_if_asked()
+        clock()
         store.finish()
     finally:
         bar.close()
-        _add(timing, "total_s", time.perf_counter() - t0)
-        store.save_timing()
 
 
 def _store_chunk(program: Program, store, k: int, records: dict, carry):
@@ -258,18 +306,15 @@ def _store_chunk(program: Program, store, k: int, records: dict, carry):
                                      for a, b in bounds], axis=2)
         if name in program.series_names:
             series[name] = rec
-    store.write_chunk(b0, block_sums, r0, series)
-    _write_frame(program, store, k + 1, carry)
-    store.commit_chunk(k + 1, program.save_fn(carry))
+    store.commit_chunk(k, block_sums, series, _frame(program, carry),
+                       saved_leaves(program.save_fn(carry)))
 
 
-def _write_frame(program: Program, store, index: int, carry):
-    frame_fn = program.hooks.frame_fn
-    if frame_fn is None:
-        return
-    records = 0 if index == 0 else program.chunk_records(index - 1)[1]
-    t = (program.n_warmup_records + records) * program.time_per_record
-    store.write_frame(index, t, jax.device_get(frame_fn(carry)))
+def _frame(program: Program, carry) -> dict | None:
+    """A snapshot of every member `{name: [M, ...]}` (numpy), or None without frames."""
+    if program.hooks.frame_fn is None:
+        return None
+    return {name: np.asarray(v) for name, v in jax.device_get(program.hooks.frame_fn(carry)).items()}
 
 
 def _member(program: Program, m: int) -> dict:

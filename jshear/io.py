@@ -21,31 +21,41 @@ Everything that reads or writes the layout is in this module. Layout of a sweep 
     /checkpoint/<leaf>     the batched state after the last finished chunk
     /timing                attrs: wall seconds by phase and the work done
 
-Format versions: 2 stores the leaves of a saved state (checkpoint, packings) by key path
-(`jshear.program.leaf_names`: "pos", "xi", ...; group attr `leaves`); 1 stored them by
-leaf index ("0", "1", ...; group attr `n_leaves`). Both are read; a file of a newer
-format is refused with its version. A chunk's records are written at fixed positions
-before its checkpoint and counter are updated, so rerunning a chunk after an
-interruption rewrites the same values.
+While the sweep runs, the file holds no records of its own: it carries the attribute
+`commits` (its commit folder, `<file>.commits`), its records' datasets are virtual
+(mapped onto the folder's commit files) and its chunk counts, timing and checkpoint are
+those of the folder's last state file (`SweepStore`). A finished file is one file, as
+laid out above; it has no `commits` attribute and no folder.
+
+Format versions: 3 writes a running sweep as commits (above), never in place; 2 stored
+the leaves of a saved state (checkpoint, packings) by key path
+(`jshear.program.leaf_names`: "pos", "xi", ...; group attr `leaves`), and 1 by leaf
+index ("0", "1", ...; group attr `n_leaves`), both written in place. All three are read,
+and an unfinished file of format 1 or 2 is taken over as commits when it is resumed; a
+file of a newer format is refused with its version.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
+import tempfile
+import time
 from typing import Iterable, Union
 
 import h5py
 import numpy as np
 
-from jshear import models
+from jshear import commits, models
 from jshear._version import __version__
 from jshear.program import leaf_names
 from jshear.result import Result
 
 FORMAT = "jshear-sweep"
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 
 # A file path, as `open` takes it.
 FilePath = Union[str, "os.PathLike[str]"]
@@ -95,30 +105,47 @@ def check_out(path: FilePath | None) -> str | None:
 
 
 class SweepStore:
-    """A sweep's file (or an in-memory HDF5 file when path is None)."""
+    """A sweep's file while the sweep runs, committed chunk by chunk so that a kill at
+    any instant loses at most the chunk in flight (`jshear.commits`).
 
-    def __init__(self, f: h5py.File, program):
-        self.f = f
-        self.program = program
+    The sweep file `out` is written whole and renamed into place, never changed in
+    place: at the start, and again after the initialisation (with the frames and
+    packings it made). Each commit writes new files into the folder `out + ".commits"`:
+    `commit-C.h5` with the chunk's records and frame, then `state-C.h5` with the state
+    after it and the chunk counts; the state's rename commits chunk C (and the older
+    state goes). The records of `out`'s datasets are HDF5 virtual datasets mapped onto
+    the commit files, so `out` reads (with h5py or `load`) as the chunks finished so
+    far. When the sweep finishes, `finish` writes `out` anew as one file holding every
+    record and the last state, and removes the folder. `out=None` keeps the files in a
+    temporary folder, without the flushes to disk.
+    """
+
+    def __init__(self, path: str, program, *, durable: bool = True, temp: str | None = None):
+        self.path, self.program, self.durable, self._temp = path, program, durable, temp
+        self.folder = path + COMMITS_SUFFIX
+        self.counts = {k: 0 for k in COUNTS}
+        self.latest: int | None = None  # the index of the last committed state
+        self.complete = False
+        self.timing: dict = {}
 
     # -- opening ---------------------------------------------------------------------
     @classmethod
     def open(cls, path, program, *, resume=True, overwrite=False):
-        identity = json.dumps(program.identity(), sort_keys=True)
         if path is None:
-            f = h5py.File(f"jshear-mem-{id(program)}", "w", driver="core", backing_store=False)
-            store = cls(f, program)
-            store._create(identity)
+            temp = tempfile.mkdtemp(prefix="jshear-sweep-")
+            store = cls(os.path.join(temp, "sweep.h5"), program, durable=False, temp=temp)
+            store._start()
             return store
         path = check_out(path)
+        identity = json.dumps(program.identity(), sort_keys=True)
+        store = cls(path, program)
         if os.path.exists(path):
             existing, version = _read_identity(path)
             same = program.is_identity(existing)
             if same and resume:
                 _check_version(path, version)
-                f = h5py.File(path, "r+")
-                _finish_commit(f)
-                return cls(f, program)
+                store._reopen()
+                return store
             if not overwrite:
                 if existing is None:
                     why = "is not a jshear sweep file"
@@ -128,192 +155,395 @@ class SweepStore:
                 else:
                     why = "exists and resume=False"
                 raise ValueError(f"out={path!r} {why}; choose another path or pass overwrite=True")
-        f = h5py.File(path, "w")
-        store = cls(f, program)
-        store._create(identity)
+        store._start()
         return store
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
-        self.f.close()
+        if self._temp is not None:
+            shutil.rmtree(self._temp, ignore_errors=True)
 
-    def _create(self, identity: str):
-        f, prog = self.f, self.program
-        f.attrs.update(format=FORMAT, format_version=FORMAT_VERSION, jshear_version=__version__,
-                       model=prog.model, param_name=prog.param_name, identity=identity,
-                       complete=False, chunks_done=0, warmup_chunks_done=0,
-                       time_per_record=prog.time_per_record,
-                       steps_per_record=prog.steps_per_record,
-                       n_warmup_records=prog.n_warmup_records,
-                       phases=np.asarray(prog.phases, dtype=h5py.string_dtype()))
-        for key, value in prog.config.items():
-            f.attrs[key] = _attr_value(value)
-        f.attrs[prog.param_name] = np.asarray(prog.param_values)
-        f.attrs["seeds"] = np.asarray(prog.seeds)
-        if prog.options.part is not None:  # one part of a larger sweep (`jshear.merge`)
-            f.attrs["part"] = np.asarray(prog.options.part)
-            f.attrs["sweep_seeds"] = np.asarray(prog.options.sweep_seeds)
-        P, S, T, B = len(prog.param_values), len(prog.seeds), prog.n_records, prog.n_blocks
-        f[prog.param_name] = np.asarray(prog.param_values)
-        f["seeds"] = np.asarray(prog.seeds)
-        f["time"] = (prog.n_warmup_records + np.arange(1, T + 1)) * prog.time_per_record
-        f["blocks/count"] = prog.block_count()
-        f["blocks/start_time"] = (prog.n_warmup_records + prog.block_edges()[:-1]) * prog.time_per_record
-        for name in prog.record_names:
-            shape, _ = prog.record_specs[name]
-            f.create_dataset(f"blocks/{name}", shape=(P, S, B) + shape, dtype="f8",
-                             fillvalue=np.nan)
-        for name in prog.series_names:
-            shape, dtype = prog.record_specs[name]
-            chunk_t = max(1, min(T, prog.chunk_len))
-            f.create_dataset(f"series/{name}", shape=(P, S, T) + shape, dtype=dtype,
-                             chunks=(1, 1, chunk_t) + shape)
-        f.create_group("timing")
-        f.flush()
+    def _start(self):
+        """A fresh sweep: no commits, the header written."""
+        shutil.rmtree(self.folder, ignore_errors=True)
+        os.makedirs(self.folder)
+        self._write_header()
 
-    # -- state -------------------------------------------------------------------------
-    @property
-    def complete(self) -> bool:
-        return bool(self.f.attrs["complete"])
+    def _reopen(self):
+        """Resume from the last committed state; tidy what a stopped process left."""
+        with h5py.File(self.path, "r") as f:
+            self.complete = bool(f.attrs["complete"])
+            own = COMMITS_ATTR in f.attrs
+            if self.complete or not own:
+                self.counts = _committed_counts(f)
+                self.timing = {k: _py(v) for k, v in f["timing"].attrs.items()}
+        if self.complete:  # a leftover of a process stopped after its last rename
+            shutil.rmtree(self.folder, ignore_errors=True)
+            return
+        if not own:
+            self._adopt()
+            return
+        os.makedirs(self.folder, exist_ok=True)
+        states, commit_files = _listing(self.folder)
+        self.latest = max(states) if states else None
+        for name in os.listdir(self.folder):
+            if name.endswith(commits.TEMP_SUFFIX):
+                os.remove(os.path.join(self.folder, name))
+        for c in states:
+            if c != self.latest:
+                os.remove(self._state_path(c))
+        for c in commit_files:
+            if self.latest is None or c > self.latest:
+                os.remove(self._commit_path(c))
+        if self.latest is not None:
+            with h5py.File(self._state_path(self.latest), "r") as s:
+                self.counts = {k: int(s.attrs[k]) for k in COUNTS}
+                self.timing = json.loads(str(s.attrs["timing"]))
 
+    def _adopt(self):
+        """Go on with an unfinished file of format 1 or 2, which was written in place:
+        its committed chunks become commit files and its checkpoint the state; a header
+        with the file's own attributes replaces it last, so that a process stopped
+        before leaves the old file as it was (and the next run adopts it again)."""
+        prog = self.program
+        shutil.rmtree(self.folder, ignore_errors=True)
+        os.makedirs(self.folder)
+        with h5py.File(self.path, "r") as f:
+            new = f.get(NEW_CHECKPOINT)
+            saved = new if new is not None and "leaves" in new.attrs else f.get("checkpoint")
+            if saved is None:  # stopped before its initial state was committed
+                self._start()
+                return
+            attrs = {k: v for k, v in f.attrs.items() if k not in COUNTS}
+            attrs.update(format_version=FORMAT_VERSION, jshear_version=__version__)
+            state, frames = read_leaves(saved), _frame_specs(f)
+            packings = None
+            if "packings" in f:
+                packings = (read_leaves(f["packings"]), json.loads(str(f["packings"].attrs["meta"])))
+            counts = _committed_counts(f)
+            W = prog.n_warmup_chunks
+            records_of = {0: {}} if frames else {}
+            for k in range(counts["chunks_done"]):
+                (b0, b1), (r0, r1) = prog.chunk_blocks_of(k), prog.chunk_records(k)
+                records = {f"blocks/{n}": f[f"blocks/{n}"][:, :, b0:b1] for n in prog.record_names}
+                records.update({f"series/{n}": f[f"series/{n}"][:, :, r0:r1]
+                                for n in prog.series_names})
+                records_of[W + 1 + k] = records
+            for c in list(records_of):
+                if frames:
+                    i = 0 if c == 0 else c - W
+                    records_of[c].update({f"frames/{n}": f[f"frames/{n}"][:, :, i:i + 1]
+                                          for n in frames})
+                    records_of[c]["frames/time"] = f["frames/time"][i:i + 1]
+            self.timing = {k: _py(v) for k, v in f["timing"].attrs.items()}
+        for c, records in records_of.items():
+            self._write_commit(c, records)
+        self._write_state(counts, state)
+        self._write_header(frames=frames, packings=packings, attrs=attrs)
+
+    # -- state -----------------------------------------------------------------------
     @property
     def chunks_done(self) -> int:
-        return int(self.f.attrs["chunks_done"])
+        return self.counts["chunks_done"]
 
     @property
     def warmup_chunks_done(self) -> int:
-        return int(self.f.attrs["warmup_chunks_done"])
+        return self.counts["warmup_chunks_done"]
 
     @property
-    def state(self):
-        """The checkpointed batched state's leaves (`read_leaves`), or None before the
-        first checkpoint."""
-        if "checkpoint" not in self.f:
+    def state(self) -> dict | None:
+        """The last committed state's leaves `{name: array}`, or None before the
+        initialisation was committed."""
+        if self.latest is None:
             return None
-        return read_leaves(self.f["checkpoint"])
+        with h5py.File(self._state_path(self.latest), "r") as s:
+            return read_leaves(s["checkpoint"])
 
-    @property
-    def timing(self) -> dict:
-        if not hasattr(self, "_timing"):
-            self._timing = {k: _py(v) for k, v in self.f["timing"].attrs.items()}
-        return self._timing
+    def _state_path(self, c: int) -> str:
+        return os.path.join(self.folder, f"state-{c:06d}.h5")
 
-    def save_timing(self):
-        if not self.f.id.valid or self.f.mode == "r":
-            return
-        self.f["timing"].attrs.update(self.timing)
-        self.f.flush()
+    def _commit_path(self, c: int) -> str:
+        return os.path.join(self.folder, f"commit-{c:06d}.h5")
 
-    def _write_leaves(self, name: str, tree):
-        """The leaves of a pytree as datasets named by key path in a fresh group."""
-        import jax
-        if name in self.f:
-            del self.f[name]
-        group = self.f.create_group(name)
-        names = leaf_names(tree)
-        for leaf_name, leaf in zip(names, jax.tree_util.tree_leaves(tree)):
-            group.create_dataset(leaf_name, data=np.asarray(leaf))
-        group.attrs["leaves"] = np.asarray(names, dtype=h5py.string_dtype())
-        return group
+    # -- commits ---------------------------------------------------------------------
+    def _write_header(self, frames: dict | None = None, packings=None, attrs=None):
+        """`out` as a running sweep: attributes (the program's, or `attrs`), axes, and
+        the records as virtual datasets over the commit files; `frames` {name: (shape,
+        dtype)} of one member's frame, `packings` ({leaf: array}, meta)."""
+        prog = self.program
 
-    def _write_checkpoint(self, state, **counts):
-        """Replace the checkpoint by `state`, with the chunk counts (those not given
-        stay) as its attributes, so that one move commits both (`_finish_commit`, which
-        also completes a commit cut short when the file is opened again)."""
-        counts = {**{k: int(self.f.attrs[k]) for k in COUNTS}, **counts}
-        group = self._write_leaves(NEW_CHECKPOINT, state)
-        group.attrs.update(counts)
-        _finish_commit(self.f)
+        def fill(f):
+            if attrs is None:
+                _write_attrs(f, prog)
+            else:
+                f.attrs.update(attrs)
+            f.attrs[COMMITS_ATTR] = os.path.basename(self.folder)
+            _write_axes(f, prog)
+            for name, (shape, dtype, fill_value, maps) in _layout(prog, frames).items():
+                if 0 in shape:
+                    commits.dataset(f, name, shape=shape, dtype=dtype)
+                    continue
+                layout = h5py.VirtualLayout(shape=shape, dtype=dtype)
+                for region, c, source_shape in maps:
+                    layout[region] = h5py.VirtualSource(
+                        f"{os.path.basename(self.folder)}/commit-{c:06d}.h5", name,
+                        shape=source_shape, dtype=dtype)
+                commits.point(f"{os.path.basename(self.path)}: write {name}")
+                group, _, leaf = name.rpartition("/")
+                f.require_group(group).create_virtual_dataset(leaf, layout, fillvalue=fill_value)
+            if packings is not None:
+                _write_packings(f, prog, *packings)
+            f.create_group("timing")
+        commits.write_file(self.path, fill, durable=self.durable, what="the sweep file")
 
-    def commit_init(self, state, packings=None):
-        """Checkpoint the initial (prepared) state, before any chunk; keep the model's
-        prepared packings `(tree, meta)` for reuse by other sweeps."""
-        if packings is not None:
-            tree, meta = packings
-            group = self._write_leaves("packings", tree)
-            group.attrs["seeds"] = np.asarray(self.program.seeds)
-            group.attrs["meta"] = json.dumps(meta, sort_keys=True)
-        self._write_checkpoint(state, warmup_chunks_done=0, chunks_done=0)
-        self.save_timing()
+    def _commit(self, counts: dict, state: dict, *, records=None, frame=None, header=None):
+        """Commit C = warm-up + recorded chunks done: its records and frame (if any),
+        the header (the initialisation's), then the state, whose rename commits it."""
+        c = counts["warmup_chunks_done"] + counts["chunks_done"]
+        if records is not None or frame is not None:
+            self._write_commit(c, {**(records or {}), **(frame or {})})
+        if header is not None:
+            self._write_header(**header)
+        self._write_state(counts, state)
 
-    def commit_warmup(self, done: int, state):
-        self._write_checkpoint(state, warmup_chunks_done=done)
-        self.save_timing()
+    def _write_commit(self, c: int, records: dict):
+        def fill(f):
+            f.attrs["commit"] = c
+            for name, values in records.items():
+                commits.dataset(f, name, values)
+        commits.write_file(self._commit_path(c), fill, durable=self.durable,
+                           what=f"the records of commit {c} to")
 
-    def write_chunk(self, b0: int, block_sums: dict, r0: int, series: dict):
-        """Block sums `[P, S, nb, ...]` from block b0 and series `[P, S, n, ...]` from
-        record r0, at their fixed positions."""
-        for name, sums in block_sums.items():
-            self.f[f"blocks/{name}"][:, :, b0:b0 + sums.shape[2]] = sums
-        for name, values in series.items():
-            self.f[f"series/{name}"][:, :, r0:r0 + values.shape[2]] = values
+    def _write_state(self, counts: dict, state):
+        """The state after commit C (`state`: {leaf: array}, or a list for format 1's
+        leaves by index); its rename commits C, and the state before goes."""
+        c = counts["warmup_chunks_done"] + counts["chunks_done"]
 
-    def write_frame(self, index: int, time: float, frame: dict):
-        """Frame `index` (0: after initialisation, k + 1: after chunk k) of every
-        member, `{name: [M, ...]}`, at a fixed position."""
+        def fill(f):
+            _write_leaves(f.create_group("checkpoint"), state)
+            commits.point(f"state-{c:06d}.h5: write attributes")
+            f.attrs.update(counts)
+            f.attrs["timing"] = json.dumps(self.timing, sort_keys=True)
+        commits.write_file(self._state_path(c), fill, durable=self.durable,
+                           what=f"the state after commit {c} to")
+        before, self.latest, self.counts = self.latest, c, dict(counts)
+        if before is not None and before != c:
+            commits.remove(self._state_path(before))
+
+    def commit_init(self, state: dict, frame: dict | None = None, packings=None):
+        """Commit the initial (prepared) state, before any chunk, with frame 0
+        `{name: [M, ...]}` and the model's prepared packings `({leaf: [S, ...]}, meta)`
+        kept for reuse by other sweeps."""
+        frame_specs = None
+        if frame is not None:
+            frame_specs = {name: (v.shape[1:], v.dtype) for name, v in frame.items()}
+        self._commit(dict(warmup_chunks_done=0, chunks_done=0), state,
+                     frame=None if frame is None else self._frame(0, frame),
+                     header=dict(frames=frame_specs, packings=packings))
+
+    def commit_warmup(self, done: int, state: dict):
+        self._commit(dict(self.counts, warmup_chunks_done=done), state)
+
+    def commit_chunk(self, k: int, block_sums: dict, series: dict, frame: dict | None,
+                     state: dict):
+        """Commit recorded chunk k: its block sums `{name: [P, S, nb, ...]}`, series
+        `{name: [P, S, n, ...]}`, frame `{name: [M, ...]}` (or None) and the state
+        after it."""
+        records = {f"blocks/{n}": v for n, v in block_sums.items()}
+        records.update({f"series/{n}": v for n, v in series.items()})
+        self._commit(dict(self.counts, chunks_done=k + 1), state, records=records,
+                     frame=None if frame is None else self._frame(k + 1, frame))
+
+    def _frame(self, index: int, frame: dict) -> dict:
         prog = self.program
         P, S = len(prog.param_values), len(prog.seeds)
-        n_frames = prog.n_chunks + 1
-        group = self.f.require_group("frames")
-        if "time" not in group:
-            group.create_dataset("time", shape=(n_frames,), dtype="f8", fillvalue=np.nan)
-        for name, values in frame.items():
-            values = np.asarray(values)
-            values = values.reshape((P, S) + values.shape[1:])
-            if name not in group:
-                empty = 0 in values.shape[2:]  # e.g. no spins in a frictionless scene
-                group.create_dataset(name, shape=(P, S, n_frames) + values.shape[2:],
-                                     dtype=values.dtype,
-                                     chunks=None if empty else (1, 1, 1) + values.shape[2:])
-            group[name][:, :, index] = values
-        group["time"][index] = time
-        group.attrs["frames_done"] = max(index + 1, int(group.attrs.get("frames_done", 0)))
-
-    def commit_chunk(self, done: int, state):
-        self._write_checkpoint(state, chunks_done=done)
-        self.save_timing()
+        records = 0 if index == 0 else prog.chunk_records(index - 1)[1]
+        out = {f"frames/{name}": np.asarray(v).reshape((P, S, 1) + np.shape(v)[1:])
+               for name, v in frame.items()}
+        out["frames/time"] = np.asarray(
+            [(prog.n_warmup_records + records) * prog.time_per_record])
+        return out
 
     def finish(self):
-        self.f.attrs["complete"] = True
-        self.save_timing()
+        """Write `out` as one finished file (every record, the last state) and remove
+        the commit folder."""
+        prog = self.program
+        with h5py.File(self.path, "r") as src, \
+                h5py.File(self._state_path(self.latest), "r") as state:
+            frames_done = 1 + prog.n_chunks if "frames" in src else 0
+
+            def fill(f):
+                for key, value in src.attrs.items():
+                    if key != COMMITS_ATTR:
+                        f.attrs[key] = value
+                f.attrs.update(complete=True, **self.counts)
+                for name, (shape, dtype, fill_value, maps) in _layout(prog, _frame_specs(src)).items():
+                    kwargs = dict(chunks=(1, 1, max(1, min(shape[2], prog.chunk_len))) + shape[3:]
+                                  ) if name.startswith("series/") else {}
+                    out = commits.dataset(f, name, shape=shape, dtype=dtype, fillvalue=fill_value,
+                                          **kwargs)
+                    if 0 in shape:
+                        continue
+                    for region, c, _ in maps:
+                        with h5py.File(self._commit_path(c), "r") as part:
+                            out[region] = part[name][()]
+                if "frames" in src:
+                    f["frames"].attrs["frames_done"] = frames_done
+                for name in _AXES + (prog.param_name,):
+                    src.copy(src[name], f, name=name)
+                if "packings" in src:
+                    src.copy(src["packings"], f, name="packings")
+                commits.point(f"{os.path.basename(self.path)}: write checkpoint")
+                state.copy(state["checkpoint"], f, name="checkpoint")
+                f.create_group("timing").attrs.update(self.timing)
+            commits.write_file(self.path, fill, durable=self.durable, what="the finished sweep file")
+        self.complete = True
+        commits.point(f"{os.path.basename(self.folder)}: remove")
+        shutil.rmtree(self.folder, ignore_errors=True)
 
     def to_result(self) -> Result:
-        return read_result(self.f)
+        with _open_sweep_file(self.path) as f:
+            return read_result(f)
 
 
-NEW_CHECKPOINT = "checkpoint_new"
+COMMITS_SUFFIX = ".commits"
+COMMITS_ATTR = "commits"  # a running sweep file's attribute: its commit folder's name
 COUNTS = ("warmup_chunks_done", "chunks_done")
+NEW_CHECKPOINT = "checkpoint_new"  # format 2's in-place commits
+_AXES = ("seeds", "time", "blocks/count", "blocks/start_time")
+
+
+def _write_attrs(f: h5py.File, prog) -> None:
+    """A sweep file's attributes: what defines it, and every model parameter."""
+    f.attrs.update(format=FORMAT, format_version=FORMAT_VERSION, jshear_version=__version__,
+                   model=prog.model, param_name=prog.param_name,
+                   identity=json.dumps(prog.identity(), sort_keys=True), complete=False,
+                   time_per_record=prog.time_per_record,
+                   steps_per_record=prog.steps_per_record,
+                   n_warmup_records=prog.n_warmup_records,
+                   phases=np.asarray(prog.phases, dtype=h5py.string_dtype()))
+    for key, value in prog.config.items():
+        f.attrs[key] = _attr_value(value)
+    f.attrs[prog.param_name] = np.asarray(prog.param_values)
+    f.attrs["seeds"] = np.asarray(prog.seeds)
+    if prog.options.part is not None:  # one part of a larger sweep (`jshear.merge`)
+        f.attrs["part"] = np.asarray(prog.options.part)
+        f.attrs["sweep_seeds"] = np.asarray(prog.options.sweep_seeds)
+
+
+def _write_axes(f: h5py.File, prog) -> None:
+    """The sweep axis, the seeds, the records' times and the blocks' counts and starts."""
+    f[prog.param_name] = np.asarray(prog.param_values)
+    f["seeds"] = np.asarray(prog.seeds)
+    f["time"] = (prog.n_warmup_records + np.arange(1, prog.n_records + 1)) * prog.time_per_record
+    f["blocks/count"] = prog.block_count()
+    f["blocks/start_time"] = (prog.n_warmup_records + prog.block_edges()[:-1]) * prog.time_per_record
+
+
+def _write_leaves(group: h5py.Group, leaves) -> None:
+    """Saved leaves by name ({name: array}), or by index (a list: format 1's layout)."""
+    if isinstance(leaves, dict):
+        for name, leaf in leaves.items():
+            commits.dataset(group, name, leaf)
+        group.attrs["leaves"] = np.asarray(list(leaves), dtype=h5py.string_dtype())
+    else:
+        for i, leaf in enumerate(leaves):
+            commits.dataset(group, str(i), leaf)
+        group.attrs["n_leaves"] = len(leaves)
+
+
+def _write_packings(f: h5py.File, prog, leaves, meta: dict) -> None:
+    group = f.create_group("packings")
+    _write_leaves(group, leaves)
+    group.attrs["seeds"] = np.asarray(prog.seeds)
+    group.attrs["meta"] = json.dumps(meta, sort_keys=True)
+
+
+def _layout(prog, frames: dict | None) -> dict:
+    """The records' datasets of a sweep file: {name: (shape, dtype, fill value, maps)},
+    maps a list of (region, commit index, the region's shape) saying which commit
+    holds which part (recorded chunk k is commit n_warmup_chunks + 1 + k; frame 0 is the
+    initialisation's, commit 0)."""
+    P, S, T, B = len(prog.param_values), len(prog.seeds), prog.n_records, prog.n_blocks
+    every = slice(None)
+    chunk_commit = [prog.n_warmup_chunks + 1 + k for k in range(prog.n_chunks)]
+    out = {}
+    for name in prog.record_names:
+        shape, _ = prog.record_specs[name]
+        maps = []
+        for k, c in enumerate(chunk_commit):
+            b0, b1 = prog.chunk_blocks_of(k)
+            maps.append(((every, every, slice(b0, b1)), c, (P, S, b1 - b0) + shape))
+        out[f"blocks/{name}"] = ((P, S, B) + shape, np.dtype("f8"), np.nan, maps)
+    for name in prog.series_names:
+        shape, dtype = prog.record_specs[name]
+        maps = []
+        for k, c in enumerate(chunk_commit):
+            r0, r1 = prog.chunk_records(k)
+            maps.append(((every, every, slice(r0, r1)), c, (P, S, r1 - r0) + shape))
+        out[f"series/{name}"] = ((P, S, T) + shape, np.dtype(dtype), 0, maps)
+    if frames:
+        frame_commit = [0] + chunk_commit
+        F = len(frame_commit)
+        for name, (shape, dtype) in frames.items():
+            shape = tuple(shape)
+            out[f"frames/{name}"] = ((P, S, F) + shape, np.dtype(dtype), 0,
+                                     [((every, every, slice(i, i + 1)), c, (P, S, 1) + shape)
+                                      for i, c in enumerate(frame_commit)])
+        out["frames/time"] = ((F,), np.dtype("f8"), np.nan,
+                              [((slice(i, i + 1),), c, (1,)) for i, c in enumerate(frame_commit)])
+    return out
+
+
+def _frame_specs(f: h5py.File) -> dict | None:
+    """{name: (one member's frame shape, dtype)} of a sweep file's frames, or None."""
+    if "frames" not in f:
+        return None
+    return {name: (f[f"frames/{name}"].shape[3:], f[f"frames/{name}"].dtype)
+            for name in f["frames"] if name != "time"}
+
+
+def _listing(folder: str) -> tuple[set, set]:
+    """The indices of the committed states and commit files in a commit folder."""
+    states, commit_files = set(), set()
+    for name in os.listdir(folder) if os.path.isdir(folder) else ():
+        match = _COMMIT_NAME.fullmatch(name)
+        if match:
+            (states if match[1] == "state" else commit_files).add(int(match[2]))
+    return states, commit_files
+
+
+_COMMIT_NAME = re.compile(r"(state|commit)-(\d{6,})\.h5")
 
 
 def _committed_counts(f: h5py.File) -> dict:
-    """The chunk counts of the last committed checkpoint: a new checkpoint written in
-    full (its leaf list is written last) is committed even where the process was
-    stopped before it replaced the old one; the file's own attributes lag where it was
-    stopped after. Files written before the counts travelled with the checkpoint have
-    only the file's."""
+    """The chunk counts of a finished file, or of format 2's in-place commits: a new
+    checkpoint written in full (its leaf list is written last) is committed even where
+    the process was stopped before it replaced the old one."""
     for name in (NEW_CHECKPOINT, "checkpoint"):
         group = f.get(name)
         if group is not None and "leaves" in group.attrs and all(k in group.attrs for k in COUNTS):
             return {k: int(group.attrs[k]) for k in COUNTS}
-    return {k: int(f.attrs[k]) for k in COUNTS}
+    return {k: int(f.attrs.get(k, 0)) for k in COUNTS}
 
 
-def _finish_commit(f: h5py.File) -> None:
-    """Complete a checkpoint commit that a stopped process left half done (a file opened
-    for writing): the new checkpoint replaces the old if it was written in full, else it
-    is dropped; the file's counts follow the committed checkpoint."""
-    new = f.get(NEW_CHECKPOINT)
-    if new is not None:
-        if "leaves" in new.attrs:
-            if "checkpoint" in f:
-                del f["checkpoint"]
-            f.move(NEW_CHECKPOINT, "checkpoint")
-        else:
-            del f[NEW_CHECKPOINT]
-    f.attrs.update(_committed_counts(f))
-    f.flush()
+def _progress(f: h5py.File) -> tuple[dict, dict, int]:
+    """(chunk counts, timing, frames done) of a sweep file: a running one's from its
+    last committed state."""
+    if COMMITS_ATTR in f.attrs and not bool(f.attrs["complete"]):
+        folder = os.path.join(os.path.dirname(os.path.abspath(f.filename)),
+                              str(f.attrs[COMMITS_ATTR]))
+        states, _ = _listing(folder)
+        if not states:
+            return {k: 0 for k in COUNTS}, {}, 0
+        with h5py.File(os.path.join(folder, f"state-{max(states):06d}.h5"), "r") as s:
+            counts = {k: int(s.attrs[k]) for k in COUNTS}
+            return counts, json.loads(str(s.attrs["timing"])), 1 + counts["chunks_done"]
+    frames_done = int(f["frames"].attrs.get("frames_done", 0)) if "frames" in f else 0
+    return (_committed_counts(f), {k: _py(v) for k, v in f["timing"].attrs.items()},
+            frames_done)
 
 
 def read_leaves(group):
@@ -416,30 +646,33 @@ def read_result(f: h5py.File) -> Result:
     params = dict(identity["config"])
     params[param_name] = identity["param_values"]
     params["seeds"] = identity["seeds"]
+    (counts, timing, frames_done), complete = _progress(f), bool(attrs["complete"])
+    chunks_done = counts["chunks_done"]
+    count = f["blocks/count"][()]
+    done_blocks = chunks_done * int(params.get("chunk_blocks", 1))
+    n_recorded = int(count[:done_blocks].sum())
     data = {"time": f["time"][()]}
     frames = {}
     if "frames" in f:
-        done = int(f["frames"].attrs.get("frames_done", 0))
-        frames = {name: f[f"frames/{name}"][:, :, :done] if name != "time"
-                  else f["frames/time"][:done] for name in f["frames"]}
+        frames = {name: f[f"frames/{name}"][:, :, :frames_done] if name != "time"
+                  else f["frames/time"][:frames_done] for name in f["frames"]}
     if "series" in f:
         for name in f["series"]:
             data[name] = f[f"series/{name}"][()]
+            if not complete:  # a commit file written before its state was committed
+                data[name][:, :, n_recorded:] = 0
     blocks = {name: f[f"blocks/{name}"][()] for name in f["blocks"]
               if name not in ("count", "start_time")}
-    count = f["blocks/count"][()]
-    chunks_done = _committed_counts(f)["chunks_done"]
-    done_blocks = chunks_done * int(params.get("chunk_blocks", 1))
-    n_recorded = int(count[:done_blocks].sum())
-    if not bool(attrs["complete"]):
+    if not complete:
+        for values in blocks.values():
+            values[:, :, done_blocks:] = np.nan
         count = count.copy()
         count[done_blocks:] = 0
     return Result(model=str(attrs["model"]), param_name=param_name,
                   param_values=f[param_name][()], seeds=f["seeds"][()], params=params,
                   data=data, blocks=blocks, block_count=count,
                   block_start=f["blocks/start_time"][()],
-                  timing={k: _py(v) for k, v in f["timing"].attrs.items()},
-                  complete=bool(attrs["complete"]), chunks_done=chunks_done,
+                  timing=timing, complete=complete, chunks_done=chunks_done,
                   time_per_record=float(attrs["time_per_record"]), n_recorded=n_recorded,
                   frames=frames,
                   warmup_time=int(attrs.get("n_warmup_records", 0)) * float(attrs["time_per_record"]),
@@ -450,8 +683,8 @@ def load(path: FilePath) -> Result:
     """Read a sweep file written by `jshear.sweep(..., out=path)` into a Result.
 
     A file of an unfinished sweep loads too (`result.complete` is False); its unfinished
-    records are NaN in the block sums and zeros in the series past `result.n_recorded`.
-    Files of format versions 1 and 2 load.
+    records are NaN in the block sums and zeros in the series past `result.n_recorded`,
+    as far as its last committed chunk. Files of format versions 1, 2 and 3 load.
     """
     with _open_sweep_file(path) as f:
         return read_result(f)
@@ -481,10 +714,12 @@ def _part_of(path):
                 tuple(int(s) for s in f.attrs["sweep_seeds"]), seeds, bool(f.attrs["complete"]))
 
 
-def merge(paths: Iterable[FilePath], out: FilePath, *, overwrite: bool = False) -> Result:
+def merge(paths: Iterable[FilePath], out: FilePath, *, overwrite: bool = False,
+          timing: dict | None = None) -> Result:
     """Join the files of the N parts of a sweep (`sweep(..., part="K/N")`) into one sweep
     file, equal to the one a single sweep of all seeds writes: records, block sums,
-    frames and packings side by side along the seed axis, timing summed. The merged file
+    frames and packings side by side along the seed axis, timing summed (and the
+    merge's own seconds, `merge_s`). The merged file
     is complete and loads as any other; it keeps no checkpoint (there is nothing left to
     run). Where a part's neighbour rows grew in its preparation (the DEM), the model
     widens the other parts' packings to match (its `pad_packings`): packings are never
@@ -494,6 +729,7 @@ def merge(paths: Iterable[FilePath], out: FilePath, *, overwrite: bool = False) 
       paths: the part files, in any order.
       out: the merged sweep file.
       overwrite: replace an existing file at `out`.
+      timing: entries added to the merged file's timing (the workers' wall time).
 
     Returns:
       The merged sweep's Result (`load(out)`).
@@ -503,6 +739,7 @@ def merge(paths: Iterable[FilePath], out: FilePath, *, overwrite: bool = False) 
         finished (naming the files and the parts), or packings of shapes that the model
         can't widen to one (naming the files and the shapes).
     """
+    start = time.perf_counter()
     part_paths = [os.fspath(p) for p in paths]
     if not part_paths:
         raise ValueError("merge needs the part files of one sweep")
@@ -538,20 +775,17 @@ def merge(paths: Iterable[FilePath], out: FilePath, *, overwrite: bool = False) 
     if tuple(seeds) != sweep_seeds:
         raise ValueError(f"the parts hold seeds {seeds}, not the sweep's {list(sweep_seeds)}")
     files = [h5py.File(p, "r") for p in ordered]
-    partial = f"{out_path}.merging"
     try:
-        with h5py.File(partial, "w") as g:
-            _write_merged(files, g, dict(identity, seeds=list(sweep_seeds)))
-        os.replace(partial, out_path)
+        commits.write_file(out_path, lambda g: _write_merged(
+            files, g, dict(identity, seeds=list(sweep_seeds)), timing or {}, start),
+            what="the merged sweep file")
     finally:
         for f in files:
             f.close()
-        if os.path.exists(partial):
-            os.remove(partial)
     return load(out_path)
 
 
-def _write_merged(files, g, identity: dict):
+def _write_merged(files, g, identity: dict, extra_timing: dict, start: float):
     f0 = files[0]
     for key, value in f0.attrs.items():
         if key not in ("part", "sweep_seeds"):
@@ -583,7 +817,7 @@ def _write_merged(files, g, identity: dict):
             value = _py(value)
             totals[key] = (max(totals.get(key, value), value) if key.endswith("_time_units")
                            else totals.get(key, 0) + value)
-    timing.attrs.update(totals)
+    timing.attrs.update({**totals, **extra_timing, "merge_s": time.perf_counter() - start})
 
 
 def _packing_leaves(f: h5py.File) -> dict[str, np.ndarray]:
@@ -654,9 +888,3 @@ def _write_merged_packings(files: list[h5py.File], g: h5py.File, identity: dict)
         pk.attrs["n_leaves"] = len(names)
     pk.attrs["seeds"] = np.asarray(identity["seeds"])
     pk.attrs["meta"] = f0["packings"].attrs["meta"]
-
-
-def add_timing(path: FilePath, **values) -> None:
-    """Add entries to a sweep file's timing (e.g. the workers' wall time and the merge's)."""
-    with h5py.File(os.fspath(path), "r+") as f:
-        f["timing"].attrs.update(values)

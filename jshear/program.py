@@ -261,6 +261,13 @@ def leaf_names(tree) -> list:
             for path, _ in paths]
 
 
+def saved_leaves(tree) -> dict:
+    """A pytree's leaves as host (numpy) arrays by key path (`leaf_names`): what a sweep
+    file saves of a state."""
+    leaves = jax.device_get(jax.tree_util.tree_leaves(tree))
+    return {name: np.asarray(leaf) for name, leaf in zip(leaf_names(tree), leaves)}
+
+
 def tree_from_saved(template, saved):
     """A pytree of the structure of `template` from saved leaves: a dict by key path
     (`leaf_names`; sweep files of format 2) or a list by leaf index (format 1). Shapes

@@ -8,6 +8,12 @@ the shards' progress, retries a part whose worker died (it resumes from its shar
 checkpoint), and merges the shards into `out` (`jshear.io.merge`), which equals the
 single-process sweep bit for bit. Run the same call again after an interruption: the
 finished parts are kept, the others resume.
+
+On SIGTERM or SIGINT the driver writes a stop file into the shards' folder: each worker
+commits the chunk it runs, stops, and the driver raises `SweepStopped` once they all
+have. A worker that fails while it starts (importing the user's script, say) writes its
+error to a report the driver raises with; a script that starts a sweep on workers
+outside `if __name__ == "__main__":` is told so.
 """
 
 from __future__ import annotations
@@ -16,9 +22,11 @@ import concurrent.futures as cf
 import multiprocessing
 import os
 import shutil
+import signal
 import tempfile
 import threading
 import time
+import traceback
 
 from jshear import _x64, compilation
 from jshear import devices as jdevices
@@ -27,10 +35,20 @@ from jshear import options as joptions
 from jshear._checks import check_int
 from jshear.driver import run_program
 from jshear.status import SimulationError
+from jshear.stopping import Signals, SweepStopped
 
 # One XLA thread per worker process: N workers share N cores without oversubscription.
 WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 POLL_S = 0.5
+STOP_FILE = "STOP"  # in the shards' folder: the driver was asked to stop
+REPORTS_ENV = "JSHEAR_WORKER_REPORTS"  # a folder for the errors of workers that fail to start
+
+GUARD_ADVICE = (
+    "jshear.sweep(..., workers=N) was called while a worker process was starting: a "
+    "worker starts by importing the script that made it, so a script whose sweep is not "
+    "inside an `if __name__ == \"__main__\":` block starts the sweep again in every "
+    "worker. Put the script's sweep (and whatever else should run once) in that block:\n"
+    "\n    if __name__ == \"__main__\":\n        jshear.sweep(...)\n")
 
 
 def resolve_workers(workers) -> int:
@@ -51,15 +69,42 @@ def _watch_driver():
             os._exit(0)
 
 
+def _report(text: str) -> None:
+    """Leave a worker's start-up error where the driver that started it reads it."""
+    folder = os.environ.get(REPORTS_ENV)
+    if folder and os.path.isdir(folder):
+        with open(os.path.join(folder, f"worker-{os.getpid()}.txt"), "w") as f:
+            f.write(text)
+
+
+def _reports(folder: str) -> list[str]:
+    try:
+        names = sorted(os.listdir(folder))
+    except OSError:
+        return []
+    texts = []
+    for name in names:
+        with open(os.path.join(folder, name)) as f:
+            texts.append(f.read().strip())
+    return texts
+
+
 def _worker_init(cache_dir: str | None = None):
-    global _DRIVER_PID
-    _DRIVER_PID = os.getppid()
-    threading.Thread(target=_watch_driver, daemon=True).start()
-    if "XLA_FLAGS" not in os.environ:
-        os.environ["XLA_FLAGS"] = WORKER_XLA_FLAGS
-    jdevices.use_cpu_devices(1)  # one core, one CPU device (whatever JSHEAR_CPU_DEVICES says)
-    if cache_dir:  # the driver's persistent compilation cache, where it has one
-        compilation.enable_compilation_cache(cache_dir)
+    try:
+        global _DRIVER_PID
+        _DRIVER_PID = os.getppid()
+        # Ctrl-C reaches every process of the terminal: an idle worker leaves the stop
+        # to its driver, a busy one commits its chunk first (run_program's handler).
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        threading.Thread(target=_watch_driver, daemon=True).start()
+        if "XLA_FLAGS" not in os.environ:
+            os.environ["XLA_FLAGS"] = WORKER_XLA_FLAGS
+        jdevices.use_cpu_devices(1)  # one core, one CPU device (whatever JSHEAR_CPU_DEVICES says)
+        if cache_dir:  # the driver's persistent compilation cache, where it has one
+            compilation.enable_compilation_cache(cache_dir)
+    except BaseException:
+        _report(traceback.format_exc())
+        raise
 
 
 @_x64.scoped
@@ -75,11 +120,10 @@ def run_part(model: str, kwargs: dict, part: str, path: str, progress_path: str)
         with open(progress_path + ".tmp", "w") as f:
             f.write(str(done))
         os.replace(progress_path + ".tmp", progress_path)
+        if os.path.exists(os.path.join(os.path.dirname(path), STOP_FILE)):
+            raise SweepStopped(f"part {part} stopped: its driver was asked to stop",
+                               signal.SIGTERM)
     program = joptions.build(model, part=part, **kwargs)
-    if os.path.exists(path) and not jio.is_sweep_file(path):
-        # A shard whose worker was killed while HDF5 wrote it can't be read: nothing in
-        # it can be trusted, so the part starts over (the other shards are untouched).
-        os.remove(path)
     _BUSY.set()
     try:
         res = run_program(program, out=path, progress=False, on_chunk=on_chunk)
@@ -100,6 +144,16 @@ def _done(progress_path: str) -> int:
 def run(model: str, kwargs: dict, *, out, workers=None, executor=None, progress=True,
         overwrite=False, retries: int = 2):
     """Run a sweep's parts on workers and merge them (see `jshear.sweep`'s `workers`)."""
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        _report(GUARD_ADVICE)  # this process is a worker importing the user's script
+        raise RuntimeError(GUARD_ADVICE)
+    with Signals("the sweep on workers") as signals:
+        return _run(model, kwargs, out=out, workers=workers, executor=executor,
+                    progress=progress, overwrite=overwrite, retries=retries, signals=signals)
+
+
+def _run(model: str, kwargs: dict, *, out, workers, executor, progress, overwrite, retries,
+         signals: Signals):
     from tqdm import tqdm
     if executor is not None and not isinstance(executor, cf.Executor):
         raise ValueError(f"executor must be a concurrent.futures.Executor (e.g. "
@@ -126,6 +180,10 @@ def run(model: str, kwargs: dict, *, out, workers=None, executor=None, progress=
     if overwrite and os.path.isdir(shard_dir):
         shutil.rmtree(shard_dir)
     os.makedirs(shard_dir, exist_ok=True)
+    stop_file = os.path.join(shard_dir, STOP_FILE)
+    if os.path.exists(stop_file):  # of a stopped call before this one
+        os.remove(stop_file)
+    reports = tempfile.mkdtemp(prefix="jshear-worker-reports-")
     parts = [f"{k}/{n_parts}" for k in range(1, n_parts + 1)]
     shard = {p: os.path.join(shard_dir, f"part-{p.replace('/', '-of-')}.h5") for p in parts}
     prog_file = {p: shard[p] + ".progress" for p in parts}
@@ -133,6 +191,8 @@ def run(model: str, kwargs: dict, *, out, workers=None, executor=None, progress=
     bar = tqdm(total=per_part * n_parts, disable=not progress, unit="chunk",
                desc=f"{full.model} sweep on {n_parts} workers")
     own = executor is None
+    env_before = os.environ.get(REPORTS_ENV)
+    os.environ[REPORTS_ENV] = reports  # the workers inherit it
     pool = executor or _process_pool(n_parts)
     t0 = time.perf_counter()
     try:
@@ -144,14 +204,21 @@ def run(model: str, kwargs: dict, *, out, workers=None, executor=None, progress=
                               return_when=cf.FIRST_COMPLETED)
             bar.n = sum(_done(prog_file[p]) for p in parts)
             bar.refresh()
+            if signals.signum is not None and not os.path.exists(stop_file):
+                with open(stop_file, "w") as f:  # each worker stops after its chunk
+                    f.write(f"stopped by {signals.signum}\n")
             for p, fut in list(pending.items()):
                 # (a part resubmitted after the pool broke has a new future: skip the old)
                 if fut not in done or pending.get(p) is not fut:
                     continue
                 del pending[p]
                 err = fut.exception()
-                if err is None:
-                    continue
+                if err is None or signals.signum is not None:
+                    continue  # finished, or stopped as asked
+                started = _reports(reports)
+                if started and isinstance(err, cf.process.BrokenProcessPool):
+                    raise RuntimeError(f"a worker failed while it started (retrying would "
+                                       f"fail the same way):\n{started[0]}") from err
                 if isinstance(err, (ValueError, SimulationError)):
                     raise err  # deterministic: a retry would fail the same way
                 tries[p] += 1
@@ -167,16 +234,24 @@ def run(model: str, kwargs: dict, *, out, workers=None, executor=None, progress=
                     for q in list(pending):  # the broken pool lost them too
                         pending[q] = pool.submit(run_part, model, kwargs, q, shard[q], prog_file[q])
                 pending[p] = pool.submit(run_part, model, kwargs, p, shard[p], prog_file[p])
+        if signals.signum is not None:
+            done = sum(_done(prog_file[p]) for p in parts)
+            raise signals.stopped(
+                f"the sweep's parts have {done} of their {per_part * n_parts} chunks "
+                f"committed in {shard_dir!r}; run the same call again to resume them")
         run_s = time.perf_counter() - t0
-        tm = time.perf_counter()
-        result = jio.merge([shard[p] for p in parts], out, overwrite=True)
-        merge_s = time.perf_counter() - tm
+        jio.merge([shard[p] for p in parts], out, overwrite=True,
+                  timing=dict(workers=n_parts, parts_wall_s=run_s,
+                              part_retries=sum(tries.values())))
     finally:
         bar.close()
+        if env_before is None:
+            os.environ.pop(REPORTS_ENV, None)
+        else:
+            os.environ[REPORTS_ENV] = env_before
         if own:
             pool.shutdown(wait=True, cancel_futures=True)
-    jio.add_timing(out, workers=n_parts, parts_wall_s=run_s, merge_s=merge_s,
-                   part_retries=sum(tries.values()))
+        shutil.rmtree(reports, ignore_errors=True)
     shutil.rmtree(shard_dir, ignore_errors=True)
     result = jio.load(out)
     if temp is not None:

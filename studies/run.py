@@ -163,21 +163,6 @@ def finished(path: str) -> bool:
         return bool(f.attrs.get("complete", False))
 
 
-def restore(path: str) -> None:
-    """A sweep file left unreadable by a process killed mid-write goes back to the copy
-    taken after its last finished chunk."""
-    backup = path + ".bak"
-    if os.path.exists(path) and not readable(path) and os.path.exists(backup):
-        print(f"{path} is unreadable; restoring the copy after its last chunk", flush=True)
-        os.replace(backup, path)
-
-
-def keep_copy(path: str) -> None:
-    tmp = path + ".bak.tmp"
-    shutil.copy2(path, tmp)
-    os.replace(tmp, path + ".bak")
-
-
 def run_part(name: str, deadline: float) -> bool | None:
     """Chunks of one part until it is complete (True) or the deadline has passed
     (False). A unit is not started, or not gone on with (None), where its chunks
@@ -187,7 +172,6 @@ def run_part(name: str, deadline: float) -> bool | None:
     import jshear
     model, kwargs, _ = parts()[name]
     path = path_of(name)
-    restore(path)
     if name.endswith("/packings"):
         if keep_packings(path):
             return True
@@ -197,7 +181,6 @@ def run_part(name: str, deadline: float) -> bool | None:
         start = time.time()
         res = jshear.sweep(model, out=path, max_chunks=1, progress=False, **kwargs)
         wall = time.time() - start
-        keep_copy(path)
         record = dict(part=name, wall_s=round(wall, 2), complete=bool(res.complete),
                       n_recorded=int(res.n_recorded), members=int(res.data["stress"].shape[0]
                                                                   * res.data["stress"].shape[1]),

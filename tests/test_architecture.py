@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 from conftest import DEM_SMALL
 
+from helpers import assert_same_result
+
 import jshear
 import toy_model
 from jshear import cli, models, options
@@ -310,6 +312,21 @@ def test_format_1_meso_file_loads_and_resumes(tmp_path):
         np.testing.assert_array_equal(resumed.blocks[name], fresh.blocks[name])
     np.testing.assert_array_equal(resumed.data["stress"], fresh.data["stress"])
     np.testing.assert_array_equal(resumed.data["stress"][:, :, :45], old.data["stress"][:, :, :45])
+
+
+def test_format_2_file_in_place_is_adopted_and_resumes(tmp_path):
+    """tests/data/meso_v2_partial.h5 was written in place by the code of format 2 (1 of
+    1 warm-up and 2 of 4 chunks done): resuming it turns it into commits (its own
+    attributes kept) and finishes the sweep as a fresh one."""
+    kw = dict(MESO_V1, series=("stress", "n_sb"))
+    path = tmp_path / "meso.h5"
+    shutil.copy(DATA / "meso_v2_partial.h5", path)
+    old = jshear.load(path)
+    assert not old.complete and old.chunks_done == 2
+    resumed = jshear.sweep("meso", out=path, **kw)
+    assert_same_result(resumed, jshear.sweep("meso", **kw))
+    with h5py.File(path, "r") as f:
+        assert f.attrs["format_version"] == 3 and "commits" not in f.attrs
 
 
 def test_format_1_dem_file_loads_resumes_and_its_packings_serve(tmp_path):

@@ -1,6 +1,5 @@
-"""The paper-scale study's machinery (studies/): resumable parts, the copy that restores
-a sweep file left unreadable, the summary, the analysis, and the notebook on the
-committed summary."""
+"""The paper-scale study's machinery (studies/): resumable parts, the summary, the
+analysis, and the notebook on the committed summary."""
 
 import json
 import math
@@ -44,13 +43,10 @@ def tiny_study(tmp_path, monkeypatch):
 
 def test_parts_resume_restore_and_summarise(tiny_study):
     path = os.path.join(study.DATA, "dem_t.h5")
-    # One chunk (the deadline passes during it), then the file is wrecked as by a process
-    # killed mid-write: the next call restores the copy taken after that chunk and goes
-    # on to the end.
+    # One chunk (the deadline passes during it); the next call goes on to the end. No
+    # copy of the file is kept: a sweep file survives a kill (tests/test_crash_safety.py).
     assert not study.run_part("dem_t", time.time() + 1e-3)
-    with open(path, "r+b") as f:
-        f.write(b"\0" * 4096)
-    assert not study.readable(path)
+    assert study.readable(path) and not os.path.exists(path + ".bak")
     assert study.run_part("dem_t", time.time() + 600)
     assert study.run_part("meso_t", time.time() + 600)
     whole = jshear.sweep("dem", progress=False, **_tiny_parts()["dem_t"][1])

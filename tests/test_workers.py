@@ -124,3 +124,55 @@ def test_a_killed_driver_resumes_every_part(tmp_path):
     assert len(kept) == 2 and all(jshear.io.is_sweep_file(os.path.join(shards, f)) for f in kept)
     res = jshear.sweep("meso", workers=2, out=out, **LONG)  # the same call resumes
     assert_same_result(res, jshear.sweep("meso", **LONG))
+
+
+def _both_parts_started(shards: str, chunks: int = 2, timeout: float = 300):
+    deadline = time.time() + timeout
+    while time.time() < deadline:  # until both parts have committed chunks
+        done = [jshear.workers._done(os.path.join(shards, f)) for f in
+                (os.listdir(shards) if os.path.isdir(shards) else []) if f.endswith(".progress")]
+        if len(done) == 2 and min(done) >= chunks:
+            return
+        time.sleep(0.05)
+    pytest.fail("the parts did not start")
+
+
+def test_sigterm_to_the_driver_stops_its_workers(tmp_path):
+    """A preempted driver (SIGTERM) has each worker commit its chunk and stop, exits 143
+    saying how to resume, leaves no worker running, and the same call finishes the
+    sweep as one process would."""
+    psutil = pytest.importorskip("psutil")
+    out = tmp_path / "term.h5"
+    cmd = [sys.executable, "-m", "jshear", "sweep", "meso", "--out", str(out), "--workers",
+           "2", "--no-progress", "--delta", *map(str, LONG["delta"]), "--seeds",
+           str(LONG["seeds"]), "--L", str(LONG["L"]), "--steps", str(LONG["steps"]),
+           "--burn-in", str(LONG["burn_in"]), "--n-blocks", str(LONG["n_blocks"])]
+    driver = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    shards = str(out) + ".parts"
+    _both_parts_started(shards)
+    workers = psutil.Process(driver.pid).children(recursive=True)
+    driver.send_signal(signal.SIGTERM)
+    _, err = driver.communicate(timeout=120)
+    assert driver.returncode == 143, err
+    assert "stopped by SIGTERM" in err and "run the same call again" in err
+    gone, alive = psutil.wait_procs(workers, timeout=30)
+    assert not alive, f"workers still running: {alive}"
+    assert not os.path.exists(out)
+    stopped = [jshear.load(os.path.join(shards, f)) for f in sorted(os.listdir(shards))
+               if f.endswith(".h5")]
+    assert len(stopped) == 2 and all(r.chunks_done > 0 for r in stopped)
+    assert any(r.chunks_done < LONG["n_blocks"] for r in stopped)  # stopped before the end
+    res = jshear.sweep("meso", workers=2, out=out, **LONG)
+    assert_same_result(res, jshear.sweep("meso", **LONG))
+
+
+def test_a_script_without_the_main_guard_is_told_to_add_it(tmp_path):
+    script = tmp_path / "unguarded.py"
+    script.write_text(f"import jshear\njshear.sweep('meso', workers=2, out="
+                      f"{str(tmp_path / 'x.h5')!r}, **{MESO!r})\n")
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode != 0
+    assert "a worker failed while it started" in run.stderr
+    assert 'if __name__ == "__main__":' in run.stderr
+    assert "BrokenProcessPool" not in run.stderr.splitlines()[-1]
