@@ -112,15 +112,16 @@ def capture(base: str, work: str) -> list:
                    check=True, cwd=work)
     with open(log) as f:
         ops = parse_strace(f, root, cwd=work)
-    assert replay(snapshot(base), ops) == snapshot(root), "the replay differs from the child's folder"
+    assert replay(snapshot(base), ops) == snapshot(root), "the replay differs from the child's"
     return ops
 
 
 # -- parsing strace -------------------------------------------------------------------
-HEX = r'"((?:\\x[0-9a-f]{2})*)"'
-FD = r'(?:-?\d+|AT_FDCWD)<((?:\\x[0-9a-f]{2})*)>'
+HEX = r'"((?:\\x[0-9a-f]{2})*)"'  # a string argument, every byte as \xNN (strace -xx)
+FD = r'(?:-?\d+|AT_FDCWD)<((?:\\x[0-9a-f]{2})*)>'  # a descriptor with its path (strace -y)
 PATTERNS = {
-    "openat": re.compile(rf"openat\({FD}, {HEX}, ([A-Z_|]+)(?:, \d+)?\) = \d+<((?:\\x[0-9a-f]{{2}})*)>$"),
+    "openat": re.compile(rf"openat\({FD}, {HEX}, ([A-Z_|]+)(?:, \d+)?\) = \d+"
+                         rf"<((?:\\x[0-9a-f]{{2}})*)>$"),
     "pwrite64": re.compile(rf"pwrite64\({FD}, {HEX}, (\d+), (\d+)\) = (\d+)$"),
     "ftruncate": re.compile(rf"ftruncate\({FD}, (\d+)\) = 0$"),
     "fsync": re.compile(rf"f(?:data)?sync\({FD}\) = 0$"),
@@ -362,34 +363,63 @@ def check(out: str, full, before: int, warmup: int) -> tuple:
     return "fine", "", start
 
 
-def run_capture(label: str, commits_done: int, full, work: str, power_loss: bool) -> list:
-    """Build the base, capture the commit, check every state; rows of
-    (capture, model, Counter of outcomes, Counter of starts, states, distinct, failures)."""
+class Row:
+    """The outcomes of one crash model in one capture."""
+
+    def __init__(self, capture: str, model: str):
+        self.capture, self.model = capture, model
+        self.outcomes, self.starts = collections.Counter(), collections.Counter()
+        self.distinct, self.failures = set(), []
+
+    def add(self, key: str, outcome: str, start, failure: str) -> None:
+        self.outcomes[outcome] += 1
+        self.starts[start] += 1
+        self.distinct.add(key)
+        if outcome != "fine":
+            self.failures.append(failure)
+
+
+def control(final: dict, check_state) -> str:
+    """The checker is not blind: the capture's last folder with its newest commit file
+    removed (records that a committed state counts) must fail; its outcome."""
+    records = sorted(p for p in final if re.search(r"commit-\d+\.h5$", p))
+    if not records:
+        return ""
+    broken = {p: v for p, v in final.items() if p != records[-1]}
+    outcome = check_state(broken)[0]
+    assert outcome != "fine", "the checker passed a folder that lost a commit's records"
+    return f"{records[-1]} removed from the last folder: {outcome}"
+
+
+def run_capture(label: str, commits_done: int, full, work: str, power_loss: bool):
+    """Build the base, capture the next commit, check every crash state: (Rows, the
+    operations' kinds counted, the control's outcome)."""
     base = build_base(os.path.join(work, "base"), commits_done)
     warmup = commits_done - jshear.load(base).chunks_done
     ops = capture(os.path.dirname(base), work)
     kinds = collections.Counter(op[0] for op in ops)
     print(f"{label}: {len(ops)} operations under the sweep's folder: {dict(kinds)}", flush=True)
     base_state = snapshot(os.path.dirname(base))
-    states = list(kill_states(ops)) + (list(power_states(ops)) if power_loss else [])
-    seen, rows = {}, collections.OrderedDict()
-    for model, index, replayed, torn in states:
-        state = replay(base_state, replayed, torn_last=torn)
+    seen, rows = {}, {}
+
+    def check_state(state):
         key = hashlib.sha256(repr(sorted(state.items())).encode()).hexdigest()
         if key not in seen:
-            out = materialise(state, os.path.join(work, "state"))
-            seen[key] = check(out, full, commits_done, warmup)
-        outcome, detail, start = seen[key]
-        row = rows.setdefault(model, (collections.Counter(), collections.Counter(), set(), []))
-        row[0][outcome] += 1
-        row[1][start] += 1
-        row[2].add(key)
-        if outcome != "fine":
-            op = describe(ops[index - 1]) if index else "before the first operation"
-            row[3].append(f"{model}, operation {index} of {len(ops)} ({op}): {outcome}: {detail}")
+            seen[key] = check(materialise(state, os.path.join(work, "state")), full,
+                              commits_done, warmup)
+        return seen[key] + (key,)
+
+    states = list(kill_states(ops)) + (list(power_states(ops)) if power_loss else [])
+    for model, index, replayed, torn in states:
+        outcome, detail, start, key = check_state(replay(base_state, replayed, torn_last=torn))
+        op = describe(ops[index - 1]) if index else "before the first operation"
+        rows.setdefault(model, Row(label, model)).add(
+            key, outcome, start,
+            f"{label}, {model}, operation {index} of {len(ops)} ({op}): {outcome}: {detail}")
+    checked = control(replay(base_state, ops), check_state)
     shutil.rmtree(os.path.join(work, "base"))
     shutil.rmtree(os.path.join(work, "trace"))
-    return [(label, model, c, s, sum(c.values()), len(d), f) for model, (c, s, d, f) in rows.items()]
+    return list(rows.values()), kinds, checked
 
 
 # -- the report -----------------------------------------------------------------------
@@ -398,10 +428,13 @@ def table(rows: list) -> list:
     lines = ["| capture | crash | states (distinct) | " + " | ".join(OUTCOMES)
              + " | resumed from (commits done: states) |",
              "|---" * (len(OUTCOMES) + 4) + "|"]
-    for label, model, counts, starts, n, distinct, _ in rows:
-        froms = ", ".join(f"{k}: {v}" for k, v in sorted(starts.items(), key=str) if k is not None)
-        lines.append(f"| {label} | {model} | {n} ({distinct}) | "
-                     + " | ".join(str(counts[o]) for o in OUTCOMES) + f" | {froms} |")
+    for row in rows:
+        starts = sorted((k, v) for k, v in row.starts.items() if isinstance(k, int))
+        starts += [(k, v) for k, v in row.starts.items() if isinstance(k, str)]
+        lines.append(f"| {row.capture} | {row.model} | {sum(row.outcomes.values())} "
+                     f"({len(row.distinct)}) | "
+                     + " | ".join(str(row.outcomes[o]) for o in OUTCOMES)
+                     + " | " + ", ".join(f"{k}: {v}" for k, v in starts) + " |")
     return lines
 
 
@@ -413,10 +446,11 @@ def old_table() -> list:
     return lines
 
 
-def section(rows: list, args, seconds: float) -> list:
+def section(results: list, args, seconds: float) -> list:
     """The RESULTS.md section, markers included."""
     from meso import machine
-    failures = [f for row in rows for f in row[6]]
+    rows = [row for rs, _, _ in results for row in rs]
+    failures = [f for row in rows for f in row.failures]
     command = "python benchmarks/torn_writes.py" + " --power-loss" * args.power_loss
     lines = [f"<!-- {SECTION}:start -->",
              f"## Crash safety of the sweep's files at every syscall (`{command}`)", "",
@@ -433,9 +467,13 @@ def section(rows: list, args, seconds: float) -> list:
              "from the commit before or after the one in flight ('wrong start' otherwise, "
              "0 included) and finishes bit for bit equal to the uninterrupted sweep, with "
              "nothing left beside `sweep.h5`. Equal folders are checked once.", ""]
-    lines += table(rows)
+    for (rs, kinds, _), (label, _) in zip(results, CAPTURES):
+        lines.append(f"- {label}: {sum(kinds.values())} operations ("
+                     + ", ".join(f"{v} {k}" for k, v in kinds.items()) + ")")
+    lines += [""] + table(rows)
     lines += ["", "Failing states: " + ("none." if not failures else f"{len(failures)}:")]
     lines += [f"- {f}" for f in failures[:20]]
+    lines += [f"Control (the checker catches a lost commit): {c}." for _, _, c in results if c]
     lines += ["", "The same replay of the in-place layout it replaced (measured on commit "
               "aa3e6d5 with /tmp/torn_experiment.py, HDF5's own writes via strace; that "
               "layout had no fsync, so a power cut could lose any one write):", ""]
@@ -457,11 +495,14 @@ def main():
     full = jshear.sweep("meso", out=None, **ARGS)
     work = os.path.realpath(tempfile.mkdtemp(prefix="jshear-torn-"))
     try:
-        rows = [row for label, done in CAPTURES
-                for row in run_capture(label, done, full, work, args.power_loss)]
+        results = [run_capture(label, done, full, work, args.power_loss)
+                   for label, done in CAPTURES]
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    lines = section(rows, args, time.perf_counter() - t0)
+    for rows, _, _ in results:
+        for failure in (f for row in rows for f in row.failures):
+            print("FAILING:", failure)
+    lines = section(results, args, time.perf_counter() - t0)
     print("\n".join(lines))
     if args.publish:
         from meso import write_section
