@@ -58,7 +58,7 @@ SECTION = "torn-writes"
 
 # The same replay of the in-place layout (commit aa3e6d5, /tmp/torn_experiment.py, its
 # HDF5 sec2 captures via strace; no fsync there, so "drop" = any one write lost):
-# (capture, states, unopenable, load fails, load wrong, resume fails, not bitwise, fine)
+# (capture, crash, states, unopenable, load fails, load wrong, resume fails, not bitwise, fine)
 OLD_LAYOUT = [
     ("one recorded chunk + its commit", "kill after each write", 63, 0, 4, 1, 1, 0, 57),
     ("one recorded chunk + its commit", "torn write", 62, 0, 5, 1, 1, 0, 55),
@@ -68,13 +68,15 @@ OLD_LAYOUT = [
     ("last chunk + finish()", "one write lost", 71, 1, 4, 41, 1, 0, 24),
 ]
 OLD_SUMMARY = (
-    "In place, a kill after the chunk counter's write (write 50 of 63) loaded as 3 chunks "
-    "with records 264-392 silently zero; writes 51-53 (55 in the last chunk) left "
-    "objects past the superblock's end of allocation (HDF5 `addr overflow ... eoa`), so "
-    "load and resume failed; after write 57 the resume failed (`attribute already "
-    "exists`); torn attribute and header writes corrupted the file (`message not "
-    "aligned`, `can't locate attribute: 'complete'`, unopenable); and losing any one "
-    "write (no fsync) gave silent zeros or NaN in 41 of 62 states.")
+    "In place: a kill after the chunk counter's write (write 50 of 62) loaded as one chunk "
+    "more, its records silently zero (records 264-392; 924-1049 in the last chunk); after "
+    "writes 51-53 (51-55 in the last chunk) objects lay past the superblock's end of "
+    "allocation (HDF5 `addr overflow ... eoa`), load and resume failed; after write 57 the "
+    "resume failed (`attribute already exists`); in the last chunk, a kill in the timing's "
+    "write (58-59) left `message not aligned` and one inside finish() (62-66 of 71) a file "
+    "without its `complete` attribute; torn writes added corrupt attributes and an "
+    "unopenable file; losing any one write (no fsync) gave silent zeros or NaN in 41 of 62 "
+    "states.")
 
 
 # -- the base and the captures ------------------------------------------------------
@@ -145,7 +147,7 @@ def _joined(lines):
     its '<... resumed>' rest."""
     pending = {}
     for line in lines:
-        pid, _, call = line.rstrip("\n").partition(" ")
+        pid, call = line.rstrip("\n").split(None, 1)  # strace pads the pid with spaces
         if call.endswith(" <unfinished ...>"):
             pending[pid] = call[:-len(" <unfinished ...>")]
         elif call.startswith("<... "):
@@ -289,6 +291,7 @@ def describe(op: tuple) -> str:
 
 # -- checking a folder ----------------------------------------------------------------
 def short(err: BaseException) -> str:
+    """An exception as one line of at most 300 characters."""
     return " ".join(f"{type(err).__name__}: {err}".split())[:300]
 
 
@@ -309,8 +312,9 @@ def resume_starts():
 
 
 def check_loaded(part, full, recorded: set) -> None:
-    """A loaded unfinished sweep holds `recorded` chunks and the uninterrupted sweep's
-    records up to them (NaN block sums and zero series after); a finished one equals it."""
+    """A loaded unfinished sweep holds one of the `recorded` chunk counts and the
+    uninterrupted sweep's records up to them (NaN block sums and zero series after); a
+    finished one equals the uninterrupted sweep."""
     if part.complete:
         assert_same_result(full, part)
         return
@@ -332,19 +336,19 @@ def check(out: str, full, before: int, warmup: int) -> tuple:
     start is the commits done the resume began from ("finished" if none was left)."""
     try:
         h5py.File(out, "r").close()
-    except Exception as err:  # noqa: BLE001
+    except Exception as err:  # noqa: BLE001 -- any failure is an outcome
         return "unopenable", short(err), None
     try:
         part = jshear.load(out)
         check_loaded(part, full, {before - warmup, before + 1 - warmup})
     except AssertionError as err:
         return "load wrong", short(err), None
-    except Exception as err:  # noqa: BLE001
+    except Exception as err:  # noqa: BLE001 -- any failure is an outcome
         return "load fails", short(err), None
     with resume_starts() as starts:
         try:
             result = jshear.sweep("meso", out=out, **ARGS)
-        except Exception as err:  # noqa: BLE001
+        except Exception as err:  # noqa: BLE001 -- any failure is an outcome
             return "resume fails", short(err), None
     start = starts[0] if starts else "finished"
     last = before + 1 == warmup + full.chunks_done
@@ -473,7 +477,8 @@ def section(results: list, args, seconds: float) -> list:
     lines += [""] + table(rows)
     lines += ["", "Failing states: " + ("none." if not failures else f"{len(failures)}:")]
     lines += [f"- {f}" for f in failures[:20]]
-    lines += [f"Control (the checker catches a lost commit): {c}." for _, _, c in results if c]
+    lines += [""] + [f"Control (the checker catches a lost commit): {c}."
+                     for _, _, c in results if c]
     lines += ["", "The same replay of the in-place layout it replaced (measured on commit "
               "aa3e6d5 with /tmp/torn_experiment.py, HDF5's own writes via strace; that "
               "layout had no fsync, so a power cut could lose any one write):", ""]

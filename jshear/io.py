@@ -101,6 +101,9 @@ def check_out(path: FilePath | None) -> str | None:
     if os.path.isdir(path):
         raise ValueError(f"out={path!r} is a folder; give a file path such as "
                          f"{os.path.join(path, 'sweep.h5')!r}")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ValueError(f"out={path!r}: the folder {folder!r} is not writable; make it "
+                         f"writable or choose another path")
     return path
 
 
@@ -167,9 +170,16 @@ class SweepStore:
 
     def _start(self):
         """A fresh sweep: no commits, the header written."""
-        shutil.rmtree(self.folder, ignore_errors=True)
-        os.makedirs(self.folder)
+        self._fresh_folder()
         self._write_header()
+
+    def _fresh_folder(self):
+        shutil.rmtree(self.folder, ignore_errors=True)
+        try:
+            os.makedirs(self.folder)
+        except OSError as err:
+            raise commits.write_error(f"making the commit folder {self.folder!r} failed: "
+                                      f"{commits.describe(err)}", err, self.folder) from err
 
     def _reopen(self):
         """Resume from the last committed state; tidy what a stopped process left."""
@@ -185,6 +195,8 @@ class SweepStore:
         if not own:
             self._adopt()
             return
+        if os.path.exists(self.path + commits.TEMP_SUFFIX):  # a header cut short
+            os.remove(self.path + commits.TEMP_SUFFIX)
         os.makedirs(self.folder, exist_ok=True)
         states, commit_files = _listing(self.folder)
         self.latest = max(states) if states else None
@@ -208,8 +220,7 @@ class SweepStore:
         with the file's own attributes replaces it last, so that a process stopped
         before leaves the old file as it was (and the next run adopts it again)."""
         prog = self.program
-        shutil.rmtree(self.folder, ignore_errors=True)
-        os.makedirs(self.folder)
+        self._fresh_folder()
         with h5py.File(self.path, "r") as f:
             new = f.get(NEW_CHECKPOINT)
             saved = new if new is not None and "leaves" in new.attrs else f.get("checkpoint")
@@ -469,21 +480,19 @@ def _layout(prog, frames: dict | None) -> dict:
     P, S, T, B = len(prog.param_values), len(prog.seeds), prog.n_records, prog.n_blocks
     every = slice(None)
     chunk_commit = [prog.n_warmup_chunks + 1 + k for k in range(prog.n_chunks)]
+
+    def by_chunk(span_of, shape):  # span_of(k): chunk k's (first, end) along axis 2
+        return [((every, every, slice(a, b)), c, (P, S, b - a) + shape)
+                for c, (a, b) in zip(chunk_commit, map(span_of, range(prog.n_chunks)))]
     out = {}
     for name in prog.record_names:
         shape, _ = prog.record_specs[name]
-        maps = []
-        for k, c in enumerate(chunk_commit):
-            b0, b1 = prog.chunk_blocks_of(k)
-            maps.append(((every, every, slice(b0, b1)), c, (P, S, b1 - b0) + shape))
-        out[f"blocks/{name}"] = ((P, S, B) + shape, np.dtype("f8"), np.nan, maps)
+        out[f"blocks/{name}"] = ((P, S, B) + shape, np.dtype("f8"), np.nan,
+                                 by_chunk(prog.chunk_blocks_of, shape))
     for name in prog.series_names:
         shape, dtype = prog.record_specs[name]
-        maps = []
-        for k, c in enumerate(chunk_commit):
-            r0, r1 = prog.chunk_records(k)
-            maps.append(((every, every, slice(r0, r1)), c, (P, S, r1 - r0) + shape))
-        out[f"series/{name}"] = ((P, S, T) + shape, np.dtype(dtype), 0, maps)
+        out[f"series/{name}"] = ((P, S, T) + shape, np.dtype(dtype), 0,
+                                 by_chunk(prog.chunk_records, shape))
     if frames:
         frame_commit = [0] + chunk_commit
         F = len(frame_commit)
@@ -532,9 +541,8 @@ def _committed_counts(f: h5py.File) -> dict:
 def _progress(f: h5py.File) -> tuple[dict, dict, int]:
     """(chunk counts, timing, frames done) of a sweep file: a running one's from its
     last committed state."""
-    if COMMITS_ATTR in f.attrs and not bool(f.attrs["complete"]):
-        folder = os.path.join(os.path.dirname(os.path.abspath(f.filename)),
-                              str(f.attrs[COMMITS_ATTR]))
+    folder = _commit_folder(f)
+    if folder is not None:
         states, _ = _listing(folder)
         if not states:
             return {k: 0 for k in COUNTS}, {}, 0
@@ -686,8 +694,30 @@ def load(path: FilePath) -> Result:
     records are NaN in the block sums and zeros in the series past `result.n_recorded`,
     as far as its last committed chunk. Files of format versions 1, 2 and 3 load.
     """
-    with _open_sweep_file(path) as f:
-        return read_result(f)
+    for attempt in range(_LOAD_TRIES):
+        with _open_sweep_file(path) as f:
+            folder = _commit_folder(f)
+            try:
+                result = read_result(f)
+            except (OSError, KeyError):
+                # A running sweep's writer moved on while it was read (its older state
+                # went, or it finished and removed the folder): read it again.
+                if folder is None or attempt == _LOAD_TRIES - 1:
+                    raise
+                continue
+        if folder is None or os.path.isdir(folder) or attempt == _LOAD_TRIES - 1:
+            return result
+    raise AssertionError("unreachable")
+
+
+_LOAD_TRIES = 5
+
+
+def _commit_folder(f: h5py.File) -> str | None:
+    """A running sweep file's commit folder, or None for a finished file."""
+    if COMMITS_ATTR not in f.attrs or bool(f.attrs["complete"]):
+        return None
+    return os.path.join(os.path.dirname(os.path.abspath(f.filename)), str(f.attrs[COMMITS_ATTR]))
 
 
 def as_result(source: Result | FilePath) -> Result:

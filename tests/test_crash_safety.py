@@ -37,7 +37,10 @@ class _Stop(BaseException):
     pass
 
 
-def _before(tmp_path, monkeypatch, method: str, nth: int = 1):
+MESO = ("meso", KW)
+
+
+def _before(tmp_path, monkeypatch, method: str, nth: int = 1, sweep=MESO):
     """The sweep file just before the `nth` call of `SweepStore.<method>` (its files in
     tmp_path/"before"), and that call: (program, args)."""
     real = getattr(jio.SweepStore, method)
@@ -52,7 +55,7 @@ def _before(tmp_path, monkeypatch, method: str, nth: int = 1):
     folder = tmp_path / "before"
     folder.mkdir()
     with pytest.raises(_Stop):
-        jshear.sweep("meso", out=folder / "sweep.h5", **KW)
+        jshear.sweep(sweep[0], out=folder / "sweep.h5", **sweep[1])
     monkeypatch.undo()
     return folder, seen[-1]
 
@@ -89,8 +92,8 @@ def _killed_at(i: int, folder, program, method, args) -> int:
     return status
 
 
-def _kill_everywhere(full, tmp_path, monkeypatch, method, nth, done_before):
-    folder, (program, args) = _before(tmp_path, monkeypatch, method, nth)
+def _kill_everywhere(full, tmp_path, monkeypatch, method, nth, done_before, sweep=MESO):
+    folder, (program, args) = _before(tmp_path, monkeypatch, method, nth, sweep)
     names = _points(folder, tmp_path, program, method, args)
     assert len(names) >= 8 and len(set(names)) == len(names), names
     print(f"{method}: {len(names)} points: {names}")
@@ -106,7 +109,7 @@ def _kill_everywhere(full, tmp_path, monkeypatch, method, nth, done_before):
         assert left.chunks_done in (done_before, done_before + 1), name
         monkeypatch.setattr(jio.SweepStore, "commit_init",
                             lambda self, *a, **k: inits.append(name) or real_init(self, *a, **k))
-        assert_same_result(full, jshear.sweep("meso", out=path, **KW))
+        assert_same_result(full, jshear.sweep(sweep[0], out=path, **sweep[1]))
         monkeypatch.undo()
         assert not os.path.exists(f"{path}.commits"), name
     return names, inits
@@ -139,6 +142,24 @@ def test_sigkill_at_every_point_of_the_final_write(full, tmp_path, monkeypatch):
 def test_sigkill_at_every_point_of_the_first_commits(full, tmp_path, monkeypatch, method,
                                                      nth, done):
     _kill_everywhere(full, tmp_path, monkeypatch, method, nth, done)
+
+
+@FORK_OK
+@pytest.mark.parametrize("method, nth, done", [
+    ("commit_chunk", 2, 1), pytest.param("commit_init", 1, 0, marks=pytest.mark.slow),
+    pytest.param("finish", 1, 3, marks=pytest.mark.slow)])
+def test_sigkill_at_every_point_of_a_dem_commit(dem_small_file, tmp_path, monkeypatch, method,
+                                                nth, done):
+    """The DEM's commits also hold frames (and, the initial one, the packings)."""
+    from conftest import DEM_SMALL
+    kw = dict(DEM_SMALL, vw=[0.1, 1.0], seeds=2, frames=True, packings=dem_small_file,
+              duration=0.6)
+    full = jshear.sweep("dem", **kw)
+    names, inits = _kill_everywhere(full, tmp_path, monkeypatch, method, nth, done, ("dem", kw))
+    assert any("write frames/pos" in n for n in names) or method == "finish"
+    np.testing.assert_array_equal(jshear.load(tmp_path / "kill-0" / "sweep.h5").frames["pos"],
+                                  full.frames["pos"])
+    assert not inits or method == "commit_init"
 
 
 # -- writes that fail ------------------------------------------------------------------
@@ -272,3 +293,12 @@ def test_random_kills(tmp_path):
 @pytest.mark.slow
 def test_twenty_random_kills(tmp_path):
     _random_kills(tmp_path, 20, seed=2)
+
+
+def test_an_unwritable_folder_is_refused_before_anything_runs(tmp_path, monkeypatch):
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **k: False if os.fspath(p) == os.fspath(
+        tmp_path) else real(p, mode, **k))
+    with pytest.raises(ValueError, match=r"the folder .* is not writable"):
+        jshear.sweep("meso", out=tmp_path / "x.h5", **KW)
+    assert not os.listdir(tmp_path)
