@@ -19,10 +19,12 @@ outside `if __name__ == "__main__":` is told so.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import multiprocessing
 import os
 import shutil
 import signal
+import sys
 import tempfile
 import threading
 import time
@@ -77,16 +79,18 @@ def _report(text: str) -> None:
             f.write(text)
 
 
-def _reports(folder: str) -> list[str]:
+def _reports(folder: str) -> tuple[list[str], bool]:
+    """The start-up errors the workers reported, and whether any worker started."""
     try:
         names = sorted(os.listdir(folder))
     except OSError:
-        return []
+        return [], False
     texts = []
     for name in names:
-        with open(os.path.join(folder, name)) as f:
-            texts.append(f.read().strip())
-    return texts
+        if name.startswith("worker-"):
+            with open(os.path.join(folder, name)) as f:
+                texts.append(f.read().strip())
+    return texts, any(name.startswith("started-") for name in names)
 
 
 def _worker_init(cache_dir: str | None = None):
@@ -102,6 +106,9 @@ def _worker_init(cache_dir: str | None = None):
         jdevices.use_cpu_devices(1)  # one core, one CPU device (whatever JSHEAR_CPU_DEVICES says)
         if cache_dir:  # the driver's persistent compilation cache, where it has one
             compilation.enable_compilation_cache(cache_dir)
+        folder = os.environ.get(REPORTS_ENV)
+        if folder and os.path.isdir(folder):
+            open(os.path.join(folder, f"started-{os.getpid()}"), "w").close()
     except BaseException:
         _report(traceback.format_exc())
         raise
@@ -194,16 +201,22 @@ def _run(model: str, kwargs: dict, *, out, workers, executor, progress, overwrit
     env_before = os.environ.get(REPORTS_ENV)
     os.environ[REPORTS_ENV] = reports  # the workers inherit it
     pool = executor or _process_pool(n_parts)
+    output = _Output(os.path.join(shard_dir, "workers.log")) if own else None
+
+    def submit(p):
+        with output.capture() if output is not None else contextlib.nullcontext():
+            return pool.submit(run_part, model, kwargs, p, shard[p], prog_file[p])
     t0 = time.perf_counter()
     try:
-        pending = {p: pool.submit(run_part, model, kwargs, p, shard[p], prog_file[p])
-                   for p in parts}
+        pending = {p: submit(p) for p in parts}
         tries = {p: 0 for p in parts}
         while pending:
             done, _ = cf.wait(list(pending.values()), timeout=POLL_S,
                               return_when=cf.FIRST_COMPLETED)
             bar.n = sum(_done(prog_file[p]) for p in parts)
             bar.refresh()
+            if output is not None:
+                output.forward()
             if signals.signum is not None and not os.path.exists(stop_file):
                 with open(stop_file, "w") as f:  # each worker stops after its chunk
                     f.write(f"stopped by {signals.signum}\n")
@@ -215,25 +228,30 @@ def _run(model: str, kwargs: dict, *, out, workers, executor, progress, overwrit
                 err = fut.exception()
                 if err is None or signals.signum is not None:
                     continue  # finished, or stopped as asked
-                started = _reports(reports)
-                if started and isinstance(err, cf.process.BrokenProcessPool):
-                    raise RuntimeError(f"a worker failed while it started (retrying would "
-                                       f"fail the same way):\n{started[0]}") from err
+                if isinstance(err, cf.process.BrokenProcessPool):
+                    failed, started = _reports(reports)
+                    if failed or not started:  # retrying would fail the same way
+                        why = failed[0] if failed else (
+                            "no worker got as far as jshear's start-up; their output:\n"
+                            + (output.tail() if output is not None else "(not caught)"))
+                        raise RuntimeError(f"a worker failed while it started: {why}") from err
                 if isinstance(err, (ValueError, SimulationError)):
                     raise err  # deterministic: a retry would fail the same way
                 tries[p] += 1
                 if tries[p] > retries:
                     seeds = joptions.part_seeds(full.seeds, joptions.parse_part(p, len(full.seeds)))
+                    last = "" if output is None else output.tail()
                     raise RuntimeError(
                         f"part {p} (seeds {list(seeds)}, every {full.param_name}) failed "
                         f"{tries[p]} times ({type(err).__name__}: {err}); its shard "
-                        f"{shard[p]!r} keeps what it finished: the same call resumes it") from err
+                        f"{shard[p]!r} keeps what it finished: the same call resumes it"
+                        + (f". The workers' last output:\n{last}" if last else "")) from err
                 if own and isinstance(err, cf.process.BrokenProcessPool):
                     pool.shutdown(wait=False, cancel_futures=True)
                     pool = _process_pool(n_parts)
                     for q in list(pending):  # the broken pool lost them too
-                        pending[q] = pool.submit(run_part, model, kwargs, q, shard[q], prog_file[q])
-                pending[p] = pool.submit(run_part, model, kwargs, p, shard[p], prog_file[p])
+                        pending[q] = submit(q)
+                pending[p] = submit(p)
         if signals.signum is not None:
             done = sum(_done(prog_file[p]) for p in parts)
             raise signals.stopped(
@@ -251,12 +269,58 @@ def _run(model: str, kwargs: dict, *, out, workers, executor, progress, overwrit
             os.environ[REPORTS_ENV] = env_before
         if own:
             pool.shutdown(wait=True, cancel_futures=True)
+        if output is not None:
+            output.forward()
         shutil.rmtree(reports, ignore_errors=True)
     shutil.rmtree(shard_dir, ignore_errors=True)
     result = jio.load(out)
     if temp is not None:
         shutil.rmtree(temp, ignore_errors=True)
     return result
+
+
+class _Output:
+    """The stderr of the pool's workers, caught in a file as they start (`capture`
+    around the submits that spawn them) and passed on to this process's stderr
+    (`forward`, e.g. into a notebook, where a worker's own stderr shows nowhere);
+    `tail()` its last lines, for an error that says why workers died."""
+
+    def __init__(self, path: str):
+        # (a stopped call's output, already shown, stays in the file above the offset)
+        self.path = path
+        self.offset = os.path.getsize(path) if os.path.exists(path) else 0
+
+    @contextlib.contextmanager
+    def capture(self):
+        sys.stderr.flush()
+        saved = os.dup(2)
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        os.dup2(fd, 2)
+        os.close(fd)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+    def forward(self):
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self.offset)
+                new = f.read()
+        except OSError:
+            return
+        if new:
+            self.offset += len(new)
+            sys.stderr.write(new.decode(errors="replace"))
+            sys.stderr.flush()
+
+    def tail(self, lines: int = 25) -> str:
+        try:
+            with open(self.path, errors="replace") as f:
+                return "".join(f.readlines()[-lines:]).rstrip()
+        except OSError:
+            return ""
 
 
 def _process_pool(n: int) -> cf.ProcessPoolExecutor:

@@ -143,10 +143,11 @@ def test_sigterm_to_the_driver_stops_its_workers(tmp_path):
     sweep as one process would."""
     psutil = pytest.importorskip("psutil")
     out = tmp_path / "term.h5"
+    kw = dict(LONG, L=64, steps=600_000)  # ~0.1 s a chunk: the stop lands mid-sweep
     cmd = [sys.executable, "-m", "jshear", "sweep", "meso", "--out", str(out), "--workers",
-           "2", "--no-progress", "--delta", *map(str, LONG["delta"]), "--seeds",
-           str(LONG["seeds"]), "--L", str(LONG["L"]), "--steps", str(LONG["steps"]),
-           "--burn-in", str(LONG["burn_in"]), "--n-blocks", str(LONG["n_blocks"])]
+           "2", "--no-progress", "--delta", *map(str, kw["delta"]), "--seeds",
+           str(kw["seeds"]), "--L", str(kw["L"]), "--steps", str(kw["steps"]),
+           "--burn-in", str(kw["burn_in"]), "--n-blocks", str(kw["n_blocks"])]
     driver = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     shards = str(out) + ".parts"
     _both_parts_started(shards)
@@ -161,9 +162,9 @@ def test_sigterm_to_the_driver_stops_its_workers(tmp_path):
     stopped = [jshear.load(os.path.join(shards, f)) for f in sorted(os.listdir(shards))
                if f.endswith(".h5")]
     assert len(stopped) == 2 and all(r.chunks_done > 0 for r in stopped)
-    assert any(r.chunks_done < LONG["n_blocks"] for r in stopped)  # stopped before the end
-    res = jshear.sweep("meso", workers=2, out=out, **LONG)
-    assert_same_result(res, jshear.sweep("meso", **LONG))
+    assert any(r.chunks_done < kw["n_blocks"] for r in stopped)  # stopped before the end
+    res = jshear.sweep("meso", workers=2, out=out, **kw)
+    assert_same_result(res, jshear.sweep("meso", **kw))
 
 
 def test_a_script_without_the_main_guard_is_told_to_add_it(tmp_path):
@@ -176,3 +177,22 @@ def test_a_script_without_the_main_guard_is_told_to_add_it(tmp_path):
     assert "a worker failed while it started" in run.stderr
     assert 'if __name__ == "__main__":' in run.stderr
     assert "BrokenProcessPool" not in run.stderr.splitlines()[-1]
+
+
+def test_a_worker_that_fails_to_start_shows_its_own_error(tmp_path):
+    """A script that fails in the workers only (here on purpose, as an import missing
+    from their environment would): the pool breaks before any worker started, and the
+    error says so with the workers' own traceback, not just the pool's message."""
+    script = tmp_path / "fails_in_workers.py"
+    script.write_text(
+        "import os\nimport jshear\n"
+        "if os.environ.get('JSHEAR_WORKER_REPORTS'):  # set only for the workers\n"
+        "    raise ImportError('no module named lab_tools (in the worker)')\n"
+        "if __name__ == '__main__':\n"
+        f"    jshear.sweep('meso', workers=2, out={str(tmp_path / 'x.h5')!r}, **{MESO!r})\n")
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode != 0
+    last = run.stderr[run.stderr.rindex("RuntimeError: a worker failed while it started"):]
+    assert "no worker got as far as jshear's start-up; their output" in last
+    assert "ImportError: no module named lab_tools (in the worker)" in last
