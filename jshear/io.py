@@ -1,7 +1,7 @@
 """The sweep file: its HDF5 layout, written as the sweep goes, read back by `load`.
 
 Everything that reads or writes the layout is in this module. Layout of a sweep file
-(arrays indexed [parameter, seed, ...]):
+(arrays indexed [parameter, seed, ...])::
 
     /                      attrs: format, format_version, jshear_version, model,
                            param_name, identity (JSON of everything that defines the

@@ -203,9 +203,17 @@ class MesoParams:
     """Parameters of the mesoscopic model (validated on construction).
 
     Attributes:
-      L: lattice size (>= 3). steps: total steps per lattice, burn-in included.
+      L: lattice size (>= 3 sites).
+      steps: total steps per lattice, burn-in included.
       burn_in: steps dropped before recording (0 <= burn_in < steps).
-      r, boundary, measure, merge_gap, dtype, rng: see `lattice_model`.
+      r: sites refreshed on each side of a failed site (see `lattice_model`).
+      boundary: the lattice ends, "open" or "periodic" (see `lattice_model`).
+      measure: the recorded stress: "mean" (onset + Delta/2), "onset" or "peak" (see
+        `lattice_model`).
+      merge_gap: failed sites separated by at most this many intact sites count as one
+        band (see `lattice_model`).
+      dtype: "float32" (default) or "float64".
+      rng: the generator of the fresh numbers (see `lattice_model`).
     """
 
     L: int = param(80, "lattice size (sites)")

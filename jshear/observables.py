@@ -100,7 +100,7 @@ def profile_sums(z, vx, z_lo, z_hi, n_bins: int):
 
 
 def local_strain_rate(profile, span_bins: int):
-    """|v(z + span) - v(z)| / span over the sliding z-intervals of a binned profile, in
+    """`|v(z + span) - v(z)|` / span over the sliding z-intervals of a binned profile, in
     units of 1 / bin (divide by the bin width for physical units)."""
     return jnp.abs(profile[span_bins:] - profile[:-span_bins]) / span_bins
 
@@ -137,7 +137,7 @@ def shear_band_count(profile, span_bins: int, cap: float = 3.0):
 
 def band_margin(profile, span_bins: int):
     """Rounding margin of the shear-band threshold: differences of velocities of size
-    |v| carry rounding of order eps |v|, so rates within 64 eps max|v| / span of gamma_t
+    `|v|` carry rounding of order eps `|v|`, so rates within 64 eps `max|v|` / span of gamma_t
     don't count (a linear profile then counts 0 in float32 too)."""
     eps = jnp.finfo(jnp.asarray(profile).dtype).eps
     return 64 * eps * jnp.max(jnp.abs(profile)) / span_bins

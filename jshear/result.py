@@ -18,25 +18,29 @@ class Result:
 
     Attributes:
       model: the model's name in `jshear.models` ("meso", "dem").
-      param_name: the sweep axis ("delta", "vw"); `param_values` its `[P]` values, also
-        reachable as `result.<param_name>` (e.g. `result.delta`).
+      param_name: the sweep axis ("delta", "vw").
+      param_values: `[P]` values of the sweep axis, also reachable as
+        `result.<param_name>` (e.g. `result.delta`).
       seeds: `[S]` seed numbers.
       params: dict of every parameter of the sweep.
       data: dict name -> array: full series `[P, S, T, ...]` for the names stored as
         series, "time" `[T]` (model time at the end of each record interval), and, where
         the observables include it, "avalanche_sizes": a list of `P` arrays of sizes
         (time units) pooled over seeds (level: each member's mean stress).
-      blocks: dict name -> `[P, S, B, ...]` block sums; `block_count` `[B]`,
-        `block_start` `[B]` (time at each block's start).
+      blocks: dict name -> `[P, S, B, ...]` block sums over the records of each time
+        block.
+      block_count: `[B]` records in each block (0 for a block not yet run).
+      block_start: `[B]` model time at each block's start.
       timing: dict of wall seconds by phase ("compile_s", "<phase>_s", "io_s",
         "total_s") and the work done ("<phase>_<unit>").
-      complete: False for a sweep stopped early (see `max_chunks`).
+      complete: False for a sweep stopped early (see `max_chunks`), or still running.
+      chunks_done: recorded chunks committed.
+      time_per_record: model time of one record interval.
+      n_recorded: records `[T]` written so far (all of them in a complete result).
       frames: dict of snapshots (DEM with frames=True): "time" `[F]` and `[P, S, F, ...]`
         arrays "pos" (bulk then wall grains), "radius", "vel", "omega" (bulk grains).
       warmup_time: model time run before the records (a burn-in), not recorded.
       phases: names of the (init, warm-up, run) phases of `timing`.
-      chunks_done: recorded chunks finished. n_recorded: records `[T]` written so far
-        (all of them in a complete result). time_per_record: model time of one record.
     """
 
     model: str

@@ -9,6 +9,7 @@ external load -pressure * lx. Contacts (grain-grain and grain-wall grain) follow
 LAMMPS's nve/sphere (discs: I = m r^2 / 2).
 
 One module per concept:
+
 * `config`: `DemParams` (the parameters, validated in one place) and the static
   `SystemConfig`, `SceneConfig`, `ProfileConfig` derived from them;
 * `state`: `DemState` (one system) and `DemCarry` (state and contacts of a batch);

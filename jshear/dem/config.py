@@ -172,34 +172,43 @@ class DemParams:
     (rounded to whole steps).
 
     Attributes:
-      n_grains: bulk grains. lx: periodic length (>= 3 cutoffs).
-      duration: shear time recorded. sample_every: record interval (rounded to whole
-        steps); records are averages over the interval, as LAMMPS fix ave/time.
-      polydispersity: diameters uniform in [1 - p, 1 + p]. wall_grain_diameter: 1.4.
+      n_grains: bulk grains.
+      lx: periodic length (>= 3 cutoffs).
+      duration: shear time recorded.
+      sample_every: record interval (rounded to whole steps); records are averages over
+        the interval, as LAMMPS fix ave/time.
+      polydispersity: diameters uniform in [1 - p, 1 + p].
+      wall_grain_diameter: diameter of the wall grains (1.4).
       wall_spacing: mean x spacing of a wall's grains (d, default 1.05): each wall has
         round(lx / wall_spacing) grains at random x, spacings uniform in [2/3, 4/3] of
         it, rescaled to fill lx. The walls' roughness: at most
         3/4 (wall_grain_diameter + 1 - polydispersity), so that no bulk grain fits
         through a gap.
-      pressure: confining stress P on the top wall. density: rho (mass per area).
-      mu, kn: friction and normal stiffness. restitution: e_n of a mean pair (gamma_n is
-        set so that a head-on collision of two mean grains has exactly this restitution
-        with limit_damping; `jshear.contact.collision`).
-      kt_ratio: k_t / k_n (2/7). gamma_t_ratio: gamma_t / gamma_n (LAMMPS's 0.5).
+      pressure: confining stress P on the top wall.
+      density: rho (mass per area).
+      mu: the Coulomb friction coefficient.
+      kn: the normal stiffness.
+      restitution: e_n of a mean pair (gamma_n is set so that a head-on collision of two
+        mean grains has exactly this restitution with limit_damping;
+        `jshear.contact.collision`).
+      kt_ratio: k_t / k_n (2/7).
+      gamma_t_ratio: gamma_t / gamma_n (LAMMPS's 0.5).
       limit_damping: no attractive normal force (as LAMMPS `limit_damping`).
       wall_mass: mass of the top wall; None: the mass of its grains (rho pi r_w^2 each).
       dt: time step; None: t_c / 50 (t_c the collision time of a mean pair). Must be
         <= t_c / 5.
-      skin: neighbour-list skin. max_neighbors: contact-candidate slots per grain
-        (pairs closer than r_i + r_j + skin; a sheared dense packing has 5-6, at most
-        7 or 8), grown by 1.5x on overflow.
+      skin: neighbour-list skin.
+      max_neighbors: contact-candidate slots per grain (pairs closer than
+        r_i + r_j + skin; a sheared dense packing has 5-6, at most 7 or 8), grown by
+        1.5x on overflow.
       dtype: "float64" (default) or "float32".
       profile_bin: nominal z bin width of the velocity profile (d). The bins divide the
         space between the walls' inner surfaces (wall-grain centre lines +- r_wall) into
         n_bins = round(estimated height / profile_bin) equal parts and follow the top
         wall; `Result.profile_z()` gives their centres from the measured gap.
       band_span: the z distance (d) of the velocity difference that defines the local
-        strain rate (5 d in the paper); band_cap: gamma_m is limited to band_cap gamma_a.
+        strain rate (5 d in the paper).
+      band_cap: gamma_m is limited to band_cap gamma_a.
       plastic_drop: a record window has a plastic event when its wall stress falls by
         more than this (sigma_xz / P): the mean over the window's second half is below
         the mean over its first half by more than plastic_drop (half-window means, so
@@ -207,11 +216,12 @@ class DemParams:
         n_sb. 0 (default): any fall; a large negative value (e.g. -1e30): every window.
       frames: save a frame of every member (grain positions, radii, velocities, spins;
         wall grains after the bulk) at the start of shear and after every chunk.
-      packing_start: packing fraction of the deposition. prep_drag: viscous drag (1/time)
-        during preparation only (measured for 200 grains: 1.0 took 163 time units to
-        prepare, 0.3 57, 0.1 39, 0.03 49). relax_ekin: kinetic energy per grain (P d^2)
-        under which a packing counts as relaxed. relax_time_max: give up relaxing after
-        this time (a warning names the members).
+      packing_start: packing fraction of the deposition.
+      prep_drag: viscous drag (1/time) during preparation only (measured for 200 grains:
+        1.0 took 163 time units to prepare, 0.3 57, 0.1 39, 0.03 49).
+      relax_ekin: kinetic energy per grain (P d^2) under which a packing counts as
+        relaxed.
+      relax_time_max: give up relaxing after this time (a warning names the members).
       walls: "pressure" (the top wall is a rigid body under the load, the paper's
         scene) or "fixed" (volume-controlled shear: after the preparation at the
         pressure, the top wall keeps its height; normal_stress is then measured).

@@ -29,8 +29,17 @@ def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None
     call and `run_fn` run in jax's 64-bit mode within the call (`jshear._x64`).
 
     Args:
-      pos, vel: `[n, 2]`; radius: `[n]`; omega: `[n]` (default 0).
-      law: ContactLaw. dt: time step. box: (lx, lz) of the periodic box.
+      pos: `[n, 2]` positions.
+      vel: `[n, 2]` velocities.
+      radius: `[n]` radii.
+      law: the contact law (`jshear.contact.ContactLaw`).
+      dt: the time step.
+      box: `(lx, lz)` of the periodic box.
+      omega: `[n]` spins (default 0).
+      density: mass per area of the discs (m = density pi r^2).
+      max_neighbors: contact partners a grain may have (rows of the neighbour list).
+      skin: the neighbour list's skin (d).
+      dtype: "float64" or "float32".
       friction: carry history and rotation (None: where law.mu > 0; see SystemConfig).
       contact_kernel: "auto", "compiled" or "jax" (`DemParams.contact_kernel`).
 
