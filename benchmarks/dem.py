@@ -98,7 +98,7 @@ def prepare(n_grains, lx, dtype, contact_kernel="auto", skin=None):
 # The paths a worker can time: the pure-JAX step; the compiled kernel as a sweep runs it
 # (the contact step, the rebuild and the steps between rebuilds compiled); the kernel with
 # XLA's steps around it ($JSHEAR_NATIVE_STEPS=0 while it is traced); and with the JAX
-# rebuild as well (also $JSHEAR_NATIVE_REBUILD=0: the step before issue 27).
+# rebuild as well (also $JSHEAR_NATIVE_REBUILD=0).
 # "<path>@<skin>" runs a path with another neighbour-list skin.
 PATH_KERNEL = {"jax": ("jax", {}),
                "compiled": ("compiled", {}),
@@ -270,7 +270,7 @@ def main():
     ap.add_argument("--cores", default="1,2", help="comma-separated: 1, 2 or both")
     ap.add_argument("--section", default="dem", help="RESULTS.md section to write")
     ap.add_argument("--goal", action="store_true",
-                    help="issue 27's four cases only (section dem-goal): float64, one core, "
+                    help="the four cases against LAMMPS only (section dem-goal): float64, one core, "
                          "8 members at 800 grains and 2 at 3200, v_w = 1 and 10")
     ap.add_argument("--skins", default=None,
                     help="comma-separated skins: the default skin's choice (section "
@@ -364,13 +364,13 @@ def main():
     publish(args.section, lines)
 
 
-GOAL_CASES = [(800, 20.0, 8), (3200, 40.0, 2)]  # (grains, lx, members): issue 27's
+GOAL_CASES = [(800, 20.0, 8), (3200, 40.0, 2)]  # (grains, lx, members)
 GOAL_PATHS = ("compiled", "compiled-xla-steps", "compiled-jax-rebuild")
 GOAL_LAMMPS_SKINS = (0.2, 0.3, 0.5)
 
 
 def goal(steps):
-    """Issue 27's four cases against LAMMPS: float64, one core, each row one process
+    """The four cases against LAMMPS (800 and 3200 grains, v_w = 1 and 10): float64, one core, each row one process
     timing in rounds the kernel as the sweep runs it, two earlier states of the CPU path
     (GOAL_PATHS) and LAMMPS at each of GOAL_LAMMPS_SKINS, all at the same v_w on the same
     packing with the top wall at fixed height; members one at a time (group 1) and all

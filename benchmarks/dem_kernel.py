@@ -169,7 +169,7 @@ def main():
                                          dtype, str(members)], env=env))
                 print(results[-1], flush=True)
     # Between its markers, in place of the last run's (the section "The compiled contact
-    # kernel (issue 12)" of RESULTS.md holds them).
+    # kernel" of CHANGELOG.md's performance notes holds them).
     publish(SECTION, section(results, machine(), load_before, os.getloadavg()[0],
                              os.cpu_count()))
 

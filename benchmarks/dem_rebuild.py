@@ -1,4 +1,4 @@
-"""Where a DEM step's time goes at v_w = 1 and 10 (issue 27's profile), and what the
+"""Where a DEM step's time goes at v_w = 1 and 10, and what the
 compiled rebuild (`jshear.dem.native_rebuild`, csrc/dem_rebuild.cc) saves: `benchmarks/dem.py`'s sheared
 packings (800 and 3200 grains), one member, float64, one core (`taskset`, one-thread
 XLA), the cases interleaved (each round times every case once), best of REPEATS rounds;
@@ -7,7 +7,7 @@ process CPU time and wall time.
   * a rebuild alone, K in a scan, the positions nudged after each by a value XLA can't
     prove zero: without it XLA hoists the jax-md update (which reads only the positions)
     out of the loop, and a "rebuild" costs a tenth of one (benchmarks/dem_kernel.py's
-    "rebuild (every step)" of issue 12, ~150 us on a quiet machine, was that hoisted one);
+    "rebuild (every step)", ~150 us on a quiet machine, was that hoisted one);
   * the JAX rebuild's parts: jax-md's update alone, and the rest (rows, pair list,
     history);
   * a rebuild inside a `lax.cond` in the scan (as in `batched_steps`);

@@ -1,4 +1,4 @@
-"""The same prepared packings sheared in jshear and in LAMMPS (`jshear.lammps`, issue 15):
+"""The same prepared packings sheared in jshear and in LAMMPS (`jshear.lammps`):
 the largest position difference of any grain over the first time units (from the same
 start, every 0.16 time units), the first-window kinetic energies, and the means with
 errors of a longer run of several packings. Writes the "LAMMPS bridge" section of

@@ -183,7 +183,7 @@ def main():
         f"| plain numpy of the tests (tests/reference/meso_numpy.py) | {n_test:.3g} | "
         f"{n_test / n:.2f} |",
         "",
-        "Goal (issue 16): the compiled run phase >= 3x the lean numpy, the whole sweep call "
+        "Goal: the compiled run phase >= 3x the lean numpy, the whole sweep call "
         "(second call) >= 2x: "
         + ("**met**." if j >= 3 * n and s_call2 >= 2 * n
            else f"**not met** ({j / n:.2f}x and {s_call2 / n:.2f}x)."),

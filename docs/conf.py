@@ -31,6 +31,7 @@ nb_execution_mode = "off"  # the notebooks are shown as stored, not run at build
 nb_output_stderr = "remove"  # progress bars (tqdm) and warnings of the runs
 html_theme = "furo"
 html_title = f"jshear {release}"
+default_role = "py:obj"  # `name` in a docstring: a link where it resolves, code otherwise
 autodoc_member_order = "bysource"
 autodoc_typehints = "description"
 autodoc_default_options = {"members": True, "undoc-members": False}

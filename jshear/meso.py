@@ -1,4 +1,4 @@
-"""The mesoscopic 1D lattice model of shear bands (paper section 3, SPEC "Mesoscopic model").
+"""The mesoscopic 1D lattice model of shear bands (the source study's section 3).
 
 A lattice of `size` sites along z; site i holds an effective friction coefficient mu_i,
 initially uniform in [0, 1). One step is one shear-band time tau0:

@@ -1,4 +1,4 @@
-"""Observables shared by the DEM and the mesoscopic model (SPEC "DEM observables").
+"""Observables shared by the DEM and the mesoscopic model (the source study's measures).
 
 Two kinds of function live here:
 

@@ -1,4 +1,4 @@
-"""Figures of the paper from a Result or a sweep file (matplotlib).
+"""Figures of the source study from a Result or a sweep file (matplotlib).
 
 Each panel function takes a `Result` (or a path to a sweep file) and an optional
 matplotlib Axes, draws one panel, and returns the Axes; the figure functions

@@ -1,4 +1,4 @@
-"""The paper-scale study's runs (issue 13): DEM sweeps at the paper's cell (lx = 40,
+"""The paper-scale study's runs: DEM sweeps at the paper's cell (lx = 40,
 3200 grains) and at lx = 20 (800 grains), a wall-roughness series, and the mesoscopic
 model, each a resumable `jshear.sweep` into `studies/data/` (not in git).
 

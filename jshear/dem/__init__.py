@@ -1,4 +1,4 @@
-"""2D DEM plane shear between rough walls (paper section 2, SPEC "DEM scene").
+"""2D DEM plane shear between rough walls (the scene of the source study's section 2).
 
 Bulk discs (diameters uniform in [1 - p, 1 + p], p = `polydispersity`) between two rough
 walls made of one row of glued grains of diameter `wall_grain_diameter` at random x,

@@ -1,5 +1,5 @@
 """The LAMMPS side of the comparison: a prepared packing as a LAMMPS data file and input
-script that reproduce jshear's shear scene (paper section 2.1, SPEC "DEM scene"), run
+script that reproduce jshear's shear scene (the source study's section 2.1), run
 through LAMMPS's Python module (the optional extra `lammps`:
 ``pip install 'jshear[lammps]'``), and LAMMPS's time series read back as a
 `jshear.Result` with jshear's record names (stress, stress_top, stress_bottom,
@@ -19,7 +19,7 @@ The scene in LAMMPS, and why:
   attractive end of the contact cut (limit_damping). The textbook formula
   gamma_n = -2 ln(e) omega_0 / sqrt(pi^2 + ln(e)^2) ignores the cut and gives a smaller
   gamma_n (68.8 instead of 81.5 at e = 0.5, k_n = 1e4), i.e. a higher real restitution
-  (issue 15 measured ~7 % more E_kin in steady shear with it). The script writes
+  (~7 % more E_kin in steady shear with it, measured). The script writes
   jshear's value.
 * The wall-contact effective mass. jshear takes m_eff = m_i for a grain-wall contact:
   the walls are driven at +-v_w whatever the grains do, so in x they are infinitely
@@ -30,7 +30,7 @@ The scene in LAMMPS, and why:
   diameter. This is the convention the paper's scene needs (walls "move with constant
   velocities", held together by the confining stress): the grain-wall damping must not
   depend on the mass LAMMPS happens to give a wall grain (4/3 pi r^3 rho = 1.44 from a
-  data file's density, which is what the hand-made bridge of issue 15 used). LAMMPS's
+  data file's density, which a hand-made bridge would use). LAMMPS's
   granular pair styles take m_eff = m_i exactly where j is in the group of `fix freeze`
   (only one such fix is allowed), and m_i m_j / (m_i + m_j) otherwise, with m_j the
   *rigid body's* mass where j belongs to a `fix rigid` body. So:
