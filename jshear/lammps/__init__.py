@@ -7,6 +7,7 @@ through LAMMPS's Python module (the optional extra `lammps`:
 with jshear's record names, so that `.mean`, `.sem` and the plots work on both.
 
 One module per job:
+
 * `packing`: `Packing` and `read_packing` (a prepared packing from a sweep file), what
   both sides start from;
 * `scene`: the LAMMPS side: `open_lammps`, the scene's files (`write_data`,
