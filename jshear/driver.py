@@ -129,7 +129,7 @@ def _committed(program: Program, store) -> str:
 
 
 def _resume_hint(store) -> str:
-    if store._temp is not None:
+    if store.in_memory:
         return "nothing is kept with out=None: give out=<file> to make a sweep resumable"
     return (f"{store.path!r} keeps them: run the same call again (the same jshear.sweep "
             f"arguments, or the same command line) to resume")
@@ -223,7 +223,8 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype, on_chunk, de
             raise signals.stopped(f"the sweep has {_committed(program, store)} committed; "
                                   f"{_resume_hint(store)}")
 
-    if store.state is None:
+    saved = store.state  # read once: the file it comes from is read whole
+    if saved is None:
         with compilation.Stopwatch(timing, init_phase), jdevices.running_on(chunks.devices):
             carry = jax.block_until_ready(program.init_fn(keys, params, timing))
         _check_status(program, carry, "after initialisation")
@@ -237,7 +238,7 @@ def _drive(program: Program, store, *, progress, max_chunks, dtype, on_chunk, de
                               packings)
     else:
         with compilation.Stopwatch(timing, "load"), jdevices.running_on(chunks.devices):
-            carry = program.load_fn(store.state, keys, params)
+            carry = program.load_fn(saved, keys, params)
 
     total = program.n_warmup_chunks + program.n_chunks
     done = store.warmup_chunks_done + store.chunks_done

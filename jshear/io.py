@@ -161,6 +161,11 @@ class SweepStore:
         store._start()
         return store
 
+    @property
+    def in_memory(self) -> bool:
+        """Whether the store is a temporary one (out=None), gone when closed."""
+        return self._temp is not None
+
     def __enter__(self):
         return self
 
@@ -199,7 +204,9 @@ class SweepStore:
             os.remove(self.path + commits.TEMP_SUFFIX)
         os.makedirs(self.folder, exist_ok=True)
         states, commit_files = _listing(self.folder)
-        self.latest = max(states) if states else None
+        last = _last_state(self.folder, states)
+        if last is not None:
+            self.latest, self.counts, self.timing = last
         for name in os.listdir(self.folder):
             if name.endswith(commits.TEMP_SUFFIX):
                 os.remove(os.path.join(self.folder, name))
@@ -209,10 +216,6 @@ class SweepStore:
         for c in commit_files:
             if self.latest is None or c > self.latest:
                 os.remove(self._commit_path(c))
-        if self.latest is not None:
-            with h5py.File(self._state_path(self.latest), "r") as s:
-                self.counts = {k: int(s.attrs[k]) for k in COUNTS}
-                self.timing = json.loads(str(s.attrs["timing"]))
 
     def _adopt(self):
         """Go on with an unfinished file of format 1 or 2, which was written in place:
@@ -234,20 +237,20 @@ class SweepStore:
             if "packings" in f:
                 packings = (read_leaves(f["packings"]), json.loads(str(f["packings"].attrs["meta"])))
             counts = _committed_counts(f)
-            W = prog.n_warmup_chunks
-            records_of = {0: {}} if frames else {}
+            M = len(prog.param_values) * len(prog.seeds)
+
+            def frame(i):  # frame i as the driver hands it over ({name: [M, ...]})
+                if not frames:
+                    return {}
+                return self._frame(i, {n: f[f"frames/{n}"][:, :, i].reshape(
+                    (M,) + tuple(shape)) for n, (shape, _) in frames.items()})
+            records_of = {0: frame(0)} if frames else {}
             for k in range(counts["chunks_done"]):
                 (b0, b1), (r0, r1) = prog.chunk_blocks_of(k), prog.chunk_records(k)
-                records = {f"blocks/{n}": f[f"blocks/{n}"][:, :, b0:b1] for n in prog.record_names}
-                records.update({f"series/{n}": f[f"series/{n}"][:, :, r0:r1]
-                                for n in prog.series_names})
-                records_of[W + 1 + k] = records
-            for c in list(records_of):
-                if frames:
-                    i = 0 if c == 0 else c - W
-                    records_of[c].update({f"frames/{n}": f[f"frames/{n}"][:, :, i:i + 1]
-                                          for n in frames})
-                    records_of[c]["frames/time"] = f["frames/time"][i:i + 1]
+                records_of[_chunk_commit(prog, k)] = {
+                    **_chunk_records({n: f[f"blocks/{n}"][:, :, b0:b1] for n in prog.record_names},
+                                     {n: f[f"series/{n}"][:, :, r0:r1] for n in prog.series_names}),
+                    **frame(k + 1)}
             self.timing = {k: _py(v) for k, v in f["timing"].attrs.items()}
         for c, records in records_of.items():
             self._write_commit(c, records)
@@ -273,10 +276,10 @@ class SweepStore:
             return read_leaves(s["checkpoint"])
 
     def _state_path(self, c: int) -> str:
-        return os.path.join(self.folder, f"state-{c:06d}.h5")
+        return os.path.join(self.folder, _state_name(c))
 
     def _commit_path(self, c: int) -> str:
-        return os.path.join(self.folder, f"commit-{c:06d}.h5")
+        return os.path.join(self.folder, _commit_name(c))
 
     # -- commits ---------------------------------------------------------------------
     def _write_header(self, frames: dict | None = None, packings=None, attrs=None):
@@ -299,7 +302,7 @@ class SweepStore:
                 layout = h5py.VirtualLayout(shape=shape, dtype=dtype)
                 for region, c, source_shape in maps:
                     layout[region] = h5py.VirtualSource(
-                        f"{os.path.basename(self.folder)}/commit-{c:06d}.h5", name,
+                        f"{os.path.basename(self.folder)}/{_commit_name(c)}", name,
                         shape=source_shape, dtype=dtype)
                 commits.point(f"{os.path.basename(self.path)}: write {name}")
                 group, _, leaf = name.rpartition("/")
@@ -334,7 +337,7 @@ class SweepStore:
 
         def fill(f):
             _write_leaves(f.create_group("checkpoint"), state)
-            commits.point(f"state-{c:06d}.h5: write attributes")
+            commits.point(f"{_state_name(c)}: write attributes")
             f.attrs.update(counts)
             f.attrs["timing"] = json.dumps(self.timing, sort_keys=True)
         commits.write_file(self._state_path(c), fill, durable=self.durable,
@@ -362,9 +365,8 @@ class SweepStore:
         """Commit recorded chunk k: its block sums `{name: [P, S, nb, ...]}`, series
         `{name: [P, S, n, ...]}`, frame `{name: [M, ...]}` (or None) and the state
         after it."""
-        records = {f"blocks/{n}": v for n, v in block_sums.items()}
-        records.update({f"series/{n}": v for n, v in series.items()})
-        self._commit(dict(self.counts, chunks_done=k + 1), state, records=records,
+        self._commit(dict(self.counts, chunks_done=k + 1), state,
+                     records=_chunk_records(block_sums, series),
                      frame=None if frame is None else self._frame(k + 1, frame))
 
     def _frame(self, index: int, frame: dict) -> dict:
@@ -426,6 +428,12 @@ NEW_CHECKPOINT = "checkpoint_new"  # format 2's in-place commits
 _AXES = ("seeds", "time", "blocks/count", "blocks/start_time")
 
 
+def _chunk_records(block_sums: dict, series: dict) -> dict:
+    """A chunk's records as a commit file holds them, by dataset name."""
+    return {**{f"blocks/{n}": v for n, v in block_sums.items()},
+            **{f"series/{n}": v for n, v in series.items()}}
+
+
 def _write_attrs(f: h5py.File, prog) -> None:
     """A sweep file's attributes: what defines it, and every model parameter."""
     f.attrs.update(format=FORMAT, format_version=FORMAT_VERSION, jshear_version=__version__,
@@ -479,7 +487,7 @@ def _layout(prog, frames: dict | None) -> dict:
     initialisation's, commit 0)."""
     P, S, T, B = len(prog.param_values), len(prog.seeds), prog.n_records, prog.n_blocks
     every = slice(None)
-    chunk_commit = [prog.n_warmup_chunks + 1 + k for k in range(prog.n_chunks)]
+    chunk_commit = [_chunk_commit(prog, k) for k in range(prog.n_chunks)]
 
     def by_chunk(span_of, shape):  # span_of(k): chunk k's (first, end) along axis 2
         return [((every, every, slice(a, b)), c, (P, S, b - a) + shape)
@@ -527,6 +535,28 @@ def _listing(folder: str) -> tuple[set, set]:
 _COMMIT_NAME = re.compile(r"(state|commit)-(\d{6,})\.h5")
 
 
+def _state_name(c: int) -> str:
+    return f"state-{c:06d}.h5"
+
+
+def _commit_name(c: int) -> str:
+    return f"commit-{c:06d}.h5"
+
+
+def _last_state(folder: str, states: set) -> tuple[int, dict, dict] | None:
+    """(index, chunk counts, timing) of the last committed state among `states`."""
+    if not states:
+        return None
+    c = max(states)
+    with h5py.File(os.path.join(folder, _state_name(c)), "r") as s:
+        return c, {k: int(s.attrs[k]) for k in COUNTS}, json.loads(str(s.attrs["timing"]))
+
+
+def _chunk_commit(prog, k: int) -> int:
+    """The commit of recorded chunk k: after the initial state (0) and the warm-up."""
+    return prog.n_warmup_chunks + 1 + k
+
+
 def _committed_counts(f: h5py.File) -> dict:
     """The chunk counts of a finished file, or of format 2's in-place commits: a new
     checkpoint written in full (its leaf list is written last) is committed even where
@@ -543,12 +573,11 @@ def _progress(f: h5py.File) -> tuple[dict, dict, int]:
     last committed state."""
     folder = _commit_folder(f)
     if folder is not None:
-        states, _ = _listing(folder)
-        if not states:
+        last = _last_state(folder, _listing(folder)[0])
+        if last is None:
             return {k: 0 for k in COUNTS}, {}, 0
-        with h5py.File(os.path.join(folder, f"state-{max(states):06d}.h5"), "r") as s:
-            counts = {k: int(s.attrs[k]) for k in COUNTS}
-            return counts, json.loads(str(s.attrs["timing"])), 1 + counts["chunks_done"]
+        _, counts, timing = last
+        return counts, timing, 1 + counts["chunks_done"]
     frames_done = int(f["frames"].attrs.get("frames_done", 0)) if "frames" in f else 0
     return (_committed_counts(f), {k: _py(v) for k, v in f["timing"].attrs.items()},
             frames_done)
