@@ -802,6 +802,10 @@ def merge(paths: Iterable[FilePath], out: FilePath, *, overwrite: bool = False,
     part_paths = [os.fspath(p) for p in paths]
     if not part_paths:
         raise ValueError("merge needs the part files of one sweep")
+    if timing is not None and not (isinstance(timing, dict) and all(
+            isinstance(k, str) and isinstance(v, (int, float)) for k, v in timing.items())):
+        raise ValueError(f"timing must be a dict of names to numbers (e.g. "
+                         f"{{'workers': 2}}), got {timing!r}")
     out_path = check_out(out)
     if out_path is None:
         raise ValueError("out: merge needs a file path for the merged sweep, got None")

@@ -146,3 +146,8 @@ def test_a_part_file_says_which_part_it_is(tmp_path):
     np.testing.assert_array_equal(res.seeds, [3, 4])
     with h5py.File(path) as f:
         assert list(f.attrs["part"]) == [2, 2] and list(f.attrs["sweep_seeds"]) == [0, 1, 2, 3, 4]
+
+
+def test_merge_refuses_a_timing_that_is_not_numbers(tmp_path):
+    with pytest.raises(ValueError, match=r"timing must be a dict of names to numbers"):
+        jshear.merge([tmp_path / "p1.h5"], tmp_path / "m.h5", timing={"workers": "two"})
