@@ -1,6 +1,6 @@
 """How close the CPU path's trajectory stays to the pure-JAX reference over 2000 steps:
 `benchmarks/dem.py`'s sheared packings (800 and 3200 grains), float64, v_w = 0.1 and 10,
-the sweep's steps and records (`jshear.dem.native_steps.steps`) on three paths, each
+the sweep's steps and records (`jshear.dem.compiled_steps.steps`) on three paths, each
 against the pure-JAX one (`contact_kernel="jax"`): everything compiled (as a sweep runs
 on a CPU), and the compiled contact step with XLA's steps (the CPU path before the
 compiled steps). Prints, per case, the largest position difference and each record
@@ -30,7 +30,7 @@ def main():
 
     from dem import SCENES, prepare
     from jshear import dem
-    from jshear.dem import native_steps
+    from jshear.dem import compiled_steps
     print("| grains | v_w | path | max abs position difference | " + " | ".join(ROWS) + " |")
     print("|---|---|---|---|" + "---|" * len(ROWS))
     for n, lx in SCENES:
@@ -39,11 +39,11 @@ def main():
                             contact_kernel="compiled").shear_system()
         for vw in (0.1, 10.0):
             v = jnp.full((1,), vw)
-            ref = jax.jit(lambda c: native_steps.reference_steps(
+            ref = jax.jit(lambda c: compiled_steps.reference_steps(
                 cfg._replace(contact_kernel="jax"), 0.0, 2000, 12, c, v))(carry)
-            paths = {"compiled (sweep's CPU path)": lambda c: native_steps.steps(
+            paths = {"compiled (sweep's CPU path)": lambda c: compiled_steps.steps(
                          cfg, c, v, 0.0, 2000, 12),
-                     "compiled contact step, XLA's steps": lambda c: native_steps.reference_steps(
+                     "compiled contact step, XLA's steps": lambda c: compiled_steps.reference_steps(
                          cfg, 0.0, 2000, 12, c, v)}
             for name, fn in paths.items():
                 got = jax.jit(fn)(carry)
@@ -55,6 +55,6 @@ def main():
 
 
 if __name__ == "__main__":
-    import jax
-    with jax.enable_x64(True):
+    import jshear
+    with jshear.x64():
         main()

@@ -149,6 +149,5 @@ def main():
 
 
 if __name__ == "__main__":
-    import jax
-    with jax.enable_x64(True):  # it calls jshear's lower-level functions in float64
+    with jshear.x64():  # it calls jshear's lower-level functions in float64
         main()

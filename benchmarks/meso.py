@@ -207,10 +207,29 @@ def run_json(cmd, env=None) -> dict:
     return json.loads(run.stdout.strip().splitlines()[-1])
 
 
+def stamp() -> str:
+    """The line that dates a section: today, the commit of the code that ran (and whether
+    it had changes not committed) and the machine."""
+    def git(*args):
+        out = subprocess.run(["git", *args], cwd=HERE, capture_output=True, text=True)
+        return out.stdout.strip() if out.returncode == 0 else ""
+    commit = git("rev-parse", "--short", "HEAD") or "unknown"
+    dirty = " with uncommitted changes" if git("status", "--porcelain", "--", "..") else ""
+    return (f"Run {time.strftime('%Y-%m-%d')}, jshear at commit {commit}{dirty}, on "
+            f"{machine()}.")
+
+
+def stamped(lines) -> list:
+    """`lines` with the `stamp()` line after the section's heading (the first "## ")."""
+    at = next((i for i, line in enumerate(lines) if line.startswith("## ")), 0)
+    return lines[:at + 1] + ["", stamp()] + lines[at + 1:]
+
+
 def publish(name, lines):
-    """Print a section (a list of markdown lines, markers included) and write it into
-    benchmarks/RESULTS.md between its markers."""
-    text = "\n".join(lines)
+    """Print a section (a list of markdown lines, markers included), stamped with its
+    date, commit and machine, and write it into benchmarks/RESULTS.md between its
+    markers."""
+    text = "\n".join(stamped(lines))
     print(text)
     write_section(os.path.join(HERE, "RESULTS.md"), name, text)
 
@@ -232,6 +251,5 @@ def write_section(path, name, text):
 
 
 if __name__ == "__main__":
-    import jax
-    with jax.enable_x64(True):  # it calls jshear's lower-level functions in float64
+    with jshear.x64():  # it calls jshear's lower-level functions in float64
         main()

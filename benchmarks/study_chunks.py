@@ -38,7 +38,7 @@ def stored_walls(name: str, k: int) -> list:
 
 def run_unit(name: str, k: int, folder: str) -> dict:
     import jshear
-    import run as study
+    import layout as study
     model, kwargs, _ = study.parts()[name]
     kept = os.path.join(study.KEPT, os.path.basename(study.path_of(f"{name.split('/')[0]}"
                                                                    "/packings")))

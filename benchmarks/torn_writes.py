@@ -508,10 +508,11 @@ def main():
         for failure in (f for row in rows for f in row.failures):
             print("FAILING:", failure)
     lines = section(results, args, time.perf_counter() - t0)
-    print("\n".join(lines))
     if args.publish:
-        from meso import write_section
-        write_section(os.path.join(HERE, "RESULTS.md"), SECTION, "\n".join(lines))
+        from meso import publish
+        publish(SECTION, lines)
+    else:
+        print("\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -5,9 +5,14 @@ bands, batched over seeds and parameters, jit-compiled. Start with `jshear.sweep
 
 Importing jshear changes none of jax's settings. The DEM runs in float64 (the meso model
 in float32 by default): each call that runs a model turns on jax's 64-bit mode for its
-own duration only (`jshear._x64`), so the user's own jax code keeps jax's defaults. The
-persistent compilation cache is an opt-in (`enable_compilation_cache`, or the
-environment variable JSHEAR_COMPILATION_CACHE); the `jshear` command line turns it on.
+own duration only, so the user's own jax code keeps jax's defaults; `jshear.x64()` is
+that scope for the user's own calls of lower-level functions. The persistent
+compilation cache is an opt-in (`enable_compilation_cache`, or the environment variable
+JSHEAR_COMPILATION_CACHE); the `jshear` command line turns it on.
+
+Two environment variables are read once, when jshear is imported, and nothing else is
+applied at import: JSHEAR_COMPILATION_CACHE (a folder, or "off") and JSHEAR_CPU_DEVICES
+("auto" or a count).
 The models are found through `jshear.models` and imported when first used
 (`jshear.dem`, `jshear.meso`).
 """
@@ -32,9 +37,11 @@ from jshear.result import Result  # noqa: E402
 from jshear.status import SimulationError  # noqa: E402
 from jshear.stopping import SweepStopped  # noqa: E402
 from jshear.commits import WriteError  # noqa: E402
+from jshear._x64 import scope as x64  # noqa: E402
 
-__all__ = ["sweep", "plan", "load", "merge", "use_cpu_devices", "enable_compilation_cache", "Result", "Program", "SimulationError", "SweepStopped", "WriteError", "models",
-           "observables", "status", "__version__"]
+__all__ = ["sweep", "plan", "load", "merge", "use_cpu_devices", "enable_compilation_cache",
+           "x64", "Result", "Program", "SimulationError", "SweepStopped", "WriteError",
+           "models", "observables", "status", "__version__"]
 
 
 def __getattr__(name):

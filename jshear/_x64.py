@@ -8,8 +8,8 @@ bridge) runs inside `scope()`, a thread-local setting that ends with the call. A
 call returns keep their dtypes (numpy arrays, or jax arrays made inside the scope).
 
 Code of the user's that calls jshear's lower-level functions (a `Program`'s functions,
-`jshear.dem.step`) in float64 wraps them in `jshear.x64()` or jax's own
-`jax.enable_x64(True)`.
+`jshear.dem.step`) in float64 wraps them in `jshear.x64()`, which works on every jax
+the package supports (jax's own `jax.enable_x64` exists only from 0.8 on).
 """
 
 from __future__ import annotations
@@ -24,8 +24,20 @@ F = TypeVar("F", bound=Callable)
 
 def scope(enabled: bool = True):
     """A context manager under which jax runs in 64-bit mode (`enabled=False`: out of
-    it), this thread only. jax's own `jax.enable_x64` where it has one (jax >= 0.8), else
-    `jax.experimental.enable_x64` / `disable_x64`."""
+    it), in this thread only, on every supported jax (0.6.1 on).
+
+    Public as `jshear.x64`::
+
+        with jshear.x64():
+            state = step_fn(state)   # float64 arrays stay float64
+
+    Args:
+        enabled: True for 64-bit mode inside the block, False for jax's 32-bit default.
+
+    Returns:
+        A context manager. jax's own `jax.enable_x64` where it has one (jax >= 0.8),
+        else `jax.experimental.enable_x64` / `disable_x64`.
+    """
     enable = getattr(jax, "enable_x64", None)
     if enable is not None:
         return enable(enabled)

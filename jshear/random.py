@@ -33,7 +33,7 @@ def philox4x32(counter, key, rounds: int = 10):
     """
     if not jax.config.jax_enable_x64:
         raise RuntimeError("jshear.random.philox4x32 needs jax's 64-bit mode for its "
-                           "32x32->64 multiplies: call it inside jax.enable_x64(True) "
+                           "32x32->64 multiplies: call it inside jshear.x64() "
                            "(jshear.sweep does)")
     u32, u64 = jnp.uint32, jnp.uint64
     c0, c1, c2, c3 = (jnp.asarray(c, u32) for c in counter)

@@ -17,7 +17,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 MTIME = os.path.getmtime(__file__)   # run.py reads this module again when it changes
 sys.path.insert(0, HERE)
-import run as study  # noqa: E402
+import layout as study  # noqa: E402
 
 DEM_MEANS = ("stress", "ekin", "ekin_rot", "gap", "n_sb", "inertial_number")
 MESO_MEANS = ("stress", "n_sb")

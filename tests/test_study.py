@@ -14,7 +14,8 @@ STUDIES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "studie
 sys.path.insert(0, STUDIES)
 
 import analysis  # noqa: E402
-import run as study  # noqa: E402
+import layout  # noqa: E402
+import run  # noqa: E402
 import summarise  # noqa: E402
 
 import jshear  # noqa: E402
@@ -30,30 +31,30 @@ def _tiny_parts():
 
 @pytest.fixture
 def tiny_study(tmp_path, monkeypatch):
-    monkeypatch.setattr(study, "parts", _tiny_parts)
-    monkeypatch.setattr(study, "DATA", str(tmp_path / "data"))
-    monkeypatch.setattr(study, "COSTS", str(tmp_path / "costs.jsonl"))
-    monkeypatch.setattr(study, "SUMMARY", str(tmp_path / "summary.json"))
-    monkeypatch.setattr(study, "UNITS", str(tmp_path / "units.json"))
-    monkeypatch.setattr(study, "KEPT", str(tmp_path / "kept"))
+    monkeypatch.setattr(layout, "parts", _tiny_parts)
+    monkeypatch.setattr(layout, "DATA", str(tmp_path / "data"))
+    monkeypatch.setattr(layout, "COSTS", str(tmp_path / "costs.jsonl"))
+    monkeypatch.setattr(layout, "SUMMARY", str(tmp_path / "summary.json"))
+    monkeypatch.setattr(layout, "UNITS", str(tmp_path / "units.json"))
+    monkeypatch.setattr(layout, "KEPT", str(tmp_path / "kept"))
     monkeypatch.setattr(summarise, "MIN_KEPT", 1.0)  # the tiny parts keep 2 time units
-    os.makedirs(study.DATA)
+    os.makedirs(layout.DATA)
     return tmp_path
 
 
 def test_parts_resume_restore_and_summarise(tiny_study):
-    path = os.path.join(study.DATA, "dem_t.h5")
+    path = os.path.join(layout.DATA, "dem_t.h5")
     # One chunk (the deadline passes during it); the next call goes on to the end. No
     # copy of the file is kept: a sweep file survives a kill (tests/test_crash_safety.py).
-    assert not study.run_part("dem_t", time.time() + 1e-3)
-    assert study.readable(path) and not os.path.exists(path + ".bak")
-    assert study.run_part("dem_t", time.time() + 600)
-    assert study.run_part("meso_t", time.time() + 600)
+    assert not run.run_part("dem_t", time.time() + 1e-3)
+    assert run.readable(path) and not os.path.exists(path + ".bak")
+    assert run.run_part("dem_t", time.time() + 600)
+    assert run.run_part("meso_t", time.time() + 600)
     whole = jshear.sweep("dem", progress=False, **_tiny_parts()["dem_t"][1])
     resumed = jshear.load(path)
     for name in ("stress", "ekin", "velocity_profile"):
         np.testing.assert_array_equal(resumed.data[name], whole.data[name])
-    rows = [json.loads(line) for line in open(study.COSTS)]
+    rows = [json.loads(line) for line in open(layout.COSTS)]
     assert [r["part"] for r in rows].count("dem_t") == 3  # one row per chunk
     summary = summarise.load()
     entry = summary["dem_t"]
@@ -76,48 +77,48 @@ def test_parts_resume_restore_and_summarise(tiny_study):
 def test_a_split_part_joins_into_the_whole_sweeps_summary(tiny_study, monkeypatch):
     # dem_t run as its packings and one sweep per v_w, joined: the summary of the one
     # sweep of both v_w from those packings, row for row, and costs from its units.
-    monkeypatch.setattr(study, "SPLIT", ("dem_t",))
-    monkeypatch.setattr(study, "parts", lambda: study.with_units(_tiny_parts()))
-    names = study.groups()["dem_t"]
+    monkeypatch.setattr(layout, "SPLIT", ("dem_t",))
+    monkeypatch.setattr(layout, "parts", lambda: layout.with_units(_tiny_parts()))
+    names = run.groups()["dem_t"]
     assert names == ["dem_t/packings", "dem_t/vw0.3", "dem_t/vw1"]
-    assert study.expand(["dem_t"]) == names
+    assert run.expand(["dem_t"]) == names
     for name in names[:2]:
-        assert study.run_part(name, time.time() + 600)
+        assert run.run_part(name, time.time() + 600)
     half = summarise.load()["dem_t"]
     assert half["vw"] == [0.3] and not half["complete"] and half["units_done"] == 1
-    assert study.run_part(names[2], time.time() + 600)
+    assert run.run_part(names[2], time.time() + 600)
     # The group leaves out units finished in units.json; a unit named runs again.
-    assert study.expand(["dem_t"]) == names[:1]
-    assert study.expand(["dem_t/vw1", "dem_t"]) == names[2:] + names[:1]
-    n_rows = len(open(study.COSTS).readlines())
-    assert study.run_part(names[0], time.time() + 600)   # prepared once: not run again
+    assert run.expand(["dem_t"]) == names[:1]
+    assert run.expand(["dem_t/vw1", "dem_t"]) == names[2:] + names[:1]
+    n_rows = len(open(layout.COSTS).readlines())
+    assert run.run_part(names[0], time.time() + 600)   # prepared once: not run again
     # A later sitting (the data folder gone) takes the packings kept in git.
-    os.remove(study.path_of(names[0]))
-    assert study.run_part(names[0], time.time() + 600)
-    assert study.finished(study.path_of(names[0]))
-    assert len(open(study.COSTS).readlines()) == n_rows
+    os.remove(layout.path_of(names[0]))
+    assert run.run_part(names[0], time.time() + 600)
+    assert run.finished(layout.path_of(names[0]))
+    assert len(open(layout.COSTS).readlines()) == n_rows
     # and shears them as the sitting that prepared them did.
-    first = jshear.load(study.path_of(names[2]))
-    os.rename(study.path_of(names[2]), study.path_of(names[2]) + ".first")
-    assert study.run_part(names[2], time.time() + 600)
-    np.testing.assert_array_equal(jshear.load(study.path_of(names[2])).data["stress"],
+    first = jshear.load(layout.path_of(names[2]))
+    os.rename(layout.path_of(names[2]), layout.path_of(names[2]) + ".first")
+    assert run.run_part(names[2], time.time() + 600)
+    np.testing.assert_array_equal(jshear.load(layout.path_of(names[2])).data["stress"],
                                   first.data["stress"])
-    n_rows = len(open(study.COSTS).readlines())
+    n_rows = len(open(layout.COSTS).readlines())
     # A unit whose chunks so far say it would not finish by the deadline is not started.
-    os.rename(study.path_of(names[1]), study.path_of(names[1]) + ".done")
-    assert study.run_part(names[1], time.time() + 1e-3) is None
-    assert not os.path.exists(study.path_of(names[1]))
-    assert len(open(study.COSTS).readlines()) == n_rows
+    os.rename(layout.path_of(names[1]), layout.path_of(names[1]) + ".done")
+    assert run.run_part(names[1], time.time() + 1e-3) is None
+    assert not os.path.exists(layout.path_of(names[1]))
+    assert len(open(layout.COSTS).readlines()) == n_rows
     joined = summarise.load()["dem_t"]
-    kw = dict(_tiny_parts()["dem_t"][1], packings=study.path_of("dem_t/packings"))
+    kw = dict(_tiny_parts()["dem_t"][1], packings=layout.path_of("dem_t/packings"))
     whole = summarise.dem_summary(jshear.sweep("dem", progress=False, **kw), 1.0)
     assert joined["complete"] and joined["units_done"] == joined["units"] == 2
     for key in summarise.ROW_KEYS + ("transients", "t_kept", "t_recorded", "seeds"):
         assert joined[key] == whole[key], key
-    units = summarise.load(study.UNITS)
+    units = summarise.load(layout.UNITS)
     assert sorted(units) == ["dem_t/vw0.3", "dem_t/vw1"]
     last = {}
-    for line in open(study.COSTS):
+    for line in open(layout.COSTS):
         row = json.loads(line)
         last[row["part"]] = row   # each sweep's timing is cumulative: its last row's
     timing = joined["cost"]["timing"]
@@ -178,7 +179,7 @@ def _units_of(entry: dict, part: str) -> dict:
         unit = {k: (_row(x, p) if k in summarise.ROW_KEYS else x) for k, x in entry.items()}
         unit["transients"] = dict(entry["transients"], **{
             k: [entry["transients"][k][p]] for k in ("ekin", "stress")})
-        units[study.unit_name(part, v)] = unit
+        units[layout.unit_name(part, v)] = unit
     return units
 
 
@@ -188,7 +189,7 @@ def test_join_restores_the_entry_it_was_cut_from_and_the_notebook_runs_on_a_part
     # from 3 of its 8 units (a part still being run), the notebook still runs.
     summary = summarise.load()
     whole = summary["dem20"]
-    monkeypatch.setattr(study, "SPLIT", ("dem20",))
+    monkeypatch.setattr(layout, "SPLIT", ("dem20",))
     units = _units_of(whole, "dem20")
     joined = summarise.join("dem20", units)
     for key in summarise.ROW_KEYS + ("transients", "t_recorded", "params", "seeds"):
@@ -244,3 +245,26 @@ def test_settling_finds_each_transient_and_flags_a_drift():
     assert 250 <= discards[0] <= 475 and settled[0]  # 2 e^(-t/100) ~ the noise
     assert discards[1] == 200.0 and settled[1]
     assert not settled[2]
+
+
+def test_the_study_modules_import_no_cycle():
+    """studies/: run.py and summarise.py share layout.py, and no module imports one that
+    (at module level, directly or not) imports it back."""
+    import ast
+    names = {n[:-3] for n in os.listdir(STUDIES) if n.endswith(".py")}
+    imports = {}
+    for name in names:
+        tree = ast.parse(open(os.path.join(STUDIES, f"{name}.py")).read())
+        found = set()
+        for node in tree.body:  # module level only: a function's import runs later
+            if isinstance(node, ast.Import):
+                found |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                found.add(node.module.split(".")[0])
+        imports[name] = found & names
+
+    def reaches(start, goal, seen=()):
+        return any(n == goal or (n not in seen and reaches(n, goal, seen + (n,)))
+                   for n in imports[start])
+    assert not [n for n in names if reaches(n, n)], imports
+    assert "layout" in imports["summarise"] and "run" not in imports["summarise"]

@@ -1,0 +1,108 @@
+"""The paper-scale study's layout: its parts and units, their sweep files, and the cost
+log. `run.py` runs them and `summarise.py` summarises them; both read this module (and
+neither imports the other at module level).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+DATA = os.environ.get("JSHEAR_STUDY_DATA", os.path.join(HERE, "data"))
+COSTS = os.path.join(HERE, "costs.jsonl")
+SUMMARY = os.path.join(HERE, "summary.json")
+UNITS = os.path.join(HERE, "units.json")   # the split parts' units' summaries
+KEPT = os.path.join(HERE, "packings")      # the split parts' packings, kept in git
+
+# v_w over 0.03-10, dense around the paper's n_sb maximum (0.3) and stress minimum.
+VW = [0.03, 0.1, 0.2, 0.3, 0.5, 1.0, 3.0, 10.0]
+# The discarded transient: 200 time units at every v_w (the LAMMPS reference's choice);
+# summarise.py checks it (the first recorded block after it against the rest).
+DISCARD = 200.0
+# Parts whose transient is at least DISCARD and longer where a v_w is still settling
+# (summarise.settling); the wall-roughness parts keep the LAMMPS reference's fixed 100.
+ADAPTIVE_DISCARD = ("dem40", "dem20")
+# skin 0.6: the rebuilds' cost at large v_w (measured at 800 grains, v_w = 3 and 10,
+# 2 devices: 0.3 -> 9.1e6, 0.45 -> 1.15e7, 0.6 -> 1.33e7, 0.8 -> 1.16e7, 1.0 -> 8.9e6
+# particle-steps/s; no change at v_w <= 1). The trajectory doesn't depend on the skin.
+# One member at a time (the CPU default): 1.6-1.8e7 against 1.4e7 for vmapped pairs at
+# 3200 grains.
+DEM = dict(seeds=4, mu=0.3, sample_every=0.1, skin=0.6, max_neighbors=12)
+# A part longer than a sitting runs as one sweep per v_w (a "unit", all its seeds), since
+# only git carries anything from one sitting to the next and its sweep files are too big
+# for git (211 MB per unit at lx = 40): a sitting finishes whole units (lx = 40, 2 cores:
+# 43 min measured at v_w <= 0.2, 52 at 0.3 and 3, 64 at 0.5, ~53 at 1, 87 at 10), keeps their
+# summaries in git (units.json) and summarise.py joins the finished ones into the part's
+# entry. Every unit shears the part's packings ("<part>/packings", kept in git), so the
+# joined entry is that of the one sweep from those packings (tests/test_study.py).
+SPLIT = ("dem40",)
+
+
+def parts() -> dict:
+    """Name -> (model, sweep keyword arguments, discarded transient) of every run of the
+    study."""
+    runs = {
+        # Strain 2 v_w t / H >= 1 at v_w = 0.03 after the transient: 1300 t.u. at H ~ 78.
+        "dem40": ("dem", dict(DEM, vw=VW, n_grains=3200, lx=40.0, duration=DISCARD + 1300,
+                              n_blocks=60), DISCARD),
+        "dem20": ("dem", dict(DEM, vw=VW, n_grains=800, lx=20.0, duration=DISCARD + 1000,
+                              n_blocks=48), DISCARD),
+    }
+    # Wall roughness: the LAMMPS reference's size, 2 seeds x 300 t.u. (100 discarded).
+    for spacing in (1.05, 1.25, 1.45):
+        runs[f"walls{spacing:.2f}"] = ("dem", dict(
+            DEM, seeds=2, vw=[0.1, 0.3, 1.0, 3.0], n_grains=800, lx=20.0, duration=300.0,
+            n_blocks=6, wall_spacing=spacing), 100.0)
+    # The model at the DEM's heights (one site per d): L = 78 and 40.
+    delta = [0.001, 0.01, 0.03, 0.06, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9,
+             1.0, 1.2]
+    for L in (78, 40):
+        for gap in (2, 0):
+            runs[f"meso{L}_gap{gap}"] = ("meso", dict(delta=delta, seeds=16, L=L,
+                                                      steps=100000, burn_in=5000,
+                                                      merge_gap=gap, n_blocks=10), 0.0)
+    return with_units(runs)
+
+
+def with_units(runs: dict) -> dict:
+    """`runs` and, for each part named in SPLIT, its shared packings and its v_w units."""
+    runs = dict(runs)
+    for name in SPLIT:
+        if name not in runs:
+            continue
+        model, kw, discard = runs[name]
+        runs[f"{name}/packings"] = (model, dict(kw, vw=kw["vw"][:1], duration=kw["sample_every"],
+                                                n_blocks=1), discard)
+        for v in kw["vw"]:
+            runs[unit_name(name, v)] = (model, dict(kw, vw=[v], packings=path_of(f"{name}/packings")),
+                                        discard)
+    return runs
+
+
+def unit_name(part: str, vw: float) -> str:
+    return f"{part}/vw{vw:g}"
+
+
+def part_of(name: str) -> str | None:
+    """The split part a unit (or the part's packings) belongs to; None for a part."""
+    part = name.split("/")[0]
+    return part if "/" in name and part in SPLIT else None
+
+
+def units(part: str) -> list:
+    """The v_w units of a split part, in v_w order."""
+    return [unit_name(part, v) for v in parts()[part][1]["vw"]] if part in SPLIT else []
+
+
+def path_of(name: str) -> str:
+    """The sweep file of a part or unit."""
+    return os.path.join(DATA, name.replace("/", "_") + ".h5")
+
+
+def read_costs() -> list:
+    """The rows of costs.jsonl, one per chunk run."""
+    if not os.path.exists(COSTS):
+        return []
+    with open(COSTS) as f:
+        return [json.loads(line) for line in f if line.strip()]
