@@ -193,10 +193,10 @@ def main(argv=None) -> int:
         return 0
 
     if args.command == "merge":
-        from jshear.io import merge
+        from jshear.io import SweepLocked, merge
         try:
             res = merge(args.files, args.out, overwrite=args.overwrite)
-        except (ValueError, FileNotFoundError) as err:
+        except (ValueError, FileNotFoundError, SweepLocked) as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
         print(res)

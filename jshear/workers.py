@@ -33,6 +33,7 @@ import traceback
 from jshear import _x64, compilation
 from jshear import devices as jdevices
 from jshear import io as jio
+from jshear.io import lock as jlock
 from jshear import options as joptions
 from jshear._checks import check_int
 from jshear.driver import run_program
@@ -117,23 +118,39 @@ def _worker_init(cache_dir: str | None = None):
 @_x64.scoped
 def run_part(model: str, kwargs: dict, part: str, path: str, progress_path: str):
     """Run one part of a sweep into `path` (resuming what it holds); write the chunks
-    done to `progress_path` after each. Runs in a worker."""
+    done to `progress_path` after each. Runs in a worker. Where another process writes
+    the part (a worker of a killed driver finishing its chunk, or an executor's second
+    copy of this task), wait for it to let go, then resume what it left."""
 
-    def on_chunk(done):
+    def stop_if_asked():
         if _DRIVER_PID is not None and os.getppid() != _DRIVER_PID:
             # The driver was killed: stop after the chunk just committed, so that the
             # rerun of the call (which resumes this shard) has the file to itself.
             raise SystemExit(f"jshear worker: driver {_DRIVER_PID} is gone, part {part} stops")
-        with open(progress_path + ".tmp", "w") as f:
-            f.write(str(done))
-        os.replace(progress_path + ".tmp", progress_path)
         if os.path.exists(os.path.join(os.path.dirname(path), STOP_FILE)):
             raise SweepStopped(f"part {part} stopped: its driver was asked to stop",
                                signal.SIGTERM)
+
+    def on_chunk(done):
+        with open(progress_path + ".tmp", "w") as f:
+            f.write(str(done))
+        os.replace(progress_path + ".tmp", progress_path)
+        stop_if_asked()
     program = joptions.build(model, part=part, **kwargs)
     _BUSY.set()
     try:
-        res = run_program(program, out=path, progress=False, on_chunk=on_chunk)
+        told = False
+        while True:
+            try:
+                res = run_program(program, out=path, progress=False, on_chunk=on_chunk)
+                break
+            except jio.SweepLocked as locked:
+                stop_if_asked()
+                if not told:
+                    print(f"jshear worker: part {part} waits: {locked}", file=sys.stderr,
+                          flush=True)
+                    told = True
+                time.sleep(POLL_S)
         on_chunk(program.n_warmup_chunks + program.n_chunks)  # also for one finished before
     finally:
         _BUSY.clear()
@@ -161,7 +178,6 @@ def run(model: str, kwargs: dict, *, out, workers=None, executor=None, progress=
 
 def _run(model: str, kwargs: dict, *, out, workers, executor, progress, overwrite, retries,
          signals: Signals):
-    from tqdm import tqdm
     if executor is not None and not isinstance(executor, cf.Executor):
         raise ValueError(f"executor must be a concurrent.futures.Executor (e.g. "
                          f"ProcessPoolExecutor, dask's client.get_executor()), got "
@@ -175,6 +191,18 @@ def _run(model: str, kwargs: dict, *, out, workers, executor, progress, overwrit
         temp = tempfile.mkdtemp(prefix="jshear-parts-")
         out = os.path.join(temp, "sweep.h5")
     out = jio.check_out(out)
+    with jlock.hold(out):  # one driver per out (its workers lock their own shards)
+        result = _run_parts(model, kwargs, out=out, full=full, n_parts=n_parts,
+                            executor=executor, progress=progress, overwrite=overwrite,
+                            retries=retries, signals=signals)
+    if temp is not None:
+        shutil.rmtree(temp, ignore_errors=True)
+    return result
+
+
+def _run_parts(model: str, kwargs: dict, *, out: str, full, n_parts: int, executor, progress,
+               overwrite, retries, signals: Signals):
+    from tqdm import tqdm
     if os.path.exists(out):
         if overwrite:
             os.remove(out)
@@ -273,10 +301,7 @@ def _run(model: str, kwargs: dict, *, out, workers, executor, progress, overwrit
             output.forward()
         shutil.rmtree(reports, ignore_errors=True)
     shutil.rmtree(shard_dir, ignore_errors=True)
-    result = jio.load(out)
-    if temp is not None:
-        shutil.rmtree(temp, ignore_errors=True)
-    return result
+    return jio.load(out)
 
 
 class _Output:

@@ -13,14 +13,32 @@ import pytest
 from helpers import MESO, assert_same_result
 
 import jshear
+from jshear.io import lock
 
 LONG = dict(MESO, steps=6000, burn_in=100, n_blocks=30)
 
 
-def test_two_workers_equal_one_process(tmp_path):
+def test_two_workers_equal_one_process(tmp_path, capfd):
+    """Two workers give the single-process sweep bit for bit, also where another process
+    still writes a shard when they start (a worker of a killed driver finishing its
+    chunk): that part's worker waits for the shard's lock, saying so, then runs it."""
     single = jshear.sweep("meso", out=tmp_path / "one.h5", **MESO)
+    shards = tmp_path / "two.h5.parts"
+    shards.mkdir()
+    held = lock.acquire(os.fspath(shards / "part-1-of-2.h5"))  # not the workers' process
+
+    def release():  # once its worker waits (the workers' stderr: workers.log)
+        log, end = shards / "workers.log", time.time() + 120
+        while time.time() < end and not (log.exists() and "waits" in log.read_text()):
+            time.sleep(0.05)
+        held.release()
+    releaser = threading.Thread(target=release)
+    releaser.start()
     res = jshear.sweep("meso", workers=2, out=tmp_path / "two.h5", progress=False, **{
         k: v for k, v in MESO.items() if k != "progress"})
+    releaser.join()
+    err = capfd.readouterr().err
+    assert "part 1/2 waits" in err and f"pid {os.getpid()}" in err, err
     assert_same_result(res, single)
     assert res.timing["workers"] == 2 and res.timing["merge_s"] >= 0
     assert not os.path.exists(str(tmp_path / "two.h5") + ".parts")  # shards merged, removed
