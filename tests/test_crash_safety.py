@@ -6,6 +6,7 @@ import errno
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
@@ -65,8 +66,8 @@ def _points(folder, tmp_path, program, method, args) -> list:
     names = []
     trial = tmp_path / "trial"
     shutil.copytree(folder, trial)
-    store = jio.SweepStore.open(os.fspath(trial / "sweep.h5"), program)
-    with commits.fault_hook(names.append):
+    with jio.SweepStore.open(os.fspath(trial / "sweep.h5"), program) as store, \
+            commits.fault_hook(names.append):
         getattr(store, method)(*copy.deepcopy(args))
     return names
 
@@ -150,15 +151,15 @@ def test_sigkill_at_every_point_of_the_first_commits(full, tmp_path, monkeypatch
     pytest.param("finish", 1, 3, marks=pytest.mark.slow)])
 def test_sigkill_at_every_point_of_a_dem_commit(dem_small_file, tmp_path, monkeypatch, method,
                                                 nth, done):
-    """The DEM's commits also hold frames (and, the initial one, the packings)."""
+    """The DEM's commits also hold frames (and, the initial one, the packings): every
+    killed copy resumes to the uninterrupted frames too (`assert_same_result`)."""
     from conftest import DEM_SMALL
     kw = dict(DEM_SMALL, vw=[0.1, 1.0], seeds=2, frames=True, packings=dem_small_file,
               duration=0.6)
     full = jshear.sweep("dem", **kw)
     names, inits = _kill_everywhere(full, tmp_path, monkeypatch, method, nth, done, ("dem", kw))
     assert any("write frames/pos" in n for n in names) or method == "finish"
-    np.testing.assert_array_equal(jshear.load(tmp_path / "kill-0" / "sweep.h5").frames["pos"],
-                                  full.frames["pos"])
+    assert "pos" in full.frames and full.frames["time"].shape == (1 + full.chunks_done,)
     assert not inits or method == "commit_init"
 
 
@@ -260,7 +261,9 @@ def test_sigterm_of_the_command_line_exits_143_and_resumes(tmp_path):
 def _random_kills(tmp_path, n_kills: int, seed: int):
     """SIGKILL a sweep with large records at random instants, run it again after each;
     every file left is readable, never restarted from zero once a chunk was
-    committed, and the finished result is the uninterrupted one."""
+    committed, and the finished result is the uninterrupted one. While the first runs,
+    a second sweep into its file is refused at once, naming it (its lock); the lock
+    left by each kill blocks no resume, and the finished sweep leaves no lock file."""
     kw = dict(KW, L=256, steps=4000, burn_in=50, n_blocks=40, series=("stress", "n_failed", "n_sb"))
     path = tmp_path / "kills.h5"
     script = _script(tmp_path, f"""
@@ -270,10 +273,14 @@ def _random_kills(tmp_path, n_kills: int, seed: int):
     rng = np.random.default_rng(seed)
     env = dict(os.environ, JSHEAR_COMPILATION_CACHE=os.fspath(tmp_path / "cache"))
     done = 0
-    for _ in range(n_kills):
+    for i in range(n_kills):
         proc = subprocess.Popen([sys.executable, script], env=env,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         _started(proc, f"{path}.commits", 0)  # its initial state committed
+        if i == 0:
+            with pytest.raises(jshear.io.SweepLocked, match=rf"{path.name}.*pid {proc.pid} on "
+                                                            rf"host {socket.gethostname()}"):
+                jshear.sweep("meso", out=path, **kw)
         time.sleep(rng.uniform(0.0, 1.5))
         proc.kill()
         proc.wait()
@@ -284,6 +291,7 @@ def _random_kills(tmp_path, n_kills: int, seed: int):
             break
     subprocess.run([sys.executable, script], env=env, check=True, capture_output=True)
     assert_same_result(jshear.sweep("meso", out=None, **kw), jshear.load(path))
+    assert not os.path.exists(f"{path}.lock")
 
 
 def test_random_kills(tmp_path):
