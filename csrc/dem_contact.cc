@@ -26,7 +26,9 @@
 //   pair_meff             [M, P]
 //   pair_slot             [M, P] int32   valid where < W n
 //   xi                    [M, 2, P]      history ([M, 0, P] without friction)
-//   partner, slot_pair    [M, W, n] int32
+// Attributes give the law, n_wall, friction and width W (the rows' slots); n is the
+// results', P pair_i's. Every buffer's type and shape is checked first
+// (csrc/ffi_batch.h): a mismatch is an invalid-argument error naming it.
 // Results:
 //   force [M, n, 2], torque [M, n] ([M, 0]), xi [M, 2, P] ([M, 0, P]),
 //   wall_force [M, 2, 2], excess [M] bool.
@@ -42,41 +44,45 @@
 namespace {
 
 template <typename T>
-ffi::Error run(const Law<T>& law, int64_t n_wall, ffi::AnyBuffer x, ffi::AnyBuffer z,
-               ffi::AnyBuffer vx, ffi::AnyBuffer vz, ffi::AnyBuffer radius,
+ffi::Error run(const Law<T>& law, int64_t n_wall, int64_t W, ffi::AnyBuffer x,
+               ffi::AnyBuffer z, ffi::AnyBuffer vx, ffi::AnyBuffer vz, ffi::AnyBuffer radius,
                ffi::AnyBuffer omega, ffi::AnyBuffer pair_i, ffi::AnyBuffer pair_j,
                ffi::AnyBuffer pair_meff, ffi::AnyBuffer pair_slot, ffi::AnyBuffer xi,
-               ffi::AnyBuffer partner, ffi::AnyBuffer slot_pair, ffi::AnyBuffer force,
-               ffi::AnyBuffer torque, ffi::AnyBuffer xi_out, ffi::AnyBuffer wall,
-               ffi::AnyBuffer excess) {
-  auto xd = x.dimensions();
-  auto pd = partner.dimensions();
-  auto qd = pair_i.dimensions();
-  if (xd.size() < 1 || pd.size() < 2 || qd.size() < 1)
-    return ffi::Error::InvalidArgument("dem_contact: bad ranks");
-  const int64_t n_total = xd.back();
-  const int64_t W = pd[pd.size() - 2], n = pd.back();
-  const int64_t P = qd.back();
-  if (n + 2 * n_wall != n_total)
-    return ffi::Error::InvalidArgument("dem_contact: n_total != n + 2 n_wall");
-  const int64_t M = batch_of(force, 2);
+               ffi::AnyBuffer force, ffi::AnyBuffer torque, ffi::AnyBuffer xi_out,
+               ffi::AnyBuffer wall, ffi::AnyBuffer excess) {
+  constexpr const char* who = "dem_contact";
+  const auto F = x.element_type(), I = ffi::DataType::S32;
+  // The batch and n from force [M, n, 2] (a result: its shape is the caller's), P from
+  // pair_i; the rest from the attributes.
+  const Batch batch = batch_of(force, 2);
+  const int64_t M = batch.members;
+  const int64_t n = dim_from_end(force, 1), P = dim_from_end(pair_i, 0);
+  const int64_t n_total = n + 2 * n_wall;
+  const int64_t n_rot = law.friction ? n : 0, n_xi = law.friction ? 2 : 0;
+  if (W < 0 || n_wall < 0)
+    return ffi::Error::InvalidArgument("dem_contact: width and n_wall must be >= 0");
+  JSHEAR_CHECK(check_buffer(who, "force", force, F, batch, {n, 2}));
+  JSHEAR_CHECK(check_buffer(who, "pair_i", pair_i, I, batch, {P}, true));
   struct In {
+    const char* name;
     const ffi::AnyBuffer* b;
-    size_t rank;
+    ffi::DataType type;
+    Dims member;
     int64_t stride;
   };
-  In ins[] = {{&x, 1, 0},      {&z, 1, 0},         {&vx, 1, 0},        {&vz, 1, 0},
-              {&radius, 1, 0}, {&omega, 1, 0},     {&pair_i, 1, 0},    {&pair_j, 1, 0},
-              {&pair_meff, 1, 0}, {&pair_slot, 1, 0}, {&xi, 2, 0},     {&partner, 2, 0},
-              {&slot_pair, 2, 0}};
-  for (auto& in : ins) {
-    const int64_t b = batch_of(*in.b, in.rank);
-    if (b != M && b != 1)
-      return ffi::Error::InvalidArgument("dem_contact: inconsistent batch sizes");
-    in.stride = b == 1 ? 0 : member_size(*in.b, in.rank);
-  }
-  if (law.friction && (member_size(omega, 1) != n_total || member_size(xi, 2) != 2 * P))
-    return ffi::Error::InvalidArgument("dem_contact: friction needs omega and xi");
+  In ins[] = {{"x", &x, F, {n_total}, 0},           {"z", &z, F, {n_total}, 0},
+              {"vx", &vx, F, {n_total}, 0},         {"vz", &vz, F, {n_total}, 0},
+              {"radius", &radius, F, {n_total}, 0},
+              {"omega", &omega, F, {law.friction ? n_total : 0}, 0},
+              {"pair_i", &pair_i, I, {P}, 0},       {"pair_j", &pair_j, I, {P}, 0},
+              {"pair_meff", &pair_meff, F, {P}, 0}, {"pair_slot", &pair_slot, I, {P}, 0},
+              {"xi", &xi, F, {n_xi, P}, 0}};
+  for (auto& in : ins)
+    JSHEAR_CHECK(check_buffer(who, in.name, *in.b, in.type, batch, in.member, true, &in.stride));
+  JSHEAR_CHECK(check_buffer(who, "torque", torque, F, batch, {n_rot}));
+  JSHEAR_CHECK(check_buffer(who, "xi (result)", xi_out, F, batch, {n_xi, P}));
+  JSHEAR_CHECK(check_buffer(who, "wall_force", wall, F, batch, {2, 2}));
+  JSHEAR_CHECK(check_buffer(who, "excess", excess, ffi::DataType::PRED, batch, {}));
   thread_local Scratch<T> scratch;  // reused across calls
   for (int64_t k = 0; k < M; ++k) {
     Member<T> m;
@@ -86,7 +92,6 @@ ffi::Error run(const Law<T>& law, int64_t n_wall, ffi::AnyBuffer x, ffi::AnyBuff
     };
     m.x = f(0); m.z = f(1); m.vx = f(2); m.vz = f(3); m.radius = f(4); m.omega = f(5);
     m.pair_i = g(6); m.pair_j = g(7); m.meff = f(8); m.pair_slot = g(9); m.xi = f(10);
-    m.partner = g(11); m.slot_pair = g(12);
     m.force = force.reinterpret_data<T>() + k * 2 * n;
     m.torque = law.friction ? torque.reinterpret_data<T>() + k * n : nullptr;
     m.xi_out = law.friction ? xi_out.reinterpret_data<T>() + k * 2 * P : nullptr;
@@ -99,43 +104,33 @@ ffi::Error run(const Law<T>& law, int64_t n_wall, ffi::AnyBuffer x, ffi::AnyBuff
 
 ffi::Error dem_contact_impl(double kn, double kt, double gamma_n, double gamma_t, double mu,
                             bool limit_damping, double dt, double lx, double lz,
-                            double max_overlap, int64_t n_wall, bool friction,
+                            double max_overlap, int64_t n_wall, bool friction, int64_t width,
                             ffi::AnyBuffer x, ffi::AnyBuffer z, ffi::AnyBuffer vx,
                             ffi::AnyBuffer vz, ffi::AnyBuffer radius, ffi::AnyBuffer omega,
                             ffi::AnyBuffer pair_i, ffi::AnyBuffer pair_j,
                             ffi::AnyBuffer pair_meff, ffi::AnyBuffer pair_slot,
-                            ffi::AnyBuffer xi, ffi::AnyBuffer partner,
-                            ffi::AnyBuffer slot_pair, ffi::Result<ffi::AnyBuffer> force,
+                            ffi::AnyBuffer xi, ffi::Result<ffi::AnyBuffer> force,
                             ffi::Result<ffi::AnyBuffer> torque,
                             ffi::Result<ffi::AnyBuffer> xi_out,
                             ffi::Result<ffi::AnyBuffer> wall,
                             ffi::Result<ffi::AnyBuffer> excess) {
-  for (auto* b : {&pair_i, &pair_j, &pair_slot, &partner, &slot_pair})
-    if (b->element_type() != ffi::DataType::S32)
-      return ffi::Error::InvalidArgument("dem_contact: index arrays must be int32");
   const auto dtype = x.element_type();
-  for (auto* b : {&z, &vx, &vz, &radius, &omega, &pair_meff, &xi})
-    if (b->element_type() != dtype)
-      return ffi::Error::InvalidArgument("dem_contact: mixed float dtypes");
-  if (excess->element_type() != ffi::DataType::PRED)
-    return ffi::Error::InvalidArgument("dem_contact: excess must be bool");
   if (dtype == ffi::DataType::F64) {
     Law<double> law{kn, kt, gamma_n, gamma_t, mu, dt, lx, lz, max_overlap, limit_damping,
                     friction};
-    return run<double>(law, n_wall, x, z, vx, vz, radius, omega, pair_i, pair_j, pair_meff,
-                       pair_slot, xi, partner, slot_pair, *force, *torque, *xi_out, *wall,
-                       *excess);
+    return run<double>(law, n_wall, width, x, z, vx, vz, radius, omega, pair_i, pair_j,
+                       pair_meff, pair_slot, xi, *force, *torque, *xi_out, *wall, *excess);
   }
   if (dtype == ffi::DataType::F32) {
     // The JAX law's Python constants are weakly typed: they act in the arrays' dtype.
     Law<float> law{float(kn), float(kt), float(gamma_n), float(gamma_t), float(mu),
                    float(dt), float(lx), float(lz), float(max_overlap), limit_damping,
                    friction};
-    return run<float>(law, n_wall, x, z, vx, vz, radius, omega, pair_i, pair_j, pair_meff,
-                      pair_slot, xi, partner, slot_pair, *force, *torque, *xi_out, *wall,
-                      *excess);
+    return run<float>(law, n_wall, width, x, z, vx, vz, radius, omega, pair_i, pair_j,
+                      pair_meff, pair_slot, xi, *force, *torque, *xi_out, *wall, *excess);
   }
-  return ffi::Error::InvalidArgument("dem_contact: float32 or float64 only");
+  return ffi::Error::InvalidArgument(std::string("dem_contact: x is ") + type_name(dtype) +
+                                     ", expected float32 or float64");
 }
 
 }  // namespace
@@ -155,6 +150,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
         .Attr<double>("max_overlap")
         .Attr<int64_t>("n_wall")
         .Attr<bool>("friction")
+        .Attr<int64_t>("width")
         .Arg<ffi::AnyBuffer>()  // x
         .Arg<ffi::AnyBuffer>()  // z
         .Arg<ffi::AnyBuffer>()  // vx
@@ -166,8 +162,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
         .Arg<ffi::AnyBuffer>()  // pair_meff
         .Arg<ffi::AnyBuffer>()  // pair_slot
         .Arg<ffi::AnyBuffer>()  // xi
-        .Arg<ffi::AnyBuffer>()  // partner
-        .Arg<ffi::AnyBuffer>()  // slot_pair
         .Ret<ffi::AnyBuffer>()  // force
         .Ret<ffi::AnyBuffer>()  // torque
         .Ret<ffi::AnyBuffer>()  // xi

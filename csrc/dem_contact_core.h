@@ -13,6 +13,7 @@
 #include <vector>
 
 #include "ffi_batch.h"
+#include "periodic.h"
 #include "round_even.h"
 #include "xla/ffi/api/ffi.h"
 
@@ -51,19 +52,12 @@ struct Law {
   bool limit_damping, friction;
 };
 
-// d - side * round_half_even(d / side), the minimum image of jshear.dem.
-template <typename T>
-inline T min_image(T d, T side) {
-  return d - side * round_even(d / side);
-}
-
 // Per-member views.
 template <typename T>
 struct Member {
   const T *x, *z, *vx, *vz, *radius, *omega;
   const int32_t *pair_i, *pair_j, *pair_slot;
   const T *meff, *xi;
-  const int32_t *partner, *slot_pair;
   T *force, *torque, *xi_out, *wall;
   bool *excess;
 };

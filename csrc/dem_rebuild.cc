@@ -46,6 +46,8 @@
 //   pair_slot [M, P], slot_pair [M, W, n], pair_i, pair_j [M, P] int32, pair_meff [M, P],
 //   xi [M, n_xi, P], flags [M] int32 (1: a row holds more than W, 2: the pair list does not
 //   fit).
+// Every buffer's type and shape is checked first (csrc/ffi_batch.h): a mismatch is an
+// invalid-argument error naming the buffer and both shapes.
 //
 // Linked into the contact kernel's shared object (setup.py), which says what it was
 // built against (csrc/dem_contact.cc).
@@ -55,10 +57,11 @@
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <string>
 #include <vector>
 
 #include "ffi_batch.h"
-#include "round_even.h"
+#include "periodic.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -78,17 +81,11 @@ struct Geometry {
   int32_t cells_x, cells_z, capacity;
 };
 
-template <typename T>
-inline T float_mod(T a, T b) {  // jnp.mod of floats: fmod, then the sign of b
-  const T r = std::fmod(a, b);
-  return (r != T(0) && ((r < T(0)) != (b < T(0)))) ? r + b : r;
-}
-
 // jax-md's periodic square distance (space.periodic, square_distance), in its order.
 template <typename T>
 inline T jaxmd_d2(const Geometry<T>& g, T dx, T dz) {
-  const T wx = float_mod(dx + g.half_lx, g.lx) - g.half_lx;
-  const T wz = float_mod(dz + g.half_lz, g.lz) - g.half_lz;
+  const T wx = floored_mod(dx + g.half_lx, g.lx) - g.half_lx;
+  const T wz = floored_mod(dz + g.half_lz, g.lz) - g.half_lz;
   return wx * wx + wz * wz;
 }
 
@@ -101,14 +98,6 @@ inline T quick_image(T d, T side, T half) {
 
 inline int32_t wrap_cell(int32_t c, int32_t cells) {  // jnp.mod for c in [-1, cells]
   return c < 0 ? c + cells : (c >= cells ? c - cells : c);
-}
-
-// jshear.dem.geometry.min_image: d - side * round(d / side). Where |d| < 0.49 side the
-// rounded quotient is 0 and the result is d itself (d - side * 0), without the division.
-template <typename T>
-inline T min_image(T d, T side) {
-  if (std::fabs(d) < T(0.49) * side) return d;
-  return d - side * round_even(d / side);
 }
 
 // The candidate test where the plain difference can't decide (a pair across the
@@ -361,11 +350,6 @@ bool member_rebuild(const Geometry<T>& g, int64_t n, int64_t nt, int64_t C, int6
 }
 
 
-int64_t dim_from_end(const ffi::AnyBuffer& b, size_t k) {
-  auto d = b.dimensions();
-  return d.size() > k ? d[d.size() - 1 - k] : -1;
-}
-
 template <typename T>
 ffi::Error run(const Geometry<T>& g, ffi::AnyBuffer pos, ffi::AnyBuffer cell,
                ffi::AnyBuffer radius, ffi::AnyBuffer mass, ffi::AnyBuffer old_partner,
@@ -373,35 +357,49 @@ ffi::Error run(const Geometry<T>& g, ffi::AnyBuffer pos, ffi::AnyBuffer cell,
                ffi::AnyBuffer error, ffi::AnyBuffer partner, ffi::AnyBuffer pair_slot,
                ffi::AnyBuffer slot_pair, ffi::AnyBuffer pair_i, ffi::AnyBuffer pair_j,
                ffi::AnyBuffer meff, ffi::AnyBuffer xi, ffi::AnyBuffer flags) {
-  if (pos.dimensions().size() < 2 || cell.dimensions().size() < 1 ||
-      idx.dimensions().size() < 2 || partner.dimensions().size() < 2 ||
-      old_partner.dimensions().size() < 2 || old_xi.dimensions().size() < 2 ||
-      xi.dimensions().size() < 2 || pair_slot.dimensions().size() < 1)
-    return ffi::Error::InvalidArgument("dem_rebuild: bad ranks");
+  constexpr const char* who = "dem_rebuild";
+  const auto F = pos.element_type(), I = ffi::DataType::S32, U8 = ffi::DataType::U8;
+  if (g.cells_x < 1 || g.cells_z < 1 || g.capacity < 1)
+    return ffi::Error::InvalidArgument("dem_rebuild: bad cell grid");
+  // The batch from flags [M] (a result), the sizes from the buffers that define them:
+  // n_total pos's, n radius's, C idx's, W partner's, P pair_slot's, W_old old_partner's,
+  // (n_xi, P_old) old_xi's; every buffer is then checked against them.
+  const Batch batch = batch_of(flags, 0);
+  const int64_t M = batch.members;
   const int64_t nt = dim_from_end(pos, 1), n = dim_from_end(radius, 0);
   const int64_t C = dim_from_end(idx, 0), W = dim_from_end(partner, 1);
   const int64_t P = dim_from_end(pair_slot, 0), W_old = dim_from_end(old_partner, 1);
   const int64_t P_old = dim_from_end(old_xi, 0), n_xi = dim_from_end(old_xi, 1);
-  if (dim_from_end(pos, 0) != 2 || dim_from_end(cell, 0) != nt || dim_from_end(idx, 1) != nt ||
-      n > nt || dim_from_end(partner, 0) != n || dim_from_end(old_partner, 0) != n ||
-      dim_from_end(xi, 1) != n_xi || dim_from_end(xi, 0) != P || (n_xi != 0 && n_xi != 2))
-    return ffi::Error::InvalidArgument("dem_rebuild: inconsistent shapes");
-  if (g.cells_x < 1 || g.cells_z < 1 || g.capacity < 1)
-    return ffi::Error::InvalidArgument("dem_rebuild: bad cell grid");
-  const int64_t M = batch_of(flags, 0);
+  JSHEAR_CHECK(check_buffer(who, "flags", flags, I, batch, {}));
   struct In {
+    const char* name;
     const ffi::AnyBuffer* b;
-    size_t rank;
+    ffi::DataType type;
+    Dims member;
     int64_t stride;
   };
-  In ins[] = {{&pos, 2, 0},         {&cell, 1, 0},   {&radius, 1, 0},   {&mass, 1, 0},
-              {&old_partner, 2, 0}, {&old_xi, 2, 0}, {&old_error, 0, 0}};
-  for (auto& in : ins) {
-    const int64_t b = batch_of(*in.b, in.rank);
-    if (b != M && b != 1)
-      return ffi::Error::InvalidArgument("dem_rebuild: inconsistent batch sizes");
-    in.stride = b == 1 ? 0 : member_size(*in.b, in.rank);
-  }
+  In ins[] = {{"pos", &pos, F, {nt, 2}, 0},
+              {"cell", &cell, I, {nt}, 0},
+              {"radius", &radius, F, {n}, 0},
+              {"mass", &mass, F, {n}, 0},
+              {"old_partner", &old_partner, I, {W_old, n}, 0},
+              {"old_xi", &old_xi, F, {n_xi, P_old}, 0},
+              {"old_error", &old_error, U8, {}, 0}};
+  for (auto& in : ins)
+    JSHEAR_CHECK(check_buffer(who, in.name, *in.b, in.type, batch, in.member, true, &in.stride));
+  JSHEAR_CHECK(check_buffer(who, "idx", idx, I, batch, {nt, C}));
+  JSHEAR_CHECK(check_buffer(who, "error", error, U8, batch, {}));
+  JSHEAR_CHECK(check_buffer(who, "partner", partner, I, batch, {W, n}));
+  JSHEAR_CHECK(check_buffer(who, "pair_slot", pair_slot, I, batch, {P}));
+  JSHEAR_CHECK(check_buffer(who, "slot_pair", slot_pair, I, batch, {W, n}));
+  JSHEAR_CHECK(check_buffer(who, "pair_i", pair_i, I, batch, {P}));
+  JSHEAR_CHECK(check_buffer(who, "pair_j", pair_j, I, batch, {P}));
+  JSHEAR_CHECK(check_buffer(who, "pair_meff", meff, F, batch, {P}));
+  JSHEAR_CHECK(check_buffer(who, "xi", xi, F, batch, {n_xi, P}));
+  if (n > nt || (n_xi != 0 && n_xi != 2))
+    return ffi::Error::InvalidArgument(
+        "dem_rebuild: radius has " + std::to_string(n) + " grains of pos's " +
+        std::to_string(nt) + ", old_xi " + std::to_string(n_xi) + " rows (0 or 2)");
   thread_local Scratch<T> scratch;
   for (int64_t k = 0; k < M; ++k) {
     Member<T> m;
@@ -466,16 +464,7 @@ ffi::Error dem_rebuild_impl(double lx, double lz, double wall_radius, double ski
                             ffi::Result<ffi::AnyBuffer> pair_j,
                             ffi::Result<ffi::AnyBuffer> meff, ffi::Result<ffi::AnyBuffer> xi,
                             ffi::Result<ffi::AnyBuffer> flags) {
-  for (auto* b : {&cell, &old_partner, &*idx, &*partner, &*pair_slot, &*slot_pair, &*pair_i,
-                  &*pair_j, &*flags})
-    if (b->element_type() != ffi::DataType::S32)
-      return ffi::Error::InvalidArgument("dem_rebuild: index arrays must be int32");
-  if (old_error.element_type() != ffi::DataType::U8 || error->element_type() != ffi::DataType::U8)
-    return ffi::Error::InvalidArgument("dem_rebuild: error codes must be uint8");
   const auto dtype = pos.element_type();
-  for (auto* b : {&radius, &mass, &old_xi, &*meff, &*xi})
-    if (b->element_type() != dtype)
-      return ffi::Error::InvalidArgument("dem_rebuild: mixed float dtypes");
   if (dtype == ffi::DataType::F64)
     return run<double>(geometry<double>(lx, lz, wall_radius, skin, cutoff_sq, cells_x, cells_z,
                                         capacity),
@@ -486,7 +475,8 @@ ffi::Error dem_rebuild_impl(double lx, double lz, double wall_radius, double ski
                                       capacity),
                       pos, cell, radius, mass, old_partner, old_xi, old_error, *idx, *error,
                       *partner, *pair_slot, *slot_pair, *pair_i, *pair_j, *meff, *xi, *flags);
-  return ffi::Error::InvalidArgument("dem_rebuild: float32 or float64 only");
+  return ffi::Error::InvalidArgument(std::string("dem_rebuild: pos is ") + type_name(dtype) +
+                                     ", expected float32 or float64");
 }
 
 }  // namespace

@@ -29,9 +29,12 @@
 //   rows [M, n_steps, 7] (wall force bottom x, z, top x, z, ekin, ekin_rot, top_z);
 //   profile [M, n_steps, 2, n_bins] (sum of v_x, count per bin; n_bins >= 1, unused
 //   where attribute with_profile is false).
+// Every buffer's type and shape, and t, are checked before any is read (`check`): a
+// mismatch is an invalid-argument error naming the buffer and both shapes.
 
 #include <cmath>
 #include <cstdint>
+#include <string>
 #include <vector>
 
 #include "dem_contact_core.h"
@@ -46,13 +49,6 @@ struct Scene {
   bool moves_top, with_profile;
   int32_t bit_non_finite, bit_escaped, bit_excess;
 };
-
-// jnp.mod(a, b) for b > 0: C's fmod (exact), moved into [0, b) as XLA's floored mod.
-template <typename T>
-inline T floored_mod(T a, T b) {
-  T r = std::fmod(a, b);
-  return (r != T(0) && ((r < T(0)) != (b < T(0)))) ? r + b : r;
-}
 
 // jshear.dem.geometry.wrap: pos - side floor(pos / side), folded into [0, side).
 template <typename T>
@@ -333,7 +329,7 @@ void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Ta
   m.x = tb.x; m.z = tb.z; m.vx = tb.vx; m.vz = tb.vz; m.radius = tb.radius;
   m.omega = tb.omega;
   m.pair_i = s.pair_i; m.pair_j = s.pair_j; m.pair_slot = s.pair_slot; m.meff = s.meff;
-  m.xi = s.xi; m.partner = nullptr; m.slot_pair = nullptr;
+  m.xi = s.xi;
   m.force = s.force; m.torque = friction ? s.torque : nullptr;
   m.xi_out = friction ? s.xi : nullptr; m.wall = s.wall_force;
   bool excess = false;
@@ -358,24 +354,67 @@ struct Buffers {
       vw, t, need, rows, profile;
 };
 
+// Every buffer's type and shape, and each member's step t, checked before any is read:
+// the batch and n from pos [M, n, 2], P from pair_i [M, P], the rest from the attributes.
+// Sets the scene's n, n_total and P.
 template <typename T>
-ffi::Error run(const Scene<T>& scene_in, const Buffers& in, ffi::Result<ffi::AnyBuffer>* out) {
-  Scene<T> sc = scene_in;
-  const auto pd = in.pair_i.dimensions();
-  sc.P = pd.back();
-  sc.n = in.radius.dimensions().back();
+ffi::Error check(Scene<T>& sc, const Buffers& in, ffi::Result<ffi::AnyBuffer>* out,
+                 ffi::DataType F) {
+  constexpr const char* who = "dem_steps";
+  const auto I = ffi::DataType::S32, B = ffi::DataType::PRED;
+  if (sc.n_wall < 0 || sc.W < 0 || sc.n_steps < 1 || sc.n_bins < 1)
+    return ffi::Error::InvalidArgument(
+        "dem_steps: n_wall and width must be >= 0, n_steps and n_bins >= 1");
+  const Batch batch = batch_of(in.pos, 2);
+  sc.n = dim_from_end(in.pos, 1);
+  sc.P = dim_from_end(in.pair_i, 0);
   sc.n_total = sc.n + 2 * sc.n_wall;
-  const int64_t M = batch_of(in.radius, 1);
-  if (batch_of(in.pair_i, 1) != M || batch_of(in.pos, 2) != M || batch_of(in.vw, 0) != M ||
-      batch_of(in.rows, 2) != M)
-    return ffi::Error::InvalidArgument("dem_steps: every input must have the batch in front");
-  if (member_size(in.reference, 2) != 2 * sc.n_total)
-    return ffi::Error::InvalidArgument("dem_steps: reference must be [n_total, 2]");
-  if (member_size(in.rows, 2) != 7 * sc.n_steps ||
-      member_size(in.profile, 3) != 2 * sc.n_steps * sc.n_bins)
-    return ffi::Error::InvalidArgument("dem_steps: bad record buffers");
-  if (sc.law.friction && (member_size(in.omega, 1) != sc.n || member_size(in.xi, 2) != 2 * sc.P))
-    return ffi::Error::InvalidArgument("dem_steps: friction needs omega and xi");
+  const int64_t n = sc.n, P = sc.P, nw = sc.n_wall, ns = sc.n_steps;
+  const int64_t n_rot = sc.law.friction ? n : 0, n_xi = sc.law.friction ? 2 : 0;
+  struct Want {
+    const char* name;
+    const ffi::AnyBuffer& b;
+    ffi::DataType type;
+    Dims member;
+  };
+  // The updated buffers, in the order of the outputs that alias them, then the rest.
+  const Want wants[] = {
+      {"pos", in.pos, F, {n, 2}},          {"vel", in.vel, F, {n, 2}},
+      {"omega", in.omega, F, {n_rot}},     {"force", in.force, F, {n, 2}},
+      {"torque", in.torque, F, {n_rot}},   {"wall_offset", in.wall_offset, F, {2}},
+      {"top_z", in.top_z, F, {}},          {"top_vz", in.top_vz, F, {}},
+      {"time", in.time, F, {}},            {"wall_force", in.wall_force, F, {2, 2}},
+      {"xi", in.xi, F, {n_xi, P}},         {"status", in.status, I, {}},
+      {"t", in.t, I, {}},                  {"need", in.need, B, {}},
+      {"rows", in.rows, F, {ns, 7}},       {"profile", in.profile, F, {ns, 2, sc.n_bins}},
+      {"radius", in.radius, F, {n}},       {"mass", in.mass, F, {n}},
+      {"inertia", in.inertia, F, {n_rot}}, {"wall_x0", in.wall_x0, F, {2, nw}},
+      {"pair_i", in.pair_i, I, {P}},       {"pair_j", in.pair_j, I, {P}},
+      {"pair_slot", in.pair_slot, I, {P}}, {"pair_meff", in.meff, F, {P}},
+      {"reference", in.reference, F, {sc.n_total, 2}}, {"vw", in.vw, F, {}}};
+  constexpr int kUpdated = 16;
+  JSHEAR_CHECK(check_buffer(who, "pair_i", in.pair_i, I, batch, {P}));  // P's, first
+  for (const auto& w : wants) JSHEAR_CHECK(check_buffer(who, w.name, w.b, w.type, batch, w.member));
+  for (int k = 0; k < kUpdated; ++k) {
+    const std::string name = std::string(wants[k].name) + " (result)";
+    JSHEAR_CHECK(check_buffer(who, name.c_str(), *out[k], wants[k].type, batch, wants[k].member));
+  }
+  // t indexes the records: a member's next step, n_steps where it is done.
+  const int32_t* t = in.t.reinterpret_data<int32_t>();
+  for (int64_t k = 0; k < batch.members; ++k)
+    if (t[k] < 0 || t[k] > ns)
+      return ffi::Error::InvalidArgument(
+          "dem_steps: t of member " + std::to_string(k) + " is " + std::to_string(t[k]) +
+          ", outside [0, n_steps = " + std::to_string(ns) + "]");
+  return ffi::Error::Success();
+}
+
+template <typename T>
+ffi::Error run(const Scene<T>& scene_in, const Buffers& in, ffi::Result<ffi::AnyBuffer>* out,
+               ffi::DataType dtype) {
+  Scene<T> sc = scene_in;
+  JSHEAR_CHECK(check(sc, in, out, dtype));
+  const int64_t M = batch_of(in.pos, 2).members;
   thread_local Scratch<T> scratch;
   thread_local Tables<T> tables;
   // Outputs alias their inputs (jshear.dem.native_steps): write through the outputs.
@@ -430,17 +469,7 @@ ffi::Error dem_steps_impl(
     ffi::Result<ffi::AnyBuffer> o_status, ffi::Result<ffi::AnyBuffer> o_t,
     ffi::Result<ffi::AnyBuffer> o_need, ffi::Result<ffi::AnyBuffer> o_rows,
     ffi::Result<ffi::AnyBuffer> o_profile) {
-  for (auto* b : {&status, &t, &pair_i, &pair_j, &pair_slot})
-    if (b->element_type() != ffi::DataType::S32)
-      return ffi::Error::InvalidArgument("dem_steps: index arrays must be int32");
   const auto dtype = pos.element_type();
-  for (auto* b : {&vel, &omega, &force, &torque, &wall_offset, &top_z, &top_vz, &time,
-                  &wall_force, &xi, &rows, &profile, &radius, &mass, &inertia, &wall_x0,
-                  &meff, &reference, &vw})
-    if (b->element_type() != dtype)
-      return ffi::Error::InvalidArgument("dem_steps: mixed float dtypes");
-  if (need.element_type() != ffi::DataType::PRED)
-    return ffi::Error::InvalidArgument("dem_steps: need must be bool");
   // The outputs alias these inputs, in this order (jshear.dem.native_steps).
   ffi::Result<ffi::AnyBuffer> outs[] = {o_pos,    o_vel,        o_omega,  o_force,
                                         o_torque, o_wall_offset, o_top_z, o_top_vz,
@@ -465,9 +494,10 @@ ffi::Error dem_steps_impl(
     sc.bit_excess = int32_t(bit_excess);
     return sc;
   };
-  if (dtype == ffi::DataType::F64) return run<double>(scene(0.0), in, outs);
-  if (dtype == ffi::DataType::F32) return run<float>(scene(0.0f), in, outs);
-  return ffi::Error::InvalidArgument("dem_steps: float32 or float64 only");
+  if (dtype == ffi::DataType::F64) return run<double>(scene(0.0), in, outs, dtype);
+  if (dtype == ffi::DataType::F32) return run<float>(scene(0.0f), in, outs, dtype);
+  return ffi::Error::InvalidArgument(std::string("dem_steps: pos is ") + type_name(dtype) +
+                                     ", expected float32 or float64");
 }
 
 }  // namespace

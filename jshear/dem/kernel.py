@@ -245,8 +245,8 @@ def uses_compiled(choice: str) -> bool:
 def contact_forces(law: ContactLaw, dt: float, box, n: int, n_wall: int,
                    max_overlap: float, friction: bool,
                    x, z, vx, vz, radius, omega,
-                   pair_i, pair_j, pair_meff, pair_slot, xi,
-                   partner, slot_pair, vmap_method: str = "broadcast_all"):
+                   pair_i, pair_j, pair_meff, pair_slot, xi, width: int,
+                   vmap_method: str = "broadcast_all"):
     """Contact forces of one member (vmap it for a batch), as `contact_step`.
 
     Args:
@@ -259,8 +259,7 @@ def contact_forces(law: ContactLaw, dt: float, box, n: int, n_wall: int,
         bottom and top walls' grains).
       pair_i, pair_j: `[P]` int32 grains of each pair; pair_meff `[P]`; pair_slot `[P]`
         int32 (a pair where < W n); xi `[2, P]` history from the lower index's side.
-      partner, slot_pair: `[W, n]` int32 rows (padding n_total) and the pair each slot
-        reads (padding P).
+      width: W, the rows' slots (static).
       vmap_method: how vmap batches the call ("broadcast_all": a loop over the members
         in C++; "sequential": one call per member).
 
@@ -283,8 +282,7 @@ def contact_forces(law: ContactLaw, dt: float, box, n: int, n_wall: int,
     i32 = jnp.int32
     args = [jnp.asarray(a, dtype) for a in (x, z, vx, vz, radius, omega)]
     args += [jnp.asarray(pair_i, i32), jnp.asarray(pair_j, i32), jnp.asarray(pair_meff, dtype),
-             jnp.asarray(pair_slot, i32), jnp.asarray(xi, dtype), jnp.asarray(partner, i32),
-             jnp.asarray(slot_pair, i32)]
+             jnp.asarray(pair_slot, i32), jnp.asarray(xi, dtype)]
     n_xi = 2 if friction else 0
     out_types = (jax.ShapeDtypeStruct((n, 2), dtype),
                  jax.ShapeDtypeStruct((n if friction else 0,), dtype),
@@ -298,7 +296,7 @@ def contact_forces(law: ContactLaw, dt: float, box, n: int, n_wall: int,
         kn=f64(law.kn), kt=f64(law.kt), gamma_n=f64(law.gamma_n), gamma_t=f64(law.gamma_t),
         mu=f64(law.mu), limit_damping=np.bool_(law.limit_damping), dt=f64(dt),
         lx=f64(box[0]), lz=f64(box[1]), max_overlap=f64(max_overlap),
-        n_wall=np.int64(n_wall), friction=np.bool_(friction))
+        n_wall=np.int64(n_wall), friction=np.bool_(friction), width=np.int64(width))
     if not friction:
         torque, xi_new = None, None
     return force, torque, xi_new, wall_force, excess

@@ -119,7 +119,7 @@ def compiled_contact_step(cfg: SystemConfig, state, vw, lists,
     force, torque, xi, wall_force, excess = kernel.contact_forces(
         cfg.law, cfg.dt, (side[0], side[1]), cfg.n_grains, cfg.n_wall, cfg.max_overlap,
         friction, x, z, vx, vz, radius, omega, lists.pair_i, lists.pair_j, lists.pair_meff,
-        lists.pair_slot, state.xi if friction else None, state.partner, lists.slot_pair,
+        lists.pair_slot, state.xi if friction else None, state.partner.shape[-2],
         vmap_method=vmap_method)
     if not friction:
         torque, xi = state.torque, state.xi
