@@ -37,10 +37,11 @@ from jshear.result import Result  # noqa: E402
 from jshear.status import SimulationError  # noqa: E402
 from jshear.stopping import SweepStopped  # noqa: E402
 from jshear.commits import WriteError  # noqa: E402
+from jshear.io import SweepLocked  # noqa: E402
 from jshear._x64 import scope as x64  # noqa: E402
 
 __all__ = ["sweep", "plan", "load", "merge", "use_cpu_devices", "enable_compilation_cache",
-           "x64", "Result", "Program", "SimulationError", "SweepStopped", "WriteError",
+           "x64", "Result", "Program", "SimulationError", "SweepStopped", "WriteError", "SweepLocked",
            "models", "observables", "status", "__version__"]
 
 

@@ -100,9 +100,12 @@ def test_no_import_cycles_among_jshear_modules():
 
 
 def test_driver_cli_plan_plots_result_name_no_model():
-    for module in ("driver", "sweeps", "workers", "cli", "plan", "plots", "result", "io",
-                   "options", "program"):
-        text = (PACKAGE / f"{module}.py").read_text()
+    files = [PACKAGE / f"{module}.py" for module in (
+        "driver", "sweeps", "workers", "cli", "plan", "plots", "result", "options", "program")]
+    files += sorted((PACKAGE / "io").glob("*.py"))  # the sweep file's package
+    for path in files:
+        module = path.name
+        text = path.read_text()
         tree = ast.parse(text)
         strings = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant)
                    and isinstance(n.value, str)}
