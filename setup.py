@@ -12,12 +12,13 @@ The extension is optional: where it does not compile, the install goes on withou
 jshear runs the pure-JAX contact step (`jshear.dem.kernel.unavailable_reason()` says why).
 
 Environment:
-  JSHEAR_NATIVE=1   compile for this machine's CPU (-march=native). Off by default (the
-                    build must run on any x86-64): the law pass is compiled for AVX-512,
-                    AVX2 and baseline x86-64 anyway and picked at load time (GCC
-                    target_clones); measured in the prototype (800 grains, an AVX-512
-                    host, C++ alone): 38 us a member step with the clones, 39 us with
-                    -march=native, 63 us baseline x86-64 only.
+  JSHEAR_MARCH_NATIVE=1   compile for this machine's CPU (-march=native). Off by default
+                          (the build must run on any x86-64): the law pass is compiled
+                          for AVX-512, AVX2 and baseline x86-64 anyway and picked at load
+                          time (GCC target_clones); measured in the prototype (800
+                          grains, an AVX-512 host, C++ alone): 38 us a member step with
+                          the clones, 39 us with -march=native, 63 us baseline x86-64
+                          only.
 """
 
 import os
@@ -40,7 +41,7 @@ class BuildKernel(build_ext):
         flags = ["-std=c++17", "-O3", "-fopenmp-simd", "-fno-math-errno",
                  "-fno-trapping-math", "-ffp-contract=off", "-Wall", "-Wextra",
                  "-Werror=return-type", "-isystem", jax.ffi.include_dir()]
-        if os.environ.get("JSHEAR_NATIVE") == "1":
+        if os.environ.get("JSHEAR_MARCH_NATIVE") == "1":
             flags.append("-march=native")
         jaxlib_version = jaxlib.version.__version__
         for ext in self.extensions:

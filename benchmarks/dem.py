@@ -44,7 +44,7 @@ REPEATS = 5
 PRESHEAR = 2.0  # time units of shear before the timed steps
 
 
-def prepare(n_grains, lx, dtype, contact_kernel="auto", skin=None):
+def prepare(n_grains, lx, dtype, contact_kernel="auto", skin=None, paths=None):
     """One packing, relaxed under the pressure and then sheared at v_w = 1 for PRESHEAR
     time units, so that the timed steps see a dense sheared packing's contacts (cached
     in the temp folder across the benchmark's processes). Prepared in float64; float32
@@ -63,11 +63,11 @@ def prepare(n_grains, lx, dtype, contact_kernel="auto", skin=None):
     if walls != "pressure":
         extra["walls"] = walls
     prog = dem.program(vw=[1.0], seeds=1, n_grains=n_grains, lx=lx, duration=1.0, n_blocks=1,
-                       dtype=dtype, contact_kernel=contact_kernel, **extra)
+                       dtype=dtype, contact_kernel=contact_kernel, **extra, **(paths or {}))
     keys, params = member_keys(prog), member_params(prog, jnp.dtype(dtype))
     cache = os.path.join(tempfile.gettempdir(),
                          f"jshear-bench-sheared-{n_grains}-{lx:g}-float64.npz")
-    if dtype != "float64":  # the float64 packing, rounded
+    if dtype != "float64" or paths:  # the float64 packing (rounded), on the sweep's paths
         prepare(n_grains, lx, "float64")
     if os.path.exists(cache) or skin is not None:
         if not os.path.exists(cache):
@@ -97,14 +97,14 @@ def prepare(n_grains, lx, dtype, contact_kernel="auto", skin=None):
 
 # The paths a worker can time: the pure-JAX step; the compiled kernel as a sweep runs it
 # (the contact step, the rebuild and the steps between rebuilds compiled); the kernel with
-# XLA's steps around it ($JSHEAR_NATIVE_STEPS=0 while it is traced); and with the JAX
-# rebuild as well (also $JSHEAR_NATIVE_REBUILD=0).
+# XLA's steps around it (a program made with `_compiled_steps=False`); and with the JAX
+# rebuild as well (also `_compiled_rebuild=False`).
 # "<path>@<skin>" runs a path with another neighbour-list skin.
 PATH_KERNEL = {"jax": ("jax", {}),
                "compiled": ("compiled", {}),
-               "compiled-xla-steps": ("compiled", {"JSHEAR_NATIVE_STEPS": "0"}),
-               "compiled-jax-rebuild": ("compiled", {"JSHEAR_NATIVE_STEPS": "0",
-                                                     "JSHEAR_NATIVE_REBUILD": "0"})}
+               "compiled-xla-steps": ("compiled", {"_compiled_steps": False}),
+               "compiled-jax-rebuild": ("compiled", {"_compiled_steps": False,
+                                                     "_compiled_rebuild": False})}
 
 
 def jshear_case(n_grains, lx, members, group, steps, dtype, path, vw=1.0):
@@ -117,8 +117,9 @@ def jshear_case(n_grains, lx, members, group, steps, dtype, path, vw=1.0):
 
     from jshear.devices import in_groups
     name, _, skin = path.partition("@")  # "compiled@0.2": the path at skin 0.2
-    contact_kernel, env = PATH_KERNEL[name]
-    prog, carry, _ = prepare(n_grains, lx, dtype, contact_kernel, float(skin) if skin else None)
+    contact_kernel, paths = PATH_KERNEL[name]
+    prog, carry, _ = prepare(n_grains, lx, dtype, contact_kernel, float(skin) if skin else None,
+                             paths)
     carry = jax.tree_util.tree_map(lambda x: jnp.repeat(x, members, axis=0), carry)
     vws = jnp.full((members,), vw, jnp.dtype(dtype))
     n_rec = max(1, steps // prog.steps_per_record)
@@ -127,15 +128,7 @@ def jshear_case(n_grains, lx, members, group, steps, dtype, path, vw=1.0):
         lambda c, v, _: jax.lax.scan(lambda c, _: prog.record_fn(c, v), c, length=n_rec),
         group, members, in_axes=(0, 0, None), out_axes=(0, 1))
     def compiled(carry):
-        old = {k: os.environ.get(k) for k in env}
-        os.environ.update(env)
-        try:
-            return jax.jit(lambda c: chunk(c, vws, None)).lower(carry).compile()
-        finally:
-            for k, v in old.items():
-                os.environ.pop(k)
-                if v is not None:
-                    os.environ[k] = v
+        return jax.jit(lambda c: chunk(c, vws, None)).lower(carry).compile()
     f = compiled(carry)
     out = jax.block_until_ready(f(carry))[0]
     for _ in range(4):  # rows too narrow (a wider skin, a faster shear): wider, as the sweep

@@ -19,7 +19,7 @@ shared machine), best of REPEATS rounds of STEPS steps; microseconds per step:
                                                            # (between its markers)
     python benchmarks/dem_kernel.py --worker N LX DTYPE M  # one configuration (JSON)
 
-JSHEAR_KERNEL_LIB picks another build of the kernel (e.g. JSHEAR_NATIVE=1) to compare.
+JSHEAR_KERNEL_LIB picks another build of the kernel (e.g. built with JSHEAR_MARCH_NATIVE=1) to compare.
 """
 
 from __future__ import annotations

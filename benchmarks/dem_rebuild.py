@@ -1,5 +1,5 @@
 """Where a DEM step's time goes at v_w = 1 and 10, and what the
-compiled rebuild (`jshear.dem.native_rebuild`, csrc/dem_rebuild.cc) saves: `benchmarks/dem.py`'s sheared
+compiled rebuild (`jshear.dem.compiled_rebuild`, csrc/dem_rebuild.cc) saves: `benchmarks/dem.py`'s sheared
 packings (800 and 3200 grains), one member, float64, one core (`taskset`, one-thread
 XLA), the cases interleaved (each round times every case once), best of REPEATS rounds;
 process CPU time and wall time.
@@ -55,10 +55,10 @@ def measure(n_grains, lx):
 
     from dem import prepare
     from jshear import dem
-    from jshear.dem import native_rebuild, pairs, step
+    from jshear.dem import compiled_rebuild, pairs, step
     from jshear.dem.geometry import positions
     from jshear.dem.state import DemCarry
-    assert native_rebuild.available(), native_rebuild.unavailable_reason()
+    assert compiled_rebuild.available(), compiled_rebuild.unavailable_reason()
     prog, carry, _ = prepare(n_grains, lx, "float64", "compiled")
     cfg = dem.DemParams(n_grains=n_grains, lx=lx, duration=1.0, dtype="float64",
                         contact_kernel="compiled").shear_system()
@@ -95,14 +95,16 @@ def measure(n_grains, lx):
         "nudge alone": scan_k(nudged(lambda c: c)),
     }
 
+    def paths(rebuild):
+        """The program's paths of a chunk: XLA's steps around the compiled contact step
+        with the compiled or the JAX rebuild, or none; or ("steps") the steps compiled
+        too."""
+        return dict(_compiled_rebuild=rebuild != "jax", _compiled_steps=rebuild == "steps")
+
     @contextlib.contextmanager
     def tracing(rebuild="native"):
-        """While a chunk is traced: XLA's steps around the compiled contact step with the
-        compiled or the JAX rebuild, or none; or ("steps") the steps compiled too."""
-        names = ("JSHEAR_NATIVE_REBUILD", "JSHEAR_NATIVE_STEPS")
-        old_env, old_drift = {k: os.environ.get(k) for k in names}, step.drift
-        os.environ["JSHEAR_NATIVE_REBUILD"] = "0" if rebuild == "jax" else "1"
-        os.environ["JSHEAR_NATIVE_STEPS"] = "1" if rebuild == "steps" else "0"
+        """While a chunk is traced: for rebuild="none", the rebuild test forced false."""
+        old_drift = step.drift
         if rebuild == "none":
             def drift(*args):
                 return old_drift(*args)[0], jnp.array(False)
@@ -111,20 +113,20 @@ def measure(n_grains, lx):
             yield
         finally:
             step.drift = old_drift
-            for k, v in old_env.items():
-                os.environ.pop(k)
-                if v is not None:
-                    os.environ[k] = v
 
     def chunk(vw, rebuild, records=True, like=None):
         """The sweep's chunk (RECORDS intervals of its record function, every default
         record) at v_w, or (records=False) the same steps recording the stress only."""
         vws = jnp.full((1,), vw)
         n_sub = prog.steps_per_record
+        on = paths(rebuild)
         if records:
-            body = lambda c: prog.record_fn(c, vws)  # noqa: E731
+            p = prepare(n_grains, lx, "float64", "compiled", paths=on)[0]
+            body = lambda c: p.record_fn(c, vws)  # noqa: E731
         else:
-            body = lambda c: step.batched_steps(cfg, c, vws, 0.0, n_sub,  # noqa: E731
+            c_paths = cfg._replace(compiled_rebuild=on["_compiled_rebuild"],
+                                   compiled_steps=on["_compiled_steps"])
+            body = lambda c: step.batched_steps(c_paths, c, vws, 0.0, n_sub,  # noqa: E731
                                                 lambda s, obs: obs["stress"])
         with tracing(rebuild):
             return jax.jit(lambda c: jax.lax.scan(lambda c, _: body(c), c, length=RECORDS)[0]
@@ -252,8 +254,9 @@ def section(results, machine, load):
               "(kicks, drift, the rebuild test, energies, status, the loop); records: the "
               "sweep's records (every default one) less the stress only; rebuilds: the chunk "
               "less the chunk with its rebuild test forced false. These are XLA's steps "
-              "around the compiled contact step ($JSHEAR_NATIVE_STEPS=0); compiled steps: "
-              "the chunk as the sweep now runs it (`jshear.dem.native_steps`), and without "
+              "around the compiled contact step (a program made with `_compiled_steps=False`); "
+              "compiled steps: the chunk as the sweep now runs it (`jshear.dem.compiled_steps`), "
+              "and without "
               "its rebuilds (less rebuilds x the compiled rebuild's cost in the chunk):", "",
               "| grains | v_w | listed / touching pairs | rebuilds / 1000 steps | chunk, "
               "compiled rebuild | contact step | rest | records | rebuilds | ms per rebuild "

@@ -1,5 +1,5 @@
 // The DEM shear steps between two neighbour-list rebuilds as one XLA FFI call for the CPU
-// (jshear.dem.native_steps): what jshear.dem.step.batched_steps does between two
+// (jshear.dem.compiled_steps): what jshear.dem.step.batched_steps does between two
 // rebuilds, and the per-step values the sweep's records are made of, for a batch whose
 // members are looped over here ("broadcast_all"). Each member goes on from its own step
 // t until its list must be rebuilt (a particle moved more than skin / 2 since the list
@@ -16,7 +16,7 @@
 // member there, or at the chunk's end. Expressions and their association are those of
 // jshear.dem.step, without FMA (-ffp-contract=off); XLA may contract some, and sums its
 // reductions (the energies) in another order: agreement to rounding, not to the bit
-// (tests/test_native_steps.py). The forces keep the partner-order sums, so a trajectory
+// (tests/test_compiled_steps.py). The forces keep the partner-order sums, so a trajectory
 // does not depend on when the list is rebuilt.
 //
 // Buffers (a leading batch of M members on every one; updated in place, each output
@@ -417,7 +417,7 @@ ffi::Error run(const Scene<T>& scene_in, const Buffers& in, ffi::Result<ffi::Any
   const int64_t M = batch_of(in.pos, 2).members;
   thread_local Scratch<T> scratch;
   thread_local Tables<T> tables;
-  // Outputs alias their inputs (jshear.dem.native_steps): write through the outputs.
+  // Outputs alias their inputs (jshear.dem.compiled_steps): write through the outputs.
   auto f = [&](int k, int64_t size) { return out[k]->template reinterpret_data<T>() + size; };
   auto g = [&](int k, int64_t size) {
     return out[k]->template reinterpret_data<int32_t>() + size;
@@ -470,7 +470,7 @@ ffi::Error dem_steps_impl(
     ffi::Result<ffi::AnyBuffer> o_need, ffi::Result<ffi::AnyBuffer> o_rows,
     ffi::Result<ffi::AnyBuffer> o_profile) {
   const auto dtype = pos.element_type();
-  // The outputs alias these inputs, in this order (jshear.dem.native_steps).
+  // The outputs alias these inputs, in this order (jshear.dem.compiled_steps).
   ffi::Result<ffi::AnyBuffer> outs[] = {o_pos,    o_vel,        o_omega,  o_force,
                                         o_torque, o_wall_offset, o_top_z, o_top_vz,
                                         o_time,   o_wall_force, o_xi,     o_status,

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 from jshear import _x64
-from jshear.dem import kernel, native_rebuild, native_steps
+from jshear.dem import compiled_rebuild, compiled_steps, kernel
 
 pytestmark = pytest.mark.skipif(
-    not (kernel.available() and native_rebuild.available() and native_steps.available()),
+    not (kernel.available() and compiled_rebuild.available() and compiled_steps.available()),
     reason=f"no compiled handlers: {kernel.unavailable_reason()}")
 
 N, NW, P, W = 3, 1, 4, 2  # grains, grains per wall, pairs, row slots
@@ -124,7 +124,7 @@ REBUILD_ATTRS = dict(lx=F64(3.0), lz=F64(3.0), wall_radius=F64(0.5), skin=F64(0.
 def rebuild(**changed):
     ins, outs = _arrays(REBUILD_IN, changed), _arrays(REBUILD_OUT, changed)
     ins["mass"] = jnp.ones_like(ins["mass"])
-    call = jax.ffi.ffi_call(native_rebuild.TARGET, [spec(x) for x in outs.values()])
+    call = jax.ffi.ffi_call(compiled_rebuild.TARGET, [spec(x) for x in outs.values()])
     return jax.block_until_ready(call(*ins.values(), **REBUILD_ATTRS))
 
 
@@ -176,7 +176,7 @@ def steps(batch=(), start=None, **changed):
     ins["pair_slot"] = jnp.full_like(ins["pair_slot"], W * N)
     if start is not None:  # each member's t
         up["t"] = jnp.asarray(start, I32)
-    call = jax.ffi.ffi_call(native_steps.TARGET, [spec(x) for x in up.values()],
+    call = jax.ffi.ffi_call(compiled_steps.TARGET, [spec(x) for x in up.values()],
                             input_output_aliases={k: k for k in range(len(up))})
     return jax.block_until_ready(jax.jit(lambda *a: call(*a, **STEPS_ATTRS))(
         *up.values(), *ins.values()))

@@ -1,4 +1,4 @@
-"""The compiled neighbour-list rebuild (jshear.dem.native_rebuild, csrc/dem_rebuild.cc)
+"""The compiled neighbour-list rebuild (jshear.dem.compiled_rebuild, csrc/dem_rebuild.cc)
 against the JAX rebuild (jshear.dem.pairs.jax_rebuild), the reference: the whole carry
 it makes, jax-md's candidate list included, integers equal and floats bit for bit, on
 sheared packings of the small sweep, on random scenes between walls (float64 and
@@ -22,19 +22,19 @@ from jax_md import dataclasses
 from jshear import dem
 from jshear import status as jstatus
 from jshear.contact import ContactLaw
-from jshear.dem import kernel, native_rebuild, pairs, step
+from jshear.dem import kernel, compiled_rebuild, pairs, step
 from jshear.dem.config import SystemConfig
 from jshear.dem.state import DemCarry, DemState
 from jshear.program import member_keys, member_params
 from test_kernel import DEM_SCENE_SHORT, scene
 
-def _native_ready() -> bool:
-    return kernel.available() and native_rebuild.available()
+def _compiled_ready() -> bool:
+    return kernel.available() and compiled_rebuild.available()
 
 
-needs_native = pytest.mark.skipif(
-    not _native_ready(), reason="no compiled rebuild: "
-    f"{kernel.unavailable_reason() or native_rebuild.unavailable_reason()}")
+needs_compiled = pytest.mark.skipif(
+    not _compiled_ready(), reason="no compiled rebuild: "
+    f"{kernel.unavailable_reason() or compiled_rebuild.unavailable_reason()}")
 
 
 def _batch(states):
@@ -50,7 +50,7 @@ def both(cfg, carry, width=None):
     """(compiled, JAX) rebuilds of `carry` into rows of `width` slots (None: the
     states'), each jitted on its own."""
     c = cfg._replace(contact_kernel="compiled")
-    native = jax.jit(lambda x: pairs._native_rebuild(c, width, x))(carry)
+    native = jax.jit(lambda x: pairs._compiled_rebuild(c, width, x))(carry)
     ref = jax.jit(lambda x: pairs.jax_rebuild(c, x, width))(carry)
     return native, ref
 
@@ -106,7 +106,7 @@ def sheared(dem_small_file):
     return cfg, carries
 
 
-@needs_native
+@needs_compiled
 @pytest.mark.usefixtures("x64")
 @pytest.mark.parametrize("which", [0, 1, 2])
 def test_sheared_packings(sheared, which):
@@ -121,14 +121,14 @@ def test_sheared_packings(sheared, which):
     assert_same(*both(cfg, carry, 2 * carry.state.partner.shape[-2]))
 
 
-@needs_native
+@needs_compiled
 @pytest.mark.usefixtures("x64")
 def test_dispatch_takes_the_handler_on_the_compiled_path_only(sheared):
     cfg, carries = sheared
 
     def calls(path):
         jaxpr = jax.make_jaxpr(lambda c: pairs.rebuild(cfg._replace(contact_kernel=path), c))
-        return native_rebuild.TARGET in str(jaxpr(carries[0]))
+        return compiled_rebuild.TARGET in str(jaxpr(carries[0]))
     assert calls("compiled") and not calls("jax")
 
 
@@ -139,7 +139,7 @@ def scene_batch(seeds, dtype="float64", friction=True, width=12):
     return members[0][0], _batch([m[1] for m in members])
 
 
-@needs_native
+@needs_compiled
 @pytest.mark.usefixtures("x64")
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 @pytest.mark.parametrize("friction", [True, False])
@@ -162,7 +162,7 @@ def jaxmd_d2(cfg, a, b):
     return d[0] * d[0] + d[1] * d[1]
 
 
-@needs_native
+@needs_compiled
 @pytest.mark.usefixtures("x64")
 def test_across_the_periodic_boundary_and_on_cell_boundaries():
     """The scenes shifted in x (wall grains with them) so that grains straddle x = 0 and
@@ -201,7 +201,7 @@ def test_across_the_periodic_boundary_and_on_cell_boundaries():
         assert (j in idx[i]) == (jaxmd_d2(cfg, edges[4 + 2 * k], edges[5 + 2 * k]) < cut2)
 
 
-@needs_native
+@needs_compiled
 @pytest.mark.usefixtures("x64")
 def test_rows_one_slot_short_flagged_alike():
     """Rows exactly as wide as the fullest one (no overflow), and one slot narrower: the
@@ -240,7 +240,7 @@ def lattice(width):
     return cfg, _batch([state])
 
 
-@needs_native
+@needs_compiled
 @pytest.mark.usefixtures("x64")
 def test_pair_list_overflow_flagged_alike():
     cfg, states = lattice(6)
@@ -255,7 +255,7 @@ def test_pair_list_overflow_flagged_alike():
     assert not overflowed(ref).any() and rows_filled(ref)[1][0] == 3 * cfg.n_grains
 
 
-@needs_native
+@needs_compiled
 @pytest.mark.usefixtures("x64")
 def test_candidate_and_cell_list_overflow_flagged_alike():
     """A jax-md candidate list of 6 slots (rows of the cutoff hold more): the same
@@ -290,7 +290,7 @@ def test_candidate_and_cell_list_overflow_flagged_alike():
 def test_float32_without_x64():
     """float32 outside jax's 64-bit mode (jax-md then divides the positions by its cell
     size in float32)."""
-    if not _native_ready():
+    if not _compiled_ready():
         pytest.skip("no compiled rebuild")
     with jax.enable_x64(False):
         members = [scene(s, dtype="float32") for s in (0, 1)]
@@ -303,7 +303,7 @@ def test_float32_without_x64():
 
 # --- vmap, derivatives, fallback ------------------------------------------------------
 
-@needs_native
+@needs_compiled
 @pytest.mark.usefixtures("x64")
 def test_under_vmap():
     """A vmap over batches of members (the handler's batch is then both axes)."""
@@ -318,7 +318,7 @@ def test_under_vmap():
     assert_same(flat, both(cfg, carry)[1])
 
 
-@needs_native
+@needs_compiled
 @pytest.mark.usefixtures("x64")
 def test_derivatives_are_those_of_the_jax_rebuild():
     cfg, states = scene_batch([0])
@@ -344,7 +344,7 @@ def test_derivatives_are_those_of_the_jax_rebuild():
 def no_handler(monkeypatch):
     """The compiled rebuild as if its shared object were missing."""
     kernel.available()  # the kernel itself loaded before (as in a session that used it)
-    state = native_rebuild._HANDLER.state
+    state = compiled_rebuild._HANDLER.state
     saved = dict(state)
     monkeypatch.setenv("JSHEAR_KERNEL_LIB", "/nonexistent/libjshear_missing.so")
     state.clear()
@@ -355,45 +355,53 @@ def no_handler(monkeypatch):
 
 @pytest.mark.usefixtures("x64")
 def test_fallback_to_the_jax_rebuild(no_handler):
-    assert not native_rebuild.available()
-    assert "OSError" in native_rebuild.unavailable_reason()
+    assert not compiled_rebuild.available()
+    assert "OSError" in compiled_rebuild.unavailable_reason()
     cfg, states = scene_batch([0])
     carry = carry_of(cfg, states, 12)
     path = "compiled" if kernel.available() else "jax"
     c = cfg._replace(contact_kernel=path)
-    assert native_rebuild.TARGET not in str(jax.make_jaxpr(lambda x: pairs.rebuild(c, x))(carry))
+    assert compiled_rebuild.TARGET not in str(jax.make_jaxpr(lambda x: pairs.rebuild(c, x))(carry))
     assert_same(jax.jit(lambda x: pairs.rebuild(c, x))(carry),
                 jax.jit(lambda x: pairs.jax_rebuild(c, x))(carry))
 
 
-def test_switched_off(monkeypatch):
-    monkeypatch.setenv("JSHEAR_NATIVE_REBUILD", "0")
-    assert not native_rebuild.enabled()
-    monkeypatch.setenv("JSHEAR_NATIVE_REBUILD", "1")
-    assert native_rebuild.enabled()
+@needs_compiled
+@pytest.mark.usefixtures("x64")
+def test_switched_off():
+    """`SystemConfig.compiled_rebuild=False`: the JAX rebuild, where the compiled one
+    would run."""
+    cfg, states = scene_batch([0])
+    c = cfg._replace(contact_kernel="compiled")
+    carry = carry_of(c, states, 12)
+    for on in (True, False):
+        text = str(jax.make_jaxpr(lambda x: pairs.rebuild(c._replace(compiled_rebuild=on),
+                                                          x))(carry))
+        assert (compiled_rebuild.TARGET in text) == on
 
 
 # --- Whole chunks of a sweep -------------------------------------------------------------
 
-@needs_native
+@needs_compiled
 @pytest.mark.usefixtures("x64")
 @pytest.mark.parametrize("vw", [1.0, 10.0])
-def test_sweep_chunk_same_records_with_either_rebuild(dem_small_file, monkeypatch, vw):
+def test_sweep_chunk_same_records_with_either_rebuild(dem_small_file, vw):
     """Ten record intervals of the sweep (its record function, every default record) on
     the compiled path, rebuilt by the handler or by JAX: the same records and carry, bit
-    for bit. (The JAX rebuild is picked where the chunk is traced.)"""
+    for bit. (The JAX rebuild: the program made with `_compiled_rebuild=False`.)"""
     prog = dem.program(vw=[vw], seeds=[0, 1], n_blocks=1, contact_kernel="compiled",
                        **dict(DEM_SCENE_SHORT, packings=dem_small_file))
     carry = prog.init_fn(member_keys(prog), member_params(prog, jnp.float64), {})
     vws = jnp.full((2,), vw)
 
-    def chunk():
-        return jax.jit(lambda c: jax.lax.scan(lambda c, _: prog.record_fn(c, vws), c,
+    def chunk(compiled):
+        p = dem.program(vw=[vw], seeds=[0, 1], n_blocks=1, contact_kernel="compiled",
+                        _compiled_rebuild=compiled,
+                        **dict(DEM_SCENE_SHORT, packings=dem_small_file))
+        return jax.jit(lambda c: jax.lax.scan(lambda c, _: p.record_fn(c, vws), c,
                                               length=10))(carry)
-    monkeypatch.setenv("JSHEAR_NATIVE_REBUILD", "1")
-    native = chunk()
-    monkeypatch.setenv("JSHEAR_NATIVE_REBUILD", "0")
-    ref = chunk()
+    native = chunk(True)
+    ref = chunk(False)
     assert_same(native, ref)
     end = ref[0]
     assert not overflowed(end).any()

@@ -67,6 +67,12 @@ class SystemConfig(NamedTuple):
         dynamics are integrated.
       contact_kernel: the contact step's path, "auto", "compiled" or "jax"
         (`jshear.dem.kernel`).
+      compiled_rebuild, compiled_steps: where the contact step is compiled, whether the
+        neighbour-list rebuild (`jshear.dem.compiled_rebuild`) and the steps between
+        rebuilds (`jshear.dem.compiled_steps`) are too (default True; False, for
+        comparisons in tests and benchmarks, keeps the JAX rebuild or XLA's steps:
+        `jshear.dem.program(_compiled_rebuild=False, _compiled_steps=False)`). Static,
+        so every compiled program is keyed on them.
     """
 
     n_grains: int
@@ -87,6 +93,8 @@ class SystemConfig(NamedTuple):
     friction: bool | None = None
     fixed_top: bool = False
     contact_kernel: str = "auto"
+    compiled_rebuild: bool = True
+    compiled_steps: bool = True
 
 
 class SceneConfig(NamedTuple):

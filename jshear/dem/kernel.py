@@ -19,7 +19,7 @@ Paths (`DemParams.contact_kernel`, `SystemConfig.contact_kernel`):
 
 The shared object is built by `pip install -e .` (setup.py, an optional extension:
 jshear/dem/_contact_kernel*.so); $JSHEAR_KERNEL_LIB names another build of it (a path).
-It holds the compiled rebuild and steps too (`native_rebuild`, `native_steps`), which run
+It holds the compiled rebuild and steps too (`compiled_rebuild`, `compiled_steps`), which run
 where this kernel does.
 It says which XLA FFI API version it was built against (`build_info`), and it is handed
 to XLA only where the running jaxlib registers that version (`runtime_ffi_api`): an object

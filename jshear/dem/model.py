@@ -3,6 +3,7 @@ wall at the pressure, relaxation), then shear, recorded every `sample_every`."""
 
 from __future__ import annotations
 
+import dataclasses as std_dataclasses
 import functools
 import warnings
 
@@ -12,6 +13,7 @@ import numpy as np
 from jax_md import dataclasses
 
 from jshear import devices as jdevices
+from jshear._checks import check_bool
 from jshear import params as jparams
 from jshear.dem import kernel
 from jshear.dem import packings as jpackings
@@ -78,8 +80,12 @@ def _prepare(cfg: SystemConfig, params: DemParams, states, timing: dict, group):
     return carry, done, steps
 
 
-def build(vws, params: DemParams, options) -> Program:
+def build(vws, params: DemParams, options, *, compiled_rebuild: bool = True,
+          compiled_steps: bool = True) -> Program:
     """The DEM shear scene as a sweep Program (`Model.build`).
+
+    compiled_rebuild, compiled_steps: `SystemConfig`'s (False: the JAX rebuild, XLA's
+    steps around the compiled contact step; for comparisons), in its static key.
 
     Raises:
       ValueError: bad options; contact_kernel="compiled" where the compiled kernel
@@ -87,14 +93,15 @@ def build(vws, params: DemParams, options) -> Program:
     """
     _check_options(params, options)
     kernel.check_choice(params.contact_kernel)
-    cfg = params.system()
+    paths = dict(compiled_rebuild=compiled_rebuild, compiled_steps=compiled_steps)
+    cfg = params.system()._replace(**paths)
     seeds, P, S = options.seeds, len(vws), len(options.seeds)
     records = options.records
     scene = _scene(params.scene(), cfg)
 
     def init_scene(keys):
         return jdevices.spread(scene, keys.shape[0], options.member_group)(keys)
-    cfg_shear = params.shear_system()
+    cfg_shear = params.shear_system()._replace(**paths)
     record_fn = records_fn(cfg_shear, params.steps_per_record, records, params.profile(),
                            params.density)
     packing_meta = dict(jparams.packing_fields(params), seed=options.base_seed)
@@ -215,7 +222,8 @@ MODEL = ModelSpec(
 )
 
 
-def program(**kwargs) -> Program:
+def program(*, _compiled_rebuild: bool = True, _compiled_steps: bool = True,
+            **kwargs) -> Program:
     """The DEM shear scene as a sweep Program, from the keyword arguments of
     `jshear.sweep("dem", ...)`: `vw` (the sweep axis: wall speeds >= 0, bottom wall +vw
     and top wall -vw in x), `seeds` (each seed is its own packing, prepared once and
@@ -232,5 +240,12 @@ def program(**kwargs) -> Program:
     ekin_rot, gap, inertial_number, velocity_profile, n_sb, plastic_events that are
     computed (velocity_profile costs n_bins floats per sample: drop it at paper scale).
     member_group: "auto" (default): 1 on a CPU, all members on a GPU.
+
+    _compiled_rebuild, _compiled_steps: private, for tests and benchmarks that compare
+    paths: False keeps the JAX rebuild, or XLA's steps, around the compiled contact step
+    (`SystemConfig.compiled_rebuild`, `compiled_steps`: part of the program's static key).
     """
-    return build_program(MODEL, **kwargs)
+    paths = dict(compiled_rebuild=check_bool("_compiled_rebuild", _compiled_rebuild),
+                 compiled_steps=check_bool("_compiled_steps", _compiled_steps))
+    return build_program(std_dataclasses.replace(MODEL, build=functools.partial(build, **paths)),
+                         **kwargs)

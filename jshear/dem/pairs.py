@@ -13,7 +13,7 @@ run is the same whether the list is rebuilt every step or rarely, alone or batch
 
 `rebuild` runs `jax_rebuild` (the reference, the GPU and derivative path), or, where the
 contact step takes the compiled kernel, the same rebuild as compiled C++
-(`jshear.dem.native_rebuild`): the same carry to the bit, ~23x cheaper on a CPU, where
+(`jshear.dem.compiled_rebuild`): the same carry to the bit, ~23x cheaper on a CPU, where
 XLA's code for jax-md's cell-list update made a rebuild cost 6.4 ms at 800 grains
 (benchmarks/RESULTS.md, "The neighbour-list rebuild").
 """
@@ -29,7 +29,7 @@ import numpy as np
 from jax_md import dataclasses, partition
 
 from jshear import status as jstatus
-from jshear.dem import native_rebuild
+from jshear.dem import compiled_rebuild
 from jshear.dem.config import SystemConfig
 from jshear.dem.geometry import box, displacement, min_image, positions
 from jshear.dem.state import DemCarry
@@ -194,20 +194,20 @@ def _grid_key(cfg: SystemConfig):
 @functools.lru_cache(maxsize=None)
 def neighbor_fn(cfg: SystemConfig):
     """jax-md's Dense cell-list neighbour function over bulk and wall grains (and, for the
-    compiled rebuild, jax-md's numbers of it, `native_rebuild.grid_of`, made with it)."""
+    compiled rebuild, jax-md's numbers of it, `compiled_rebuild.grid_of`, made with it)."""
     fns = partition.neighbor_list(displacement(cfg), box(cfg), cutoff(cfg), dr_threshold=0.0,
                                   capacity_multiplier=1.0,
                                   format=partition.NeighborListFormat.Dense)
-    _GRIDS.setdefault(_grid_key(cfg), native_rebuild.grid_of(box(cfg), cutoff(cfg)))
+    _GRIDS.setdefault(_grid_key(cfg), compiled_rebuild.grid_of(box(cfg), cutoff(cfg)))
     return fns
 
 
-def grid(cfg: SystemConfig) -> native_rebuild.Grid:
-    """The `native_rebuild.Grid` of `neighbor_fn(cfg)`'s lists (made now where no list
+def grid(cfg: SystemConfig) -> compiled_rebuild.Grid:
+    """The `compiled_rebuild.Grid` of `neighbor_fn(cfg)`'s lists (made now where no list
     of this geometry was made before)."""
     key = _grid_key(cfg)
     if key not in _GRIDS:
-        _GRIDS[key] = native_rebuild.grid_of(box(cfg), cutoff(cfg))
+        _GRIDS[key] = compiled_rebuild.grid_of(box(cfg), cutoff(cfg))
     return _GRIDS[key]
 
 
@@ -215,15 +215,15 @@ def rebuild(cfg: SystemConfig, carry: DemCarry, width: int | None = None) -> Dem
     """New rows of `width` slots (static; None: the states' width) and their pair
     lists for a batch, each pair's history moved to the same pair in the new list.
 
-    The compiled rebuild (`native_rebuild`) where the contact step takes the compiled
-    kernel and the handler serves the list (decided at trace time), the JAX rebuild
+    The compiled rebuild (`compiled_rebuild`) where the contact step takes the compiled
+    kernel, `cfg.compiled_rebuild` and the handler serves the list (decided at trace time), the JAX rebuild
     (`jax_rebuild`, the reference) elsewhere: the same carry, integers and bits alike.
     """
     states = carry.state
     history_fits = states.xi.shape[-1] == pair_capacity(states.partner.shape[-2], cfg.n_grains)
-    if history_fits and native_rebuild.uses_native(cfg.contact_kernel,
-                                                   carry.contacts.candidates, grid(cfg)):
-        return _native_rebuild(cfg, width, carry)
+    if history_fits and compiled_rebuild.uses_compiled(cfg, carry.contacts.candidates,
+                                                       grid(cfg)):
+        return _compiled_rebuild(cfg, width, carry)
     return jax_rebuild(cfg, carry, width)
 
 
@@ -257,7 +257,7 @@ def jax_rebuild(cfg: SystemConfig, carry: DemCarry, width: int | None = None) ->
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def _native_rebuild(cfg: SystemConfig, width: int | None, carry: DemCarry) -> DemCarry:
+def _compiled_rebuild(cfg: SystemConfig, width: int | None, carry: DemCarry) -> DemCarry:
     """`jax_rebuild` by the compiled handler, the members of the batch looped over in
     C++; the carry's structure, jax-md's candidate list included, is the JAX rebuild's.
     (The history `[n_xi, P]` must be that of rows of the states' width: P =
@@ -268,7 +268,7 @@ def _native_rebuild(cfg: SystemConfig, width: int | None, carry: DemCarry) -> De
     width = states.partner.shape[-2] if width is None else width
     pos_all = jax.vmap(lambda s: positions(cfg, s))(states)
     call = functools.partial(
-        native_rebuild.rebuild_lists, box=box(cfg), grid=grid(cfg),
+        compiled_rebuild.rebuild_lists, box=box(cfg), grid=grid(cfg),
         cell_capacity=cand.cell_list_capacity, max_occupancy=cand.max_occupancy,
         wall_radius=cfg.wall_radius, skin=cfg.skin, width=width,
         n_pairs=pair_capacity(width, n))
@@ -282,8 +282,8 @@ def _native_rebuild(cfg: SystemConfig, width: int | None, carry: DemCarry) -> De
                     Lists(nbrs, pair_slot, slot_pair, pair_i, pair_j, meff))
 
 
-@_native_rebuild.defjvp
-def _native_rebuild_jvp(cfg, width, primals, tangents):
+@_compiled_rebuild.defjvp
+def _compiled_rebuild_jvp(cfg, width, primals, tangents):
     # The handler has no derivative rules: differentiate the JAX rebuild (the values
     # under differentiation are then its own, the same).
     return jax.jvp(lambda c: jax_rebuild(cfg, c, width), primals, tangents)

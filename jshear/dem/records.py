@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from jshear import observables as jobservables
-from jshear.dem import native_steps
+from jshear.dem import compiled_steps
 from jshear.dem.config import ProfileConfig, SystemConfig
 from jshear.dem.geometry import positions
 from jshear.dem.step import observables
@@ -44,10 +44,10 @@ def records_fn(cfg: SystemConfig, n_sub: int, names, prof: ProfileConfig, densit
     inertial_scale = 2.0 / math.sqrt(cfg.pressure / density)  # gamma_dot = 2 v_w / gap, d = 1
 
     def record_fn(carry, vw):
-        # The steps (compiled where the contact step is, `native_steps`) give each step's
+        # The steps (compiled where the contact step is, `compiled_steps`) give each step's
         # walls' force, energies and top wall height, and the profile's binned sums.
-        carry, rows, sums = native_steps.steps(cfg, carry, vw, 0.0, n_sub,
-                                               prof.n_bins if profile else 0)
+        carry, rows, sums = compiled_steps.steps(cfg, carry, vw, 0.0, n_sub,
+                                                 prof.n_bins if profile else 0)
         wall_force = rows[..., :4].reshape(rows.shape[:-1] + (2, 2))
         obs = observables(cfg, wall_force, rows[..., 4], rows[..., 5], rows[..., 6])
         rec = {k: jnp.mean(obs[k], axis=0) for k in names if k in STEP_RECORDS}

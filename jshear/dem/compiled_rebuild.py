@@ -12,15 +12,15 @@ component and a size-2 reduction per candidate) costs 5.9 ms a rebuild at 800 gr
 It runs where the contact step takes the compiled kernel (`kernel.uses_compiled`), the
 handler is found and the list's geometry is one it serves (`supports`: a cell list of at
 least 3 cells a side); elsewhere, and under differentiation (a custom JVP), the JAX
-rebuild runs. $JSHEAR_NATIVE_REBUILD=0 turns it off (for comparisons; read when a step is
-traced). The handler lives in the contact kernel's shared object
+rebuild runs; and where the system's `SystemConfig.compiled_rebuild` is False (for
+comparisons: `jshear.dem.program(_compiled_rebuild=False)`; part of the static
+configuration, and so of every compiled program's key). The handler lives in the contact kernel's shared object
 (`kernel.library_path()`: $JSHEAR_KERNEL_LIB names another build of it). Under `jax.vmap` the call gets every input with
 the batch in front ("broadcast_all") and loops over the members in C++.
 """
 
 from __future__ import annotations
 
-import os
 from typing import NamedTuple
 
 import jax
@@ -29,6 +29,7 @@ import numpy as np
 from jax_md import util as jmd_util
 
 from jshear.dem import kernel
+from jshear.dem.config import SystemConfig
 
 TARGET = "jshear_dem_rebuild"
 _SYMBOL = "JshearDemRebuild"
@@ -43,11 +44,6 @@ def available() -> bool:
 def unavailable_reason() -> str | None:
     """Why `available()` is False (None where it is True)."""
     return _HANDLER.unavailable_reason()
-
-
-def enabled() -> bool:
-    """$JSHEAR_NATIVE_REBUILD is not "0"."""
-    return os.environ.get("JSHEAR_NATIVE_REBUILD", "1") != "0"
 
 
 class Grid(NamedTuple):
@@ -86,11 +82,11 @@ def supports(candidates, grid: Grid) -> bool:
     return min(grid.cells) >= 3 and candidates.max_occupancy < 9 * capacity
 
 
-def uses_native(choice: str, candidates, grid: Grid) -> bool:
+def uses_compiled(cfg: SystemConfig, candidates, grid: Grid) -> bool:
     """Whether a system's rebuild takes the compiled path (decided when it is traced): the
-    contact step's path (`contact_kernel=choice`) is the compiled one, the handler is
-    available and serves the list."""
-    return (enabled() and kernel.uses_compiled(choice) and available()
+    contact step's path (`cfg.contact_kernel`) is the compiled one, `cfg.compiled_rebuild`,
+    the handler is available and serves the list."""
+    return (cfg.compiled_rebuild and kernel.uses_compiled(cfg.contact_kernel) and available()
             and supports(candidates, grid))
 
 

@@ -1,8 +1,8 @@
-"""The shear steps as one compiled call (jshear.dem.native_steps, csrc/dem_steps.cc)
+"""The shear steps as one compiled call (jshear.dem.compiled_steps, csrc/dem_steps.cc)
 against the reference (`reference_steps`: jshear.dem.step.batched_steps), on the small
 scene's sheared packings: the same trajectory and records to rounding at slow and fast
 shear, bitwise independent of the batch and of the chunk's length (its rebuilds fall
-elsewhere), the status flags, the derivative path and the switch."""
+elsewhere), the status flags, the derivative path and the switches."""
 
 from __future__ import annotations
 
@@ -14,11 +14,11 @@ from jax_md import dataclasses
 
 from jshear import _x64, dem
 from jshear import status as jstatus
-from jshear.dem import kernel, native_steps
+from jshear.dem import compiled_rebuild, compiled_steps, kernel
 from jshear.program import member_keys, member_params
 
-pytestmark = pytest.mark.skipif(not native_steps.available(),
-                                reason=f"no compiled steps: {native_steps.unavailable_reason()}")
+pytestmark = pytest.mark.skipif(not compiled_steps.available(),
+                                reason=f"no compiled steps: {compiled_steps.unavailable_reason()}")
 
 SCENE = dict(n_grains=60, lx=8.0, packing_start=0.45, relax_ekin=1e-6, duration=1.0,
              sample_every=0.1)
@@ -43,8 +43,8 @@ def start(dem_small_file):
         return cfg, carry
 
 
-def run(cfg, carry, vw, n_steps, native=True):
-    fn = native_steps._steps if native else native_steps.reference_steps
+def run(cfg, carry, vw, n_steps, compiled=True):
+    fn = compiled_steps._steps if compiled else compiled_steps.reference_steps
     return jax.jit(lambda c, v: fn(cfg, 0.0, n_steps, N_BINS, c, v))(carry, jnp.asarray(vw))
 
 
@@ -69,7 +69,7 @@ def test_matches_the_reference(start, vw):
     got_c, got_rows, got_prof = run(cfg, carry, vws, 2000)
     for path in ("compiled", "jax"):
         c = cfg._replace(contact_kernel=path)
-        ref_c, ref_rows, ref_prof = run(c, carry, vws, 2000, native=False)
+        ref_c, ref_rows, ref_prof = run(c, carry, vws, 2000, compiled=False)
         np.testing.assert_allclose(got_c.state.pos, ref_c.state.pos, rtol=0, atol=1e-9)
         np.testing.assert_allclose(got_c.state.vel, ref_c.state.vel, rtol=0, atol=1e-8)
         np.testing.assert_allclose(got_rows, ref_rows, rtol=0,
@@ -129,8 +129,8 @@ def test_derivatives_are_the_references(start):
     cfg, carry = start
     vw = jnp.asarray([1.0, 1.0])
 
-    def f(native):
-        fn = native_steps._steps if native else native_steps.reference_steps
+    def f(compiled):
+        fn = compiled_steps._steps if compiled else compiled_steps.reference_steps
 
         def rows(vel):
             c = dataclasses.replace(carry, state=dataclasses.replace(carry.state, vel=vel))
@@ -143,21 +143,47 @@ def test_derivatives_are_the_references(start):
     assert float(np.max(np.abs(t_r))) > 0
 
 
-def test_switch_and_fallback(monkeypatch, start):
+def test_switch_and_fallback(start):
     cfg, _ = start
-    assert native_steps.uses_native(cfg)
-    assert not native_steps.uses_native(cfg._replace(contact_kernel="jax"))
-    monkeypatch.setenv("JSHEAR_NATIVE_STEPS", "0")
-    assert not native_steps.uses_native(cfg)
+    assert compiled_steps.uses_compiled(cfg)
+    assert not compiled_steps.uses_compiled(cfg._replace(contact_kernel="jax"))
+    assert not compiled_steps.uses_compiled(cfg._replace(compiled_steps=False))
     assert kernel.uses_compiled(cfg.contact_kernel)
+
+
+def test_switches_are_part_of_the_program(monkeypatch, start, dem_small_file):
+    """Programs made one after another in one process with the switches changed between
+    them: their static keys (the key of the driver's compiled chunks) differ, and each
+    one's chunk takes its own paths. The environment variables that once switched them
+    ($JSHEAR_NATIVE_STEPS, $JSHEAR_NATIVE_REBUILD) change nothing."""
+    _, carry = start
+    vws = jnp.ones((2,))
+
+    def made(**paths):
+        prog = dem.program(vw=[1.0], seeds=[0, 1], n_blocks=1, contact_kernel="compiled",
+                           **dict(SCENE, packings=dem_small_file), **paths)
+        text = str(jax.make_jaxpr(lambda c: prog.record_fn(c, vws))(carry))
+        return prog.static_key, (compiled_steps.TARGET in text,
+                                 compiled_rebuild.TARGET in text)
+    monkeypatch.setenv("JSHEAR_NATIVE_STEPS", "0")
+    monkeypatch.setenv("JSHEAR_NATIVE_REBUILD", "0")
+    runs = {paths: made(_compiled_steps=paths[0], _compiled_rebuild=paths[1])
+            for paths in [(True, True), (False, True), (False, False), (True, True)]}
+    assert len({key for key, _ in runs.values()}) == 3
+    # (the compiled steps call the rebuild in their loop: compiled, or JAX's)
+    assert {paths: ran for paths, (_, ran) in runs.items()} == {
+        (True, True): (True, True), (False, True): (False, True),
+        (False, False): (False, False)}
+    with pytest.raises(ValueError, match="_compiled_steps must be True or False"):
+        dem.program(vw=[1.0], seeds=[0], _compiled_steps="no", **SCENE)
 
 
 def test_bad_arguments_are_named(start):
     cfg, carry = start
     vw = jnp.ones((2,))
     with pytest.raises(ValueError, match="n_steps must be an int >= 1"):
-        native_steps.steps(cfg, carry, vw, 0.0, 0)
+        compiled_steps.steps(cfg, carry, vw, 0.0, 0)
     with pytest.raises(ValueError, match="n_bins must be an int >= 0"):
-        native_steps.steps(cfg, carry, vw, 0.0, 10, -1)
+        compiled_steps.steps(cfg, carry, vw, 0.0, 10, -1)
     with pytest.raises(TypeError, match="drag must be a Python float"):
-        jax.jit(lambda d: native_steps.steps(cfg, carry, vw, d, 10))(0.0)
+        jax.jit(lambda d: compiled_steps.steps(cfg, carry, vw, d, 10))(0.0)

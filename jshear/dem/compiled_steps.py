@@ -12,16 +12,18 @@ around the calls rebuilds (`jshear.dem.pairs.rebuild`) and calls again. Each mem
 its own rebuilds (a batch rebuilds all its members when any needs it; the forces' partner
 order makes a trajectory independent of when that happens).
 
-It runs where the contact step takes the compiled kernel (`kernel.uses_compiled`) and the
-handler is found (the kernel's shared object, built with csrc/dem_steps.cc);
-$JSHEAR_NATIVE_STEPS=0 turns it off (read when a chunk is traced). Under differentiation
-the reference (`reference_steps`, the pure-JAX batched_steps) is differentiated.
+It runs where the contact step takes the compiled kernel (`kernel.uses_compiled`), the
+handler is found (the kernel's shared object, built with csrc/dem_steps.cc) and the
+system's `SystemConfig.compiled_steps` is True (the default; False, for comparisons,
+keeps XLA's steps around the compiled contact step: `jshear.dem.program(
+_compiled_steps=False)`). The choice is part of the static configuration, and so of every
+compiled program's key. Under differentiation the reference (`reference_steps`, the
+pure-JAX batched_steps) is differentiated.
 """
 
 from __future__ import annotations
 
 import functools
-import os
 
 import jax
 import jax.numpy as jnp
@@ -58,10 +60,11 @@ def unavailable_reason() -> str | None:
     return _HANDLER.unavailable_reason()
 
 
-def uses_native(cfg: SystemConfig) -> bool:
-    """Whether a chunk's steps take the compiled call (decided when it is traced)."""
-    return (os.environ.get("JSHEAR_NATIVE_STEPS", "1") != "0"
-            and kernel.uses_compiled(cfg.contact_kernel) and available())
+def uses_compiled(cfg: SystemConfig) -> bool:
+    """Whether a chunk's steps take the compiled call: the contact step does
+    (`kernel.uses_compiled`), `cfg.compiled_steps` and the handler is available."""
+    return (cfg.compiled_steps and kernel.uses_compiled(cfg.contact_kernel)
+            and available())
 
 
 def _call(cfg: SystemConfig, drag: float, n_steps: int, n_bins: int, with_profile: bool,
@@ -93,7 +96,7 @@ def _call(cfg: SystemConfig, drag: float, n_steps: int, n_bins: int, with_profil
                 bit_excess=np.int64(jstatus.EXCESS_OVERLAP))
 
 
-def _native_steps(cfg: SystemConfig, drag: float, n_steps: int, n_bins: int, carry: DemCarry,
+def _run_compiled(cfg: SystemConfig, drag: float, n_steps: int, n_bins: int, carry: DemCarry,
                   vw):
     states = carry.state
     m, dtype = states.pos.shape[0], states.pos.dtype
@@ -142,7 +145,7 @@ def reference_steps(cfg: SystemConfig, drag: float, n_steps: int, n_bins: int,
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3))
 def _steps(cfg, drag, n_steps, n_bins, carry, vw):
-    return _native_steps(cfg, drag, n_steps, n_bins, carry, vw)
+    return _run_compiled(cfg, drag, n_steps, n_bins, carry, vw)
 
 
 @_steps.defjvp
@@ -164,7 +167,7 @@ def steps(cfg: SystemConfig, carry: DemCarry, vw, drag: float, n_steps: int, n_b
       (carry after the n_steps, rows `[n_steps, M, 7]`: the walls' force (bottom x, z,
       top x, z), ekin, ekin_rot and top_z after each step, profile `[n_steps, M, 2,
       n_bins]`: sum of v_x and count per bin after each step (None where n_bins = 0)),
-      by the compiled call where `uses_native(cfg)`, else by `reference_steps`.
+      by the compiled call where `uses_compiled(cfg)`, else by `reference_steps`.
     """
     if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
         raise ValueError(f"n_steps must be an int >= 1 (static), got {n_steps!r}")
@@ -173,6 +176,6 @@ def steps(cfg: SystemConfig, carry: DemCarry, vw, drag: float, n_steps: int, n_b
     if isinstance(drag, jax.core.Tracer):
         raise TypeError("drag must be a Python float (static: the compiled steps take it "
                         "as an attribute), got a traced value")
-    if uses_native(cfg):
+    if uses_compiled(cfg):
         return _steps(cfg, float(drag), int(n_steps), int(n_bins), carry, vw)
     return reference_steps(cfg, float(drag), int(n_steps), int(n_bins), carry, vw)
