@@ -20,6 +20,10 @@ _BUILTIN = {
 }
 _entries: dict = dict(_BUILTIN)
 _loaded: dict = {}
+# Where a built-in model's parameters dataclass imports without the model's engine, so
+# that a sweep names a bad parameter before the engine's heavy imports (jax-md, the
+# steps). The meso model's lives with the model (its module is the model).
+_PARAMS = {"dem": "jshear.dem.config:DemParams"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,6 +153,16 @@ def get(name: str):
         entry = getattr(module, attr)
     _loaded[name] = entry
     return entry
+
+
+def light_params_type(name: str):
+    """The parameters dataclass of the model registered as `name` where it imports
+    without the model (`_PARAMS`; None otherwise, and for a model registered as an
+    object or already imported: `get(name).params_type` is as cheap then)."""
+    if name in _loaded or _entries.get(name) != _BUILTIN.get(name) or name not in _PARAMS:
+        return None
+    module_name, attr = _PARAMS[name].split(":")
+    return getattr(importlib.import_module(module_name), attr)
 
 
 def axis_label(model_name: str, param_name: str) -> str:

@@ -169,6 +169,10 @@ def build(model, **kwargs):
       model: a registered model name, or a model object.
     """
     if isinstance(model, str):
+        early = models.light_params_type(model)
+        if early is not None:  # a bad parameter named before the engine is imported
+            names = set(jparams.names(early))
+            early(**{k: v for k, v in kwargs.items() if k in names})
         model = models.get(model)
     values, shared, own = split(model, kwargs)
     values = model.check_axis(values)

@@ -7,10 +7,23 @@ import tempfile
 import numpy as np
 import pytest
 
-# The suite's own compilation cache, shared by its subprocesses (the command line turns the
-# cache on by default): never the user's ~/.cache.
-os.environ["JSHEAR_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="jshear-test-cache-")
-atexit.register(shutil.rmtree, os.environ["JSHEAR_COMPILATION_CACHE"], ignore_errors=True)
+# The folder of what the suite's processes share (the xdist workers of `-n 2` inherit it
+# from the controlling process, which removes it at the end).
+_SUITE = "JSHEAR_TEST_SUITE_DIR"
+if _SUITE not in os.environ:
+    os.environ[_SUITE] = tempfile.mkdtemp(prefix="jshear-test-")
+    atexit.register(shutil.rmtree, os.environ[_SUITE], ignore_errors=True)
+# The suite's own compilation cache, shared by a test process and its subprocesses (the
+# command line turns the cache on by default): never the user's ~/.cache. One per xdist
+# worker: two processes writing one jax cache entry at once can leave a reader a torn one
+# (a warning, and a compile), and the workers run different modules anyway.
+os.environ["JSHEAR_COMPILATION_CACHE"] = os.path.join(
+    os.environ[_SUITE], "jax-cache-" + os.environ.get("PYTEST_XDIST_WORKER", "main"))
+# Under xdist (`-n 2`) each worker is one process on one core: XLA's own threads in each
+# would oversubscribe the cores (as jshear's sweep workers, `jshear.workers`).
+if "PYTEST_XDIST_WORKER" in os.environ and "XLA_FLAGS" not in os.environ:
+    os.environ["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+os.makedirs(os.environ["JSHEAR_COMPILATION_CACHE"], exist_ok=True)
 
 import jshear  # noqa: E402
 from jshear import _x64  # noqa: E402
@@ -93,15 +106,155 @@ DEM_SCENE = dict(n_grains=60, lx=8.0, packing_start=0.45, relax_ekin=1e-6)
 DEM_SMALL = dict(DEM_SCENE, duration=3.0, sample_every=0.1, n_blocks=3, progress=False)
 
 
-@pytest.fixture(scope="session")
-def dem_small_file(tmp_path_factory):
-    """Path of a finished sweep vw = [0.1, 1.0] x seeds [0, 1] of DEM_SMALL with frames;
-    its packings serve as `packings=` for the other DEM tests."""
-    path = tmp_path_factory.mktemp("dem") / "small.h5"
-    jshear.sweep("dem", vw=[0.1, 1.0], seeds=2, frames=True, out=path, **DEM_SMALL)
+def shared(name: str, make):
+    """The path `make(path)` wrote, made once for the whole run: the first process (of the
+    xdist workers) to ask makes it under a lock, the others wait and reuse it. `make`
+    writes one file at the path it is given."""
+    import fcntl
+    import pathlib
+    path = pathlib.Path(os.environ[_SUITE]) / name
+    with open(f"{path}.making", "w") as lock:  # not <out>.lock: the sweep locks that
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not path.exists():
+            try:
+                make(path)
+            except BaseException:
+                shutil.rmtree(f"{path}.commits", ignore_errors=True)
+                path.unlink(missing_ok=True)
+                raise
     return path
+
+
+@pytest.fixture(scope="session")
+def dem_small_file():
+    """Path of a finished sweep vw = [0.1, 1.0] x seeds [0, 1] of DEM_SMALL with frames
+    (made once for the whole run, `shared`); its packings serve as `packings=` for the
+    other DEM tests. Read only: a test that writes copies it first."""
+    return shared("dem_small.h5", lambda path: jshear.sweep(
+        "dem", vw=[0.1, 1.0], seeds=2, frames=True, out=path, **DEM_SMALL))
 
 
 @pytest.fixture(scope="session")
 def dem_small(dem_small_file):
     return jshear.load(dem_small_file)
+
+
+# The tests of the default suite that take seconds each (a subprocess, a sweep with
+# preparation, a notebook, the pure-JAX rebuild at every step): `-m fast` leaves them out.
+# Measured with --durations; a new test that takes over ~3 s belongs here.
+HEAVY = {
+    "test_architecture": (
+        "test_dem_any_record_count",
+        "test_format_1_dem_file_loads_resumes_and_its_packings_serve",
+    ),
+    "test_compiled_steps": (
+        "test_derivatives_are_the_references",
+    ),
+    "test_crash_safety": (
+        "test_random_kills",
+        "test_sigkill_at_every_point_of_a_dem_commit",
+        "test_sigkill_at_every_point_of_the_first_commits",
+        "test_sigterm_of_the_command_line_exits_143_and_resumes",
+    ),
+    "test_dem": (
+        "test_a_compiled_run_reads_back_on_a_machine_without_the_kernel",
+        "test_blow_up_is_a_clear_error",
+        "test_energy_conserved_without_damping_and_friction",
+        "test_frictionless_carries_no_history_or_rotation",
+        "test_frictionless_scene_state_and_packings",
+        "test_head_on_restitution_and_duration",
+        "test_history_same_whether_rebuilt_every_step_or_rarely",
+        "test_member_groups_equal_one_vmapped_batch",
+        "test_neighbour_overflow_grows_and_matches",
+        "test_packing_sheared_in_float32_and_at_another_dt",
+        "test_pair_history_antisymmetric",
+        "test_pair_list_overflow_grows_the_rows",
+        "test_stiff_contacts_keep_restitution_at_automatic_dt",
+        "test_vmap_equals_loop_and_seed_reproducible",
+        "test_wall_spacing_sets_the_wall_grains",
+    ),
+    "test_dem_observables": (
+        "test_figures_from_a_dem_sweep",
+        "test_inertial_number_with_other_pressure_and_density",
+    ),
+    "test_dem_resume": (
+        "test_walls_same_whether_rebuilt_every_step_or_as_needed",
+    ),
+    "test_devices": (
+        "test_command_line_devices",
+        "test_two_cpu_devices_give_the_one_device_files",
+    ),
+    "test_environment": (
+        "test_enable_compilation_cache_is_the_users_opt_in",
+        "test_import_and_sweeps_leave_jax_as_the_user_set_it",
+        "test_the_command_line_turns_the_cache_on_unless_told_off",
+    ),
+    "test_kernel": (
+        "test_choice_stored_in_the_result",
+        "test_fallback_to_jax_with_one_warning",
+        "test_kernel_matches_jax",
+        "test_kernel_under_vmap_scan_and_map",
+        "test_scene_trajectory_matches_jax",
+    ),
+    "test_kernel_build": (
+        "test_kernel_of_a_newer_jaxlib_falls_back",
+        "test_not_a_kernel_falls_back",
+    ),
+    "test_lammps_bridge": (
+        "test_trajectories_agree_with_lammps",
+    ),
+    "test_lock": (
+        "test_a_held_file_is_refused_at_once_and_nothing_is_touched",
+    ),
+    "test_notebooks": (
+        "test_notebook_executes",
+    ),
+    "test_rebuild": (
+        "test_random_scenes",
+        "test_rows_one_slot_short_flagged_alike",
+    ),
+    "test_signals": (
+        "test_a_second_signal_stops_a_long_chunk_at_once",
+    ),
+    "test_study": (
+        "test_notebook_runs_on_the_committed_summary",
+    ),
+    "test_sweep_io": (
+        "test_cli_sweep_and_plot",
+    ),
+    "test_workers": (
+        "test_a_killed_driver_resumes_every_part",
+        "test_a_killed_worker_is_retried_and_nothing_is_lost",
+        "test_dask_local_cluster",
+        "test_sigterm_to_the_driver_stops_its_workers",
+        "test_two_workers_equal_one_process",
+    ),
+}
+# Whole modules of them (subprocesses and real processes throughout).
+HEAVY_MODULES = {"test_workers", "test_notebooks"}
+
+
+# The modules that take longest, longest first (measured with --durations): under xdist
+# (`-n 2 --dist loadfile`, each module on one worker) they start first, so that the two
+# workers end together rather than one waiting on the last long module.
+LONGEST_MODULES = ("test_rebuild", "test_workers", "test_dem", "test_notebooks", "test_meso",
+                   "test_environment", "test_kernel", "test_crash_safety", "test_devices",
+                   "test_study", "test_sweep_io", "test_parts")
+
+
+def _module_order(item) -> int:
+    module = item.module.__name__.rsplit(".", 1)[-1]
+    return LONGEST_MODULES.index(module) if module in LONGEST_MODULES else len(LONGEST_MODULES)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Order the modules longest first (a stable sort: each module's tests keep their
+    order) and mark each test `heavy` (HEAVY) or `fast` (the rest that isn't `slow`)."""
+    items.sort(key=_module_order)
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1]
+        name = getattr(item, "originalname", item.name)
+        if name in HEAVY.get(module, ()) or module in HEAVY_MODULES:
+            item.add_marker(pytest.mark.heavy)
+        elif not item.get_closest_marker("slow"):
+            item.add_marker(pytest.mark.fast)

@@ -40,7 +40,7 @@ def _sections_written(dem_kernel) -> set:
 def test_every_benchmark_section_has_its_markers(dem_kernel):
     text = RESULTS.read_text()
     names = _sections_written(dem_kernel)
-    assert {"meso", "dem", "dem-kernel", "dem-step", "workers"} <= names
+    assert {"meso", "dem-goal", "workers"} <= names
     for name in sorted(names):
         start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
         assert text.count(start) == 1 and text.count(end) == 1, name

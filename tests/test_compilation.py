@@ -23,7 +23,9 @@ def test_counter_sees_a_compilation():
 
 def test_second_meso_sweep_compiles_nothing(tmp_path):
     first = jshear.sweep("meso", delta=[0.1, 0.4], seeds=3, out=tmp_path / "a.h5", **MESO)
-    kept = len(compilation._programs)
+    # The kept programs as keys (their count alone can't tell: earlier tests of the
+    # process may have filled the MAX_PROGRAMS, and a new one then evicts the oldest).
+    kept = list(compilation._programs)
     before = compilation.totals()[1]
     # Other seeds, other parameter values, another file: the same static configuration.
     again = jshear.sweep("meso", delta=[0.2, 0.9], seeds=[5, 6, 7], out=tmp_path / "b.h5",
@@ -31,10 +33,10 @@ def test_second_meso_sweep_compiles_nothing(tmp_path):
     assert first.timing["compilations"] > 0
     assert again.timing["compilations"] == 0
     # Nothing in the process compiled, and jshear's kept programs served: none was added.
-    assert compilation.totals()[1] == before and len(compilation._programs) == kept
+    assert compilation.totals()[1] == before and set(compilation._programs) == set(kept)
     # Another static configuration compiles anew (the cache is keyed by it).
     other = jshear.sweep("meso", delta=[0.2], seeds=3, **dict(MESO, L=13))
-    assert other.timing["compilations"] > 0 and len(compilation._programs) > kept
+    assert other.timing["compilations"] > 0 and set(compilation._programs) - set(kept)
 
 
 def test_second_dem_sweep_compiles_nothing(dem_small_file):

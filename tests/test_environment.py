@@ -80,12 +80,20 @@ def test_the_command_line_turns_the_cache_on_unless_told_off(tmp_path):
     assert on.returncode == 0, on.stderr[-3000:]
     cache = tmp_path / "home" / ".cache" / "jshear" / "jax"
     assert cache.is_dir() and any(cache.iterdir()), "the command line's default cache is empty"
+    # Told off: the cache folder is never made. The folder is made where the command line
+    # turns the cache on, before the sweep starts, so a sweep refused after that point
+    # (max_chunks is checked when the sweep starts) tells as much as a whole run.
     off_home = tmp_path / "off"
-    off = subprocess.run(args + ["--out", str(tmp_path / "b.h5")],
+    off = subprocess.run(args + ["--out", str(tmp_path / "b.h5"), "--max-chunks", "0"],
                          env=dict(_user_env(off_home), JSHEAR_COMPILATION_CACHE="off"),
                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
-    assert off.returncode == 0, off.stderr[-3000:]
+    assert off.returncode == 2 and "max_chunks" in off.stderr, off.stderr[-3000:]
     assert not os.path.exists(off_home / "home" / ".cache")
+    on_again = subprocess.run(args + ["--out", str(tmp_path / "c.h5"), "--max-chunks", "0"],
+                              env=_user_env(off_home), capture_output=True, text=True,
+                              timeout=600, cwd=tmp_path)
+    assert on_again.returncode == 2  # the same refused call, the cache on: the folder made
+    assert (off_home / "home" / ".cache" / "jshear" / "jax").is_dir()
 
 
 def test_enable_compilation_cache_is_the_users_opt_in(tmp_path):
@@ -149,3 +157,18 @@ def test_dependencies_are_ranges_and_the_package_ships_licence_and_types():
     assert resources.files("jshear").joinpath("py.typed").is_file()
     assert "version" in project["project"]["dynamic"]
     assert jshear.__version__ == __import__("importlib.metadata").metadata.version("jshear")
+
+
+def test_a_bad_dem_parameter_is_named_before_the_engine_is_imported():
+    code = ("import sys, jshear\n"
+            "try:\n"
+            "    jshear.sweep('dem', vw=[1.0], seeds=1, kn=-1)\n"
+            "except ValueError as err:\n"
+            "    print(err)\n"
+            "print('jax_md' in sys.modules, 'jshear.dem.step' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    message, imported = out.stdout.strip().splitlines()
+    assert message.startswith("kn must be") and "got -1" in message
+    assert imported == "False False"

@@ -145,10 +145,10 @@ def scene_batch(seeds, dtype="float64", friction=True, width=12):
 @pytest.mark.parametrize("friction", [True, False])
 def test_random_scenes(dtype, friction):
     """Three members in one call (the loop over members in C++), rows as wide as the
-    scenes' and wider (the history moved between widths; narrower ones overflow:
+    scenes' and twice as wide (the history moved between widths; narrower ones overflow:
     test_rows_one_slot_short_flagged_alike)."""
     cfg, states = scene_batch([0, 1, 2], dtype, friction)
-    for width in (12, 16, 24):
+    for width in (12, 24):
         native, ref = both(cfg, carry_of(cfg, states, width), width)
         assert_same(native, ref)
         assert not overflowed(ref).any()

@@ -26,17 +26,36 @@ One module per concept:
 * `system`: `system(cfg)`, the functions of one system with the config bound.
 """
 
-from jshear.dem.config import (DemParams, ProfileConfig, SceneConfig, SystemConfig,
-                               carries_friction, grain_area, n_wall_grains)
-from jshear.dem.free import free_grains
-from jshear.dem.model import MODEL, build, program
-from jshear.dem.pairs import Lists, attach_list, pair_capacity, regrow
-from jshear.dem.records import OBSERVABLES, STEP_RECORDS
-from jshear.dem.setup import setup_forces
-from jshear.dem.state import DemCarry, DemState
-from jshear.dem.system import System, system
+# The public names, each imported from its module when first asked for (PEP 562), so
+# that `jshear.dem.config` (DemParams) imports without the engine: a sweep checks its
+# parameters before jax-md and the steps are imported.
+_HOMES = {
+    "config": ("DemParams", "ProfileConfig", "SceneConfig", "SystemConfig", "carries_friction",
+               "grain_area", "n_wall_grains"),
+    "free": ("free_grains",),
+    "model": ("MODEL", "build", "program"),
+    "pairs": ("Lists", "attach_list", "pair_capacity", "regrow"),
+    "records": ("OBSERVABLES", "STEP_RECORDS"),
+    "setup": ("setup_forces",),
+    "state": ("DemCarry", "DemState"),
+    "system": ("System", "system"),
+}
+_HOME_OF = {name: module for module, names in _HOMES.items() for name in names}
 
 __all__ = ["DemParams", "SystemConfig", "SceneConfig", "ProfileConfig", "DemState", "DemCarry",
            "Lists", "System", "system", "program", "build", "MODEL", "free_grains",
            "attach_list", "regrow", "pair_capacity", "setup_forces", "carries_friction", "grain_area",
            "n_wall_grains", "OBSERVABLES", "STEP_RECORDS"]
+
+
+def __getattr__(name):
+    if name in _HOME_OF:
+        import importlib
+        value = getattr(importlib.import_module(f"jshear.dem.{_HOME_OF[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'jshear.dem' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
