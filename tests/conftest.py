@@ -146,12 +146,15 @@ HEAVY = {
     "test_architecture": (
         "test_dem_any_record_count",
         "test_format_1_dem_file_loads_resumes_and_its_packings_serve",
+        "test_meso_any_record_count",
     ),
     "test_compiled_steps": (
         "test_derivatives_are_the_references",
+        "test_matches_the_reference",
     ),
     "test_crash_safety": (
         "test_random_kills",
+        "test_sigkill_at_every_point_of_a_chunk_commit",
         "test_sigkill_at_every_point_of_a_dem_commit",
         "test_sigkill_at_every_point_of_the_first_commits",
         "test_sigterm_of_the_command_line_exits_143_and_resumes",
@@ -176,6 +179,7 @@ HEAVY = {
     "test_dem_observables": (
         "test_figures_from_a_dem_sweep",
         "test_inertial_number_with_other_pressure_and_density",
+        "test_shear_band_count_matches_numpy_on_random_profiles",
     ),
     "test_dem_resume": (
         "test_walls_same_whether_rebuilt_every_step_or_as_needed",
@@ -200,23 +204,53 @@ HEAVY = {
         "test_kernel_of_a_newer_jaxlib_falls_back",
         "test_not_a_kernel_falls_back",
     ),
+    "test_lammps": (
+        "test_grains_touching_at_the_start_match_lammps",
+        "test_oblique_frictional_collision_matches_lammps",
+    ),
     "test_lammps_bridge": (
+        "test_scene_variants_agree_with_lammps",
         "test_trajectories_agree_with_lammps",
     ),
     "test_lock": (
         "test_a_held_file_is_refused_at_once_and_nothing_is_touched",
     ),
+    "test_meso": (
+        "test_matches_numpy_reference",
+        "test_quasistatic_stress_a_little_below_quarter",
+        "test_same_seed_same_result_and_seeds_differ",
+        "test_stress_minimum_below_band_maximum",
+        "test_vmap_equals_loop_over_members",
+    ),
     "test_notebooks": (
         "test_notebook_executes",
     ),
+    "test_parts": (
+        "test_dem_parts_merge_to_the_single_sweep",
+    ),
+    "test_plan": (
+        "test_plan_reaches_its_target",
+    ),
+    "test_random": (
+        "test_uniform_statistics",
+    ),
     "test_rebuild": (
+        "test_across_the_periodic_boundary_and_on_cell_boundaries",
+        "test_candidate_and_cell_list_overflow_flagged_alike",
+        "test_float32_without_x64",
+        "test_pair_list_overflow_flagged_alike",
         "test_random_scenes",
         "test_rows_one_slot_short_flagged_alike",
+        "test_sheared_packings",
+        "test_sweep_chunk_same_records_with_either_rebuild",
+        "test_under_vmap",
     ),
     "test_signals": (
         "test_a_second_signal_stops_a_long_chunk_at_once",
     ),
     "test_study": (
+        "test_a_split_part_joins_into_the_whole_sweeps_summary",
+        "test_join_restores_the_entry_it_was_cut_from_and_the_notebook_runs_on_a_part",
         "test_notebook_runs_on_the_committed_summary",
     ),
     "test_sweep_io": (
