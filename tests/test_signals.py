@@ -14,8 +14,9 @@ import pytest
 import jshear
 from jshear import stopping
 
-# One member whose chunks each take several seconds of one compiled call.
-LONG_CHUNKS = dict(delta=[0.3], seeds=1, L=2048, steps=100_000, burn_in=50_000, n_blocks=2)
+# One member whose chunks each take many seconds of one compiled call (~80 s for the
+# warm-up on the 2-core VM): the process is ended long before, so this costs nothing.
+LONG_CHUNKS = dict(delta=[0.3], seeds=1, L=2048, steps=600_000, burn_in=400_000, n_blocks=2)
 
 
 def _wait_for(predicate, proc, timeout=120.0):
