@@ -168,13 +168,18 @@ def build(model, **kwargs):
     Args:
       model: a registered model name, or a model object.
     """
+    params = None
     if isinstance(model, str):
-        early = models.light_params_type(model)
-        if early is not None:  # a bad parameter named before the engine is imported
-            names = set(jparams.names(early))
-            early(**{k: v for k, v in kwargs.items() if k in names})
+        # Where the parameters import without the model's engine, they are made (and a
+        # bad one named) before the engine's heavy imports.
+        light = models.light_params_type(model)
+        if light is not None:
+            names = set(jparams.names(light))
+            params = light(**{k: v for k, v in kwargs.items() if k in names})
         model = models.get(model)
     values, shared, own = split(model, kwargs)
     values = model.check_axis(values)
     options = resolve(model, **shared)
-    return model.build(values, model.params_type(**own), options)
+    if params is None:
+        params = model.params_type(**own)
+    return model.build(values, params, options)
