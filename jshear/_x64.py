@@ -38,6 +38,8 @@ def scope(enabled: bool = True):
         A context manager. jax's own `jax.enable_x64` where it has one (jax >= 0.8),
         else `jax.experimental.enable_x64` / `disable_x64`.
     """
+    from jshear._checks import check_bool
+    enabled = check_bool("enabled", enabled)
     enable = getattr(jax, "enable_x64", None)
     if enable is not None:
         return enable(enabled)

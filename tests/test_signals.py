@@ -14,8 +14,9 @@ import pytest
 import jshear
 from jshear import stopping
 
-# One member whose chunks each take many seconds of one compiled call (~80 s for the
-# warm-up on the 2-core VM): the process is ended long before, so this costs nothing.
+# One member whose chunks each take many seconds of one compiled call (the warm-up ~80 s
+# on the 2-core VM, estimated from 10 000-step chunks of ~2 s): the process is ended long
+# before, so this costs nothing.
 LONG_CHUNKS = dict(delta=[0.3], seeds=1, L=2048, steps=600_000, burn_in=400_000, n_blocks=2)
 
 

@@ -6,6 +6,7 @@ import threading
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jshear
 from jshear import random as jrandom
@@ -50,3 +51,8 @@ def test_a_lower_level_function_refused_outside_runs_inside():
                                   (np.uint32([0]), np.uint32([0])))
     assert [int(np.asarray(o)[0]) for o in zero] == [0x6627E8D5, 0xE169C58D, 0xBC57AC4C,
                                                      0x9B00DBD8]
+
+
+def test_x64_refuses_what_is_not_a_bool():
+    with pytest.raises(ValueError, match="enabled must be True or False, got 'yes'"):
+        jshear.x64("yes")
