@@ -446,6 +446,6 @@ def skins(steps, values, group):
 
 
 if __name__ == "__main__":
-    import jax
-    with jax.enable_x64(True):  # it calls jshear's lower-level functions in float64
+    import jshear
+    with jshear.x64():  # it calls jshear's lower-level functions in float64
         main()

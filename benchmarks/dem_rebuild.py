@@ -289,8 +289,8 @@ def section(results, machine, load):
 
 def main():
     if len(sys.argv) == 4 and sys.argv[1] == "--worker":
-        import jax
-        with jax.enable_x64(True):
+        import jshear
+        with jshear.x64():
             print(json.dumps(measure(int(sys.argv[2]), float(sys.argv[3]))))
         return
     from meso import machine, publish, run_json

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from jax_md import dataclasses
 
-from jshear import dem
+from jshear import _x64, dem
 from jshear import status as jstatus
 from jshear.contact import ContactLaw
 from jshear.dem import kernel, compiled_rebuild, pairs, step
@@ -92,7 +92,7 @@ def sheared(dem_small_file):
     """(cfg, carries): the small sweep's two packings at v_w = 1 and 10 (4 members), and
     the same after 300 and 1500 JAX steps of shear (the history of sticking and sliding
     contacts, the rows of a sheared packing)."""
-    with jax.enable_x64(True):
+    with _x64.scope():
         prog = dem.program(vw=[1.0, 10.0], seeds=[0, 1], n_blocks=1,
                            **dict(DEM_SCENE_SHORT, packings=dem_small_file))
         cfg = dem.DemParams(**dict(DEM_SCENE_SHORT, packings=str(dem_small_file))).system()
@@ -292,7 +292,7 @@ def test_float32_without_x64():
     size in float32)."""
     if not _compiled_ready():
         pytest.skip("no compiled rebuild")
-    with jax.enable_x64(False):
+    with _x64.scope(False):
         members = [scene(s, dtype="float32") for s in (0, 1)]
         cfg = members[0][0]._replace(skin=0.31)  # a list of its own, made here
         states = _batch([m[1] for m in members])
