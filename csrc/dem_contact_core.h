@@ -46,6 +46,8 @@ namespace ffi = xla::ffi;
 
 namespace {
 
+constexpr int64_t kPart = 8;  // a particle's entries in the interleaved tables (64 bytes)
+
 template <typename T>
 struct Law {
   T kn, kt, gamma_n, gamma_t, mu, dt, lx, lz, max_overlap;
@@ -56,6 +58,7 @@ struct Law {
 template <typename T>
 struct Member {
   const T *x, *z, *vx, *vz, *radius, *omega;
+  const T* part;  // the same per particle, 8 apart (x, z, vx, vz, radius, omega): kPart
   const int32_t *pair_i, *pair_j, *pair_slot;
   const T *meff, *xi;
   T *force, *torque, *xi_out, *wall;
@@ -217,10 +220,12 @@ inline bool run_law(const Law<float>& law, int64_t count, int64_t S, int64_t wn,
 // a box apart, which don't touch (lx >= 3 neighbour cutoffs): for a touching pair the
 // image, and so the test, is the law's to the bit. (The law then computes the image
 // itself, with the division, for the touching pairs.) Branch-free, so that it
-// vectorises; multiversioned as the law pass.
+// vectorises; multiversioned as the law pass. With a margin > 0 it is the near list's
+// test instead: rsq < (r_i + r_j + margin)^2.
 template <typename T>
 __attribute__((always_inline)) inline void touch_pass_impl(
-    int64_t listed, int64_t wn, int64_t n_total, T lx, T lz, const int32_t* __restrict pi,
+    int64_t listed, int64_t wn, int64_t n_total, T lx, T lz, T margin,
+    const int32_t* __restrict pi,
     const int32_t* __restrict pj, const int32_t* __restrict ps, const T* __restrict x,
     const T* __restrict z, const T* __restrict radius, T* __restrict rdx,
     T* __restrict rdz, int32_t* __restrict touch) {
@@ -233,25 +238,112 @@ __attribute__((always_inline)) inline void touch_pass_impl(
     i = (valid & (i >= 0) & (i < nt)) ? i : 0;
     j = (valid & (j >= 0) & (j < nt)) ? j : 0;
     const T rx = x[i] - x[j], rz = z[i] - z[j];
-    const T radsum = radius[i] + radius[j];
+    const T reach = (radius[i] + radius[j]) + margin;  // (+ 0: r_i + r_j exactly)
     const T dx = rx - lx * round_even(rx * inv_lx);
     const T dz = rz - lz * round_even(rz * inv_lz);
     rdx[p] = rx;
     rdz[p] = rz;
-    touch[p] = valid & (dx * dx + dz * dz < radsum * radsum);
+    touch[p] = valid & (dx * dx + dz * dz < reach * reach);
   }
 }
 
 #define JSHEAR_TOUCH_PASS(NAME, T)                                                        \
   JSHEAR_CLONES void NAME(int64_t listed, int64_t wn, int64_t n_total, T lx, T lz,        \
-                          const int32_t* pi, const int32_t* pj, const int32_t* ps,        \
+                          T margin, const int32_t* pi, const int32_t* pj, const int32_t* ps,        \
                           const T* x, const T* z, const T* radius, T* rdx, T* rdz,        \
                           int32_t* touch) {                                               \
-    touch_pass_impl<T>(listed, wn, n_total, lx, lz, pi, pj, ps, x, z, radius, rdx, rdz,   \
+    touch_pass_impl<T>(listed, wn, n_total, lx, lz, margin, pi, pj, ps, x, z, radius, rdx,\
+                       rdz,                                                               \
                        touch);                                                            \
   }
 JSHEAR_TOUCH_PASS(touch_pass, double)
 JSHEAR_TOUCH_PASS(touch_pass, float)
+
+// 4. Forces and torques by the half list of the touching pairs in row order (`order`:
+// the pairs' scratch entries in that order; nullptr: they are in it already): each
+// pair once, its reaction to its higher index. Grain i gets the reactions of its
+// partners k < i (from rows k < i, done before its own) and then its own pairs
+// (i, j > i): ascending partner order, the order of jshear.dem.step.row_sum over a
+// sorted row (whose other slots add exact zeros, as the pairs that don't touch would
+// here): the same bits, so a trajectory does not depend on when the list was rebuilt.
+// The walls' reaction: per grain over its wall partners in slot order, then over the
+// grains in index order (jshear.dem.step.wall_sums).
+template <typename T>
+void sum_forces(const Law<T>& law, int64_t n, int64_t n_wall, int64_t k,
+                const int32_t* order, const Member<T>& m, Scratch<T>& sc) {
+  const T zero = T(0);
+  const int32_t nb = int32_t(n);
+  T* __restrict ax = sc.ax;
+  T* __restrict az = sc.az;
+  T* __restrict al = sc.al;
+  for (int64_t i = 0; i < n; ++i) {
+    ax[i] = zero;
+    az[i] = zero;
+    al[i] = zero;
+  }
+  const int32_t top = int32_t(n + n_wall);
+  T sbx = zero, sbz = zero, stx = zero, stz = zero;
+  T gbx = zero, gbz = zero, gtx = zero, gtz = zero;
+  int32_t wall_row = -1;  // the row whose wall sums gbx ... are open
+  // Row i's own sums run in registers from ax[i] ... (the reactions of the rows before
+  // it) and are stored when the next row starts: the same additions in the same order.
+  int32_t row = -1;
+  T rx = zero, rz = zero, rl = zero;
+  for (int64_t r = 0; r < k; ++r) {
+    const int32_t c = order ? order[r] : int32_t(r);
+    const int32_t i = sc.ci[c], q = sc.cj[c];
+    const T fx = sc.fx[c], fz = sc.fz[c], lv = law.friction ? sc.lever[c] : zero;
+    if (i != row) {
+      if (row >= 0) {
+        ax[row] = rx;
+        az[row] = rz;
+        al[row] = rl;
+      }
+      row = i;
+      rx = ax[i];
+      rz = az[i];
+      rl = al[i];
+    }
+    rx = rx + fx;
+    rz = rz + fz;
+    rl = rl + lv;
+    if (q < nb) {
+      ax[q] = ax[q] - fx;
+      az[q] = az[q] - fz;
+      al[q] = al[q] + lv;
+      continue;
+    }
+    if (i != wall_row) {
+      if (wall_row >= 0) {
+        sbx = sbx + gbx; sbz = sbz + gbz; stx = stx + gtx; stz = stz + gtz;
+      }
+      gbx = zero; gbz = zero; gtx = zero; gtz = zero;
+      wall_row = i;
+    }
+    if (q < top) {
+      gbx = gbx + fx;
+      gbz = gbz + fz;
+    } else {
+      gtx = gtx + fx;
+      gtz = gtz + fz;
+    }
+  }
+  if (row >= 0) {
+    ax[row] = rx;
+    az[row] = rz;
+    al[row] = rl;
+  }
+  if (wall_row >= 0) {
+    sbx = sbx + gbx; sbz = sbz + gbz; stx = stx + gtx; stz = stz + gtz;
+  }
+  for (int64_t i = 0; i < n; ++i) {
+    m.force[2 * i] = ax[i];
+    m.force[2 * i + 1] = az[i];
+  }
+  if (law.friction)
+    for (int64_t i = 0; i < n; ++i) m.torque[i] = -m.radius[i] * al[i];
+  m.wall[0] = -sbx; m.wall[1] = -sbz; m.wall[2] = -stx; m.wall[3] = -stz;
+}
 
 template <typename T>
 void member_step(const Law<T>& law, int64_t n, int64_t n_wall, int64_t n_total, int64_t P,
@@ -273,7 +365,7 @@ void member_step(const Law<T>& law, int64_t n, int64_t n_wall, int64_t n_total, 
   const int32_t nb = int32_t(n), nt = int32_t(n_total);
   for (int64_t p0 = 0; p0 < listed; p0 += kBlock) {
     const int64_t len = std::min(kBlock, listed - p0);
-    touch_pass(len, wn, n_total, law.lx, law.lz, m.pair_i + p0, m.pair_j + p0,
+    touch_pass(len, wn, n_total, law.lx, law.lz, T(0), m.pair_i + p0, m.pair_j + p0,
                m.pair_slot + p0, m.x, m.z, m.radius, sc.rdx, sc.rdz, sc.touch);
     for (int64_t b = 0; b < len; ++b) {
       // (a branch here, measured faster than a branch-free compaction and gather)
@@ -319,64 +411,180 @@ void member_step(const Law<T>& law, int64_t n, int64_t n_wall, int64_t n_total, 
       m.xi_out[P + p] = sc.xo[sc.S + c];
     }
   }
-  // 4. Forces and torques by the half list of the touching pairs in row order (step 2): each
-  // pair once, its reaction to its higher index. Grain i gets the reactions of its
-  // partners k < i (from rows k < i, done before its own) and then its own pairs
-  // (i, j > i): ascending partner order, the order of jshear.dem.step.row_sum over a
-  // sorted row (whose other slots add exact zeros, as the pairs that don't touch would
-  // here): the same bits, so a trajectory does not depend on when the list was rebuilt.
-  // The walls' reaction: per grain over its wall partners in slot order, then over the
-  // grains in index order (jshear.dem.step.wall_sums).
-  T* __restrict ax = sc.ax;
-  T* __restrict az = sc.az;
-  T* __restrict al = sc.al;
-  for (int64_t i = 0; i < n; ++i) {
-    ax[i] = zero;
-    az[i] = zero;
-    al[i] = zero;
+  sum_forces(law, n, n_wall, k, sc.order, m, sc);
+  *m.excess = excess;
+  PROF_MARK(4);
+}
+
+
+
+// The near list, a second level below the neighbour list (csrc/dem_steps.cc): the listed
+// pairs within r_i + r_j + margin at its refresh, in row order, their grains, slots,
+// effective masses and radii sums kept in the scratch's first entries (c < near.k).
+// Every pair that touches before the next refresh is in it as long as no particle has
+// moved more than margin / 2 since (dem_steps bounds the moves by the steps' speeds and
+// refreshes before that): each step the law then runs on these pairs alone, without a
+// test of every listed pair, and gives the same bits as `member_step` (a near pair that
+// doesn't touch gets exactly zero force, lever and history from the law itself, and
+// adds exact zeros to the sums, which change none of them).
+struct Near {
+  int64_t k = 0;  // pairs in the list
+};
+
+// The near list's test on the interleaved tables (one cache line a particle): listed
+// pairs within r_i + r_j + margin at the minimum image (as the touch pass).
+template <typename T>
+__attribute__((always_inline)) inline void near_touch_impl(
+    int64_t listed, int64_t wn, int64_t n_total, T lx, T lz, T margin,
+    const int32_t* __restrict pi, const int32_t* __restrict pj, const int32_t* __restrict ps,
+    const T* __restrict part, int32_t* __restrict touch) {
+  const T inv_lx = T(1) / lx, inv_lz = T(1) / lz;
+  const int32_t wn32 = int32_t(wn), nt = int32_t(n_total);
+#pragma omp simd
+  for (int64_t p = 0; p < listed; ++p) {
+    const bool valid = ps[p] < wn32;
+    int32_t i = pi[p], j = pj[p];
+    i = (valid & (i >= 0) & (i < nt)) ? i : 0;
+    j = (valid & (j >= 0) & (j < nt)) ? j : 0;
+    const T* a = part + kPart * i;
+    const T* b = part + kPart * j;
+    const T rx = a[0] - b[0], rz = a[1] - b[1];
+    const T reach = (a[4] + b[4]) + margin;
+    const T dx = rx - lx * round_even(rx * inv_lx);
+    const T dz = rz - lz * round_even(rz * inv_lz);
+    touch[p] = valid & (dx * dx + dz * dz < reach * reach);
   }
-  const int32_t top = int32_t(n + n_wall);
-  T sbx = zero, sbz = zero, stx = zero, stz = zero;
-  T gbx = zero, gbz = zero, gtx = zero, gtz = zero;
-  int32_t wall_row = -1;  // the row whose wall sums gbx ... are open
-  for (int64_t r = 0; r < k; ++r) {
-    const int32_t c = sc.order[r];
-    const int32_t i = sc.ci[c], q = sc.cj[c];
-    const T fx = sc.fx[c], fz = sc.fz[c], lv = law.friction ? sc.lever[c] : zero;
-    ax[i] = ax[i] + fx;
-    az[i] = az[i] + fz;
-    al[i] = al[i] + lv;
-    if (q < nb) {
-      ax[q] = ax[q] - fx;
-      az[q] = az[q] - fz;
-      al[q] = al[q] + lv;
-      continue;
+}
+
+#define JSHEAR_NEAR_TOUCH(T)                                                              \
+  JSHEAR_CLONES void near_touch(int64_t listed, int64_t wn, int64_t n_total, T lx, T lz,  \
+                                T margin, const int32_t* pi, const int32_t* pj,           \
+                                const int32_t* ps, const T* part, int32_t* touch) {       \
+    near_touch_impl<T>(listed, wn, n_total, lx, lz, margin, pi, pj, ps, part, touch);     \
+  }
+JSHEAR_NEAR_TOUCH(double)
+JSHEAR_NEAR_TOUCH(float)
+
+// The list's test and gather, vectorised as the touch pass (multiversioned).
+template <typename T>
+__attribute__((always_inline)) inline void near_gather_impl(
+    int64_t k, int64_t P, bool friction, const int32_t* __restrict ci,
+    const int32_t* __restrict cj, const int32_t* __restrict idx, const T* __restrict part,
+    const T* __restrict xi, T* __restrict dx, T* __restrict dz, T* __restrict dvx,
+    T* __restrict dvz, T* __restrict rom, T* __restrict xi0, T* __restrict xi1) {
+  if (!friction) {
+#pragma omp simd
+    for (int64_t c = 0; c < k; ++c) {
+      const T* a = part + kPart * ci[c];
+      const T* b = part + kPart * cj[c];
+      dx[c] = a[0] - b[0];
+      dz[c] = a[1] - b[1];
+      dvx[c] = a[2] - b[2];
+      dvz[c] = a[3] - b[3];
     }
-    if (i != wall_row) {
-      if (wall_row >= 0) {
-        sbx = sbx + gbx; sbz = sbz + gbz; stx = stx + gtx; stz = stz + gtz;
-      }
-      gbx = zero; gbz = zero; gtx = zero; gtz = zero;
-      wall_row = i;
+    return;
+  }
+#pragma omp simd
+  for (int64_t c = 0; c < k; ++c) {
+    const T* a = part + kPart * ci[c];
+    const T* b = part + kPart * cj[c];
+    const int32_t p = idx[c];
+    dx[c] = a[0] - b[0];
+    dz[c] = a[1] - b[1];
+    dvx[c] = a[2] - b[2];
+    dvz[c] = a[3] - b[3];
+    rom[c] = a[4] * a[5] + b[4] * b[5];
+    xi0[c] = xi[p];
+    xi1[c] = xi[P + p];
+  }
+}
+
+#define JSHEAR_NEAR_GATHER(T)                                                             \
+  JSHEAR_CLONES void near_gather(int64_t k, int64_t P, bool friction, const int32_t* ci,  \
+                                 const int32_t* cj, const int32_t* idx, const T* part,    \
+                                 const T* xi, T* dx, T* dz, T* dvx, T* dvz, T* rom,       \
+                                 T* xi0, T* xi1) {                                        \
+    near_gather_impl<T>(k, P, friction, ci, cj, idx, part, xi, dx, dz, dvx, dvz, rom,     \
+                        xi0, xi1);                                                        \
+  }
+JSHEAR_NEAR_GATHER(double)
+JSHEAR_NEAR_GATHER(float)
+
+// The near list at the tables' positions (m.x ...): the listed pairs within
+// r_i + r_j + margin, compacted (branch-free) in list order, then in row order (a stable
+// counting sort by the lower index i: within a row, slot = partner order, as member_step's
+// step 2). The history of every listed pair outside it is set to zero (it doesn't touch
+// now, so the law would give it zero), so that only the near pairs' history is kept up
+// to date from here on. m.xi_out must be m.xi (dem_steps updates it in place).
+template <typename T>
+void near_refresh(const Law<T>& law, int64_t n, int64_t n_total, int64_t P, int64_t W,
+                  T margin, const Member<T>& m, Scratch<T>& sc, Near& near) {
+  const int64_t wn = W * n;
+  sc.size(P, n);
+  int64_t listed = P;
+  while (listed > 0 && m.pair_slot[listed - 1] >= wn) --listed;
+  constexpr int64_t kBlock = 256;
+  const int32_t nb = int32_t(n), nt = int32_t(n_total);
+  int32_t* __restrict found = sc.over;  // list order, before the sort
+  int64_t k = 0;
+  for (int64_t p0 = 0; p0 < listed; p0 += kBlock) {
+    const int64_t len = std::min(kBlock, listed - p0);
+    near_touch(len, wn, n_total, law.lx, law.lz, margin, m.pair_i + p0, m.pair_j + p0,
+               m.pair_slot + p0, m.part, sc.touch);
+    for (int64_t b = 0; b < len; ++b) {
+      const int32_t p = int32_t(p0 + b), i = m.pair_i[p], j = m.pair_j[p];
+      found[k] = p;
+      k += sc.touch[b] & (i >= 0) & (i < nb) & (j > i) & (j < nt);
     }
-    if (q < top) {
-      gbx = gbx + fx;
-      gbz = gbz + fz;
-    } else {
-      gtx = gtx + fx;
-      gtz = gtz + fz;
+  }
+  int32_t* __restrict row_start = sc.row_start;
+  for (int64_t i = 0; i <= n; ++i) row_start[i] = 0;
+  for (int64_t c = 0; c < k; ++c) row_start[m.pair_i[found[c]] + 1] += 1;
+  for (int64_t i = 0; i < n; ++i) row_start[i + 1] += row_start[i];
+  for (int64_t c = 0; c < k; ++c) {
+    const int32_t p = found[c], i = m.pair_i[p], j = m.pair_j[p];
+    const int32_t r = row_start[i]++;
+    sc.idx[r] = p;
+    sc.ci[r] = i;
+    sc.cj[r] = j;
+    sc.slot[r] = m.pair_slot[p];
+    sc.meff[r] = m.meff[p];
+    sc.radsum[r] = m.part[kPart * i + 4] + m.part[kPart * j + 4];
+  }
+  near.k = k;
+  if (law.friction) {  // the near pairs' history kept, every other pair's zero
+    for (int64_t c = 0; c < k; ++c) {
+      sc.xo[c] = m.xi[sc.idx[c]];
+      sc.xo[sc.S + c] = m.xi[P + sc.idx[c]];
+    }
+    for (int64_t p = 0; p < 2 * P; ++p) m.xi_out[p] = T(0);
+    for (int64_t c = 0; c < k; ++c) {
+      m.xi_out[sc.idx[c]] = sc.xo[c];
+      m.xi_out[P + sc.idx[c]] = sc.xo[sc.S + c];
     }
   }
-  if (wall_row >= 0) {
-    sbx = sbx + gbx; sbz = sbz + gbz; stx = stx + gtx; stz = stz + gtz;
-  }
-  for (int64_t i = 0; i < n; ++i) {
-    m.force[2 * i] = ax[i];
-    m.force[2 * i + 1] = az[i];
-  }
+}
+
+// One contact step on the near list (`near_refresh` made it from these pairs): the law on
+// every near pair, the near pairs' new history in place, the sums in row order.
+template <typename T>
+void near_step(const Law<T>& law, int64_t n, int64_t n_wall, int64_t P, int64_t W,
+               const Member<T>& m, Scratch<T>& sc, const Near& near) {
+  const int64_t k = near.k;
+  PROF_START;
+  near_gather(k, P, law.friction, sc.ci, sc.cj, sc.idx, m.part, m.xi, sc.dx, sc.dz, sc.dvx,
+              sc.dvz, sc.rom, sc.xi, sc.xi + sc.S);
+  PROF_MARK(0);
+  const bool excess = run_law(law, k, sc.S, W * n, sc);
+  PROF_MARK(2);
   if (law.friction)
-    for (int64_t i = 0; i < n; ++i) m.torque[i] = -m.radius[i] * al[i];
-  m.wall[0] = -sbx; m.wall[1] = -sbz; m.wall[2] = -stx; m.wall[3] = -stz;
+    for (int64_t c = 0; c < k; ++c) {
+      const int64_t p = sc.idx[c];
+      m.xi_out[p] = sc.xo[c];
+      m.xi_out[P + p] = sc.xo[sc.S + c];
+    }
+  PROF_MARK(3);
+  sum_forces(law, n, n_wall, k, nullptr, m, sc);
   *m.excess = excess;
   PROF_MARK(4);
 }

@@ -32,12 +32,43 @@
 // Every buffer's type and shape, and t, are checked before any is read (`check`): a
 // mismatch is an invalid-argument error naming the buffer and both shapes.
 
+#include <chrono>
 #include <cmath>
+#include <cstdio>
 #include <cstdint>
 #include <string>
 #include <vector>
 
 #include "dem_contact_core.h"
+
+#ifdef JSHEAR_PROFILE
+namespace {
+struct NearProf {
+  long steps = 0, refreshes = 0, pairs = 0;
+  double t[5] = {0, 0, 0, 0, 0};
+  ~NearProf() {
+    if (steps)
+      std::fprintf(stderr, "NEAR steps %ld refreshes %ld (every %.1f steps) pairs/step %.1f"
+                   " us/step: fill %.2f refresh %.2f contact %.2f finish %.2f drift %.2f\n",
+                   steps, refreshes, double(steps) / refreshes, double(pairs) / steps,
+                   t[0] / steps * 1e6, t[1] / steps * 1e6, t[2] / steps * 1e6,
+                   t[3] / steps * 1e6, t[4] / steps * 1e6);
+  }
+} near_prof;
+inline double near_now() {
+  return std::chrono::duration<double>(std::chrono::steady_clock::now().time_since_epoch()).count();
+}
+}  // namespace
+#define NEAR_PROF_REFRESH() (near_prof.refreshes++)
+#define NEAR_T(k) do { double t1 = near_now(); near_prof.t[k] += t1 - t0; t0 = t1; } while (0)
+#define NEAR_T0 double t0 = near_now()
+#define NEAR_PROF_STEP(k) (near_prof.steps++, near_prof.pairs += (k))
+#else
+#define NEAR_PROF_REFRESH() ((void)0)
+#define NEAR_PROF_STEP(k) ((void)0)
+#define NEAR_T(k) ((void)0)
+#define NEAR_T0 ((void)0)
+#endif
 
 namespace {
 
@@ -46,6 +77,7 @@ struct Scene {
   Law<T> law;
   int64_t n, n_wall, n_total, P, W, n_steps, n_bins;
   T pressure, wall_mass, z_bottom, wall_radius, half_skin_sq, drag;
+  T margin;  // the near list's (dem_contact_core.h); 0: every step tests the whole list
   bool moves_top, with_profile;
   int32_t bit_non_finite, bit_escaped, bit_excess;
 };
@@ -77,14 +109,17 @@ template <typename T>
 struct Tables {
   std::vector<T> buf;
   std::vector<int32_t> ibuf;
-  T *x, *z, *vx, *vz, *radius, *omega, *mass2, *side2, *sq, *sq_rot;
+  T *x, *z, *vx, *vz, *radius, *omega, *mass2, *side2, *sq, *sq_rot, *part;
   int32_t* bin;
   void size(int64_t nt, int64_t n) {
     const int64_t s = staggered(nt, sizeof(T)), s2 = staggered(2 * n, sizeof(T));
-    if (buf.size() < size_t(7 * s + 3 * s2)) buf.resize(7 * s + 3 * s2);
+    const size_t need = size_t(7 * s + 3 * s2 + kPart * nt + 64 / sizeof(T));
+    if (buf.size() < need) buf.resize(need);
     if (ibuf.size() < size_t(n)) ibuf.resize(n);
     x = buf.data(); z = x + s; vx = z + s; vz = vx + s; radius = vz + s; omega = radius + s;
     sq_rot = omega + s; mass2 = sq_rot + s; side2 = mass2 + s2; sq = side2 + s2;
+    part = sq + s2;  // on a 64-byte boundary: a particle's 8 entries, one cache line
+    part += ((64 - reinterpret_cast<uintptr_t>(part) % 64) % 64) / sizeof(T);
     bin = ibuf.data();
   }
 };
@@ -202,6 +237,14 @@ void fill_constants(const Scene<T>& sc, const State<T>& s, Tables<T>& tb) {
       tb.vz[q] = T(0);
     }
   }
+  for (int64_t q = 0; q < sc.n_total; ++q) {
+    T* e = tb.part + kPart * q;
+    e[4] = tb.radius[q];
+    e[6] = e[7] = T(0);
+    if (q >= n) {
+      e[1] = tb.z[q]; e[2] = tb.vx[q]; e[3] = tb.vz[q]; e[5] = T(0);
+    }
+  }
 }
 
 // The moving entries at the step's positions and velocities.
@@ -223,6 +266,34 @@ void fill_tables(const Scene<T>& sc, const State<T>& s, bool friction, Tables<T>
     tb.z[n + nw + k] = *s.top_z;
     tb.vz[n + nw + k] = *s.top_vz;
   }
+  if (sc.margin <= T(0)) return;
+  T* __restrict part = tb.part;
+  for (int64_t i = 0; i < n; ++i) {
+    T* e = part + kPart * i;
+    e[0] = s.pos[2 * i];
+    e[1] = s.pos[2 * i + 1];
+    e[2] = s.vel[2 * i];
+    e[3] = s.vel[2 * i + 1];
+    e[5] = friction ? s.omega[i] : T(0);
+  }
+  for (int64_t q = n; q < sc.n_total; ++q) part[kPart * q] = tb.x[q];
+  for (int64_t k = 0; k < nw; ++k) {
+    part[kPart * (n + nw + k) + 1] = *s.top_z;
+    part[kPart * (n + nw + k) + 3] = *s.top_vz;
+  }
+}
+
+// A sum in a fixed association: 8 running sums (sum l takes the terms l, l + 8, ...),
+// then added pairwise. The same bits on every instruction set (a vectorised reduction's
+// order would follow the vector width), and 8 dependency chains instead of one.
+template <typename T, typename F>
+inline T sum8(int64_t n, F term) {
+  T acc[8] = {T(0), T(0), T(0), T(0), T(0), T(0), T(0), T(0)};
+  int64_t i = 0;
+  for (; i + 8 <= n; i += 8)
+    for (int l = 0; l < 8; ++l) acc[l] = acc[l] + term(i + l);
+  for (int l = 0; i < n; ++i, ++l) acc[l] = acc[l] + term(i);
+  return ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]));
 }
 
 // jshear.dem.step.top_accel.
@@ -234,13 +305,25 @@ inline T top_accel(const Scene<T>& sc, const State<T>& s) {
 
 // jshear.dem.step.kick_drift, then drift's rebuild test (any particle, walls included,
 // moved more than skin / 2 from the list's positions, at the minimum image).
+// `travel` grows by the drift's largest distance, dt times the largest speed of a grain
+// or a wall (the near list's bound on any particle's move since its refresh).
 template <typename T>
-bool drift(const Scene<T>& sc, const State<T>& s, bool friction, Tables<T>& tb) {
+bool drift(const Scene<T>& sc, const State<T>& s, bool friction, Tables<T>& tb, T& travel) {
   const int64_t n = sc.n, nw = sc.n_wall;
   const T dt = sc.law.dt, half = T(0.5) * dt, lx = sc.law.lx, lz = sc.law.lz;
   kick_drift_pass(2 * n, half, dt, s.vel, s.force, tb.mass2, s.pos, tb.side2);
   if (friction) spin_kick_pass(n, half, s.omega, s.torque, s.inertia, tb.sq_rot);
   if (sc.moves_top) *s.top_vz = *s.top_vz + T(0.5) * dt * top_accel(sc, s);
+  if (sc.margin > T(0)) {
+    T v2 = nw ? *s.vw * *s.vw + *s.top_vz * *s.top_vz : T(0);
+    const T* __restrict vel = s.vel;
+#pragma omp simd reduction(max : v2)
+    for (int64_t i = 0; i < n; ++i) {
+      const T g = vel[2 * i] * vel[2 * i] + vel[2 * i + 1] * vel[2 * i + 1];
+      v2 = g > v2 ? g : v2;
+    }
+    travel = travel + dt * std::sqrt(v2);
+  }
   *s.top_z = *s.top_z + dt * *s.top_vz;
   s.wall_offset[0] = s.wall_offset[0] + dt * *s.vw;
   s.wall_offset[1] = s.wall_offset[1] + dt * -*s.vw;
@@ -269,10 +352,10 @@ void finish(const Scene<T>& sc, const State<T>& s, bool friction, bool excess, i
   const T dt = sc.law.dt, half = T(0.5) * dt;
   drag_kick_pass(2 * n, half, sc.drag, s.vel, s.force, tb.mass2, tb.sq);
   T ekin = T(0), ekin_rot = T(0);
-  for (int64_t i = 0; i < n; ++i) ekin = ekin + s.mass[i] * (tb.sq[2 * i] + tb.sq[2 * i + 1]);
+  ekin = sum8<T>(n, [&](int64_t i) { return s.mass[i] * (tb.sq[2 * i] + tb.sq[2 * i + 1]); });
   if (friction) {
     spin_kick_pass(n, half, s.omega, s.torque, s.inertia, tb.sq_rot);
-    for (int64_t i = 0; i < n; ++i) ekin_rot = ekin_rot + tb.sq_rot[i];
+    ekin_rot = sum8<T>(n, [&](int64_t i) { return tb.sq_rot[i]; });
   }
   *s.time = *s.time + dt;
   if (sc.moves_top) *s.top_vz = *s.top_vz + T(0.5) * dt * top_accel(sc, s);
@@ -311,7 +394,8 @@ void finish(const Scene<T>& sc, const State<T>& s, bool friction, bool excess, i
 
 // One member: from its step t until a rebuild is due or the chunk is done.
 template <typename T>
-void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Tables<T>& tb) {
+void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Tables<T>& tb,
+                  Near& near) {
   const bool friction = sc.law.friction;
   int64_t t = *s.t;
   if (t >= sc.n_steps) {
@@ -320,27 +404,50 @@ void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Ta
   }
   tb.size(sc.n_total, sc.n);
   fill_constants(sc, s, tb);
-  if (!*s.need && drift(sc, s, friction, tb)) {  // after a whole step: drift first
+  T travel = T(0);  // (the near list is made anew below: this drift is before it)
+  if (!*s.need && drift(sc, s, friction, tb, travel)) {  // after a whole step: drift first
     *s.need = true;
     return;
   }
   *s.need = false;
   Member<T> m;
   m.x = tb.x; m.z = tb.z; m.vx = tb.vx; m.vz = tb.vz; m.radius = tb.radius;
-  m.omega = tb.omega;
+  m.omega = tb.omega; m.part = tb.part;
   m.pair_i = s.pair_i; m.pair_j = s.pair_j; m.pair_slot = s.pair_slot; m.meff = s.meff;
   m.xi = s.xi;
   m.force = s.force; m.torque = friction ? s.torque : nullptr;
   m.xi_out = friction ? s.xi : nullptr; m.wall = s.wall_force;
   bool excess = false;
   m.excess = &excess;
+  // Below margin / 2 of travel no particle can have moved far enough for a pair outside
+  // the near list to touch; the factor keeps the test clear of the bound's rounding.
+  const T refresh_at = T(0.5) * sc.margin * T(0.999);
+  bool fresh = false;
+  NEAR_T0;
   for (;;) {
     fill_tables(sc, s, friction, tb);
-    member_step<T>(sc.law, sc.n, sc.n_wall, sc.n_total, sc.P, sc.W, m, scratch);
+    NEAR_T(0);
+    if (sc.margin <= T(0)) {
+      member_step<T>(sc.law, sc.n, sc.n_wall, sc.n_total, sc.P, sc.W, m, scratch);
+    } else {
+      if (!fresh || travel >= refresh_at) {
+        near_refresh<T>(sc.law, sc.n, sc.n_total, sc.P, sc.W, sc.margin, m, scratch, near);
+        NEAR_PROF_REFRESH();
+        travel = T(0);
+        fresh = true;
+      }
+      NEAR_T(1);
+      near_step<T>(sc.law, sc.n, sc.n_wall, sc.P, sc.W, m, scratch, near);
+    }
+    NEAR_PROF_STEP(near.k);
+    NEAR_T(2);
     finish(sc, s, friction, excess, t, tb);
+    NEAR_T(3);
     ++t;
     if (t >= sc.n_steps) break;
-    if (drift(sc, s, friction, tb)) {
+    const bool moved = drift(sc, s, friction, tb, travel);
+    NEAR_T(4);
+    if (moved) {
       *s.need = true;
       break;
     }
@@ -365,6 +472,9 @@ ffi::Error check(Scene<T>& sc, const Buffers& in, ffi::Result<ffi::AnyBuffer>* o
   if (sc.n_wall < 0 || sc.W < 0 || sc.n_steps < 1 || sc.n_bins < 1)
     return ffi::Error::InvalidArgument(
         "dem_steps: n_wall and width must be >= 0, n_steps and n_bins >= 1");
+  if (!(std::isfinite(sc.margin) && sc.margin >= T(0)))
+    return ffi::Error::InvalidArgument("dem_steps: margin must be finite and >= 0, got " +
+                                       std::to_string(double(sc.margin)));
   const Batch batch = batch_of(in.pos, 2);
   sc.n = dim_from_end(in.pos, 1);
   sc.P = dim_from_end(in.pair_i, 0);
@@ -417,6 +527,7 @@ ffi::Error run(const Scene<T>& scene_in, const Buffers& in, ffi::Result<ffi::Any
   const int64_t M = batch_of(in.pos, 2).members;
   thread_local Scratch<T> scratch;
   thread_local Tables<T> tables;
+  thread_local Near near;
   // Outputs alias their inputs (jshear.dem.compiled_steps): write through the outputs.
   auto f = [&](int k, int64_t size) { return out[k]->template reinterpret_data<T>() + size; };
   auto g = [&](int k, int64_t size) {
@@ -442,7 +553,7 @@ ffi::Error run(const Scene<T>& scene_in, const Buffers& in, ffi::Result<ffi::Any
     s.pair_j = in.pair_j.reinterpret_data<int32_t>() + k * P;
     s.pair_slot = in.pair_slot.reinterpret_data<int32_t>() + k * P;
     s.need = out[13]->template reinterpret_data<bool>() + k;
-    member_steps<T>(sc, s, scratch, tables);
+    member_steps<T>(sc, s, scratch, tables, near);
   }
   return ffi::Error::Success();
 }
@@ -452,7 +563,7 @@ ffi::Error dem_steps_impl(
     double dt, double lx, double lz, double max_overlap, int64_t n_wall, bool friction,
     int64_t width, int64_t n_steps, int64_t n_bins, bool with_profile, double pressure,
     double wall_mass, double z_bottom, double wall_radius, double skin, double drag,
-    bool moves_top, int64_t bit_non_finite, int64_t bit_escaped, int64_t bit_excess,
+    bool moves_top, double margin, int64_t bit_non_finite, int64_t bit_escaped, int64_t bit_excess,
     ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omega, ffi::AnyBuffer force,
     ffi::AnyBuffer torque, ffi::AnyBuffer wall_offset, ffi::AnyBuffer top_z,
     ffi::AnyBuffer top_vz, ffi::AnyBuffer time, ffi::AnyBuffer wall_force, ffi::AnyBuffer xi,
@@ -490,6 +601,7 @@ ffi::Error dem_steps_impl(
     const T half_skin = T(skin) / T(2);
     sc.half_skin_sq = half_skin * half_skin;
     sc.drag = T(drag); sc.moves_top = moves_top; sc.with_profile = with_profile;
+    sc.margin = T(margin);
     sc.bit_non_finite = int32_t(bit_non_finite); sc.bit_escaped = int32_t(bit_escaped);
     sc.bit_excess = int32_t(bit_excess);
     return sc;
@@ -528,6 +640,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
         .Attr<double>("skin")
         .Attr<double>("drag")
         .Attr<bool>("moves_top")
+        .Attr<double>("margin")
         .Attr<int64_t>("bit_non_finite")
         .Attr<int64_t>("bit_escaped")
         .Attr<int64_t>("bit_excess")

@@ -97,6 +97,22 @@ def test_member_alone_or_in_a_batch_bitwise(start):
     assert np.asarray(alone[2])[:, 0].tobytes() == np.asarray(both[2])[:, 0].tobytes()
 
 
+@pytest.mark.parametrize("margin", [0.005, dem.config.NEAR_MARGIN])
+def test_near_list_gives_the_whole_lists_bits(start, margin):
+    """The near list (pairs within r_i + r_j + margin, refreshed by the steps' travel)
+    gives the bits of a test of every listed pair each step (margin 0), at slow and
+    fast shear: a small margin refreshes it every few steps, the default every few
+    dozen."""
+    cfg, carry = start
+    whole = run(cfg._replace(near_margin=0.0), carry, [0.3, 10.0], 1500)
+    near = run(cfg._replace(near_margin=margin), carry, [0.3, 10.0], 1500)
+    for a, b in zip(leaves(whole[0].state), leaves(near[0].state)):
+        assert a.tobytes() == b.tobytes()
+    assert np.asarray(whole[0].state.xi).tobytes() == np.asarray(near[0].state.xi).tobytes()
+    assert np.asarray(whole[1]).tobytes() == np.asarray(near[1]).tobytes()
+    assert np.asarray(whole[2]).tobytes() == np.asarray(near[2]).tobytes()
+
+
 def test_chunks_bitwise(start):
     """1200 steps in one call or as 700 then 500 (a fresh list at the split, as a
     resume makes): the same bits."""

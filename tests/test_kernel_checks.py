@@ -161,12 +161,13 @@ STEPS_IN = {"radius": (N,), "mass": (N,), "inertia": (N,), "wall_x0": (2, NW),
 STEPS_ATTRS = dict(CONTACT_ATTRS, n_steps=np.int64(STEPS), n_bins=np.int64(1),
                    with_profile=np.bool_(True), pressure=F64(1.0), wall_mass=F64(1.0),
                    z_bottom=F64(0.0), wall_radius=F64(0.5), skin=F64(0.3), drag=F64(0.0),
-                   moves_top=np.bool_(True), bit_non_finite=np.int64(1),
+                   moves_top=np.bool_(True), margin=F64(0.1), bit_non_finite=np.int64(1),
                    bit_escaped=np.int64(2), bit_excess=np.int64(4))
 
 
-def steps(batch=(), start=None, **changed):
-    """The steps handler on zeros with `batch` in front (a changed buffer: as given)."""
+def steps(batch=(), start=None, attrs=None, **changed):
+    """The steps handler on zeros with `batch` in front (a changed buffer: as given;
+    `attrs`: attributes changed)."""
     def batched(table):
         return {k: v if k in changed else jnp.broadcast_to(v, batch + v.shape)
                 for k, v in _arrays(table, changed).items()}
@@ -178,7 +179,8 @@ def steps(batch=(), start=None, **changed):
         up["t"] = jnp.asarray(start, I32)
     call = jax.ffi.ffi_call(compiled_steps.TARGET, [spec(x) for x in up.values()],
                             input_output_aliases={k: k for k in range(len(up))})
-    return jax.block_until_ready(jax.jit(lambda *a: call(*a, **STEPS_ATTRS))(
+    attrs = dict(STEPS_ATTRS, **(attrs or {}))
+    return jax.block_until_ready(jax.jit(lambda *a: call(*a, **attrs))(
         *up.values(), *ins.values()))
 
 
@@ -218,6 +220,16 @@ def test_steps_batch_checked():
     with pytest.raises(jax.errors.JaxRuntimeError,
                        match=re.escape("dem_steps: vw is [1], expected [3]")):
         steps(batch=(3,), vw=((1,), F64))
+
+
+@pytest.mark.parametrize("margin", [-0.1, np.nan, np.inf])
+def test_steps_margin_refused(margin):
+    """The near list's margin must be finite and >= 0 (0: no near list); the call runs
+    at 0 too."""
+    with pytest.raises(jax.errors.JaxRuntimeError,
+                       match=re.escape("dem_steps: margin must be finite and >= 0")):
+        steps(attrs=dict(margin=F64(margin)))
+    assert int(steps(attrs=dict(margin=F64(0.0)))[12]) == STEPS
 
 
 @pytest.mark.parametrize("t, member", [(-1, 0), (STEPS + 1, 0), ([0, STEPS, -5], 2)])

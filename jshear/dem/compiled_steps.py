@@ -91,6 +91,7 @@ def _call(cfg: SystemConfig, drag: float, n_steps: int, n_bins: int, with_profil
                 z_bottom=f64(cfg.z_bottom), wall_radius=f64(cfg.wall_radius),
                 skin=f64(cfg.skin), drag=f64(drag),
                 moves_top=bool(cfg.n_wall) and not cfg.fixed_top,
+                margin=f64(cfg.near_margin),
                 bit_non_finite=np.int64(jstatus.NON_FINITE),
                 bit_escaped=np.int64(jstatus.ESCAPED),
                 bit_excess=np.int64(jstatus.EXCESS_OVERLAP))

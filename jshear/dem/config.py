@@ -31,6 +31,9 @@ PRESSURE = 1.0
 POLYDISPERSITY = 0.2
 WALL_GRAIN_DIAMETER = 1.4
 SKIN = 0.3
+# The near list's margin (jshear.dem.compiled_steps): measured in benchmarks/RESULTS.md,
+# "The near list's margin".
+NEAR_MARGIN = 0.1
 MAX_NEIGHBORS = 8
 
 
@@ -73,6 +76,10 @@ class SystemConfig(NamedTuple):
         comparisons in tests and benchmarks, keeps the JAX rebuild or XLA's steps:
         `jshear.dem.program(_compiled_rebuild=False, _compiled_steps=False)`). Static,
         so every compiled program is keyed on them.
+      near_margin: the compiled steps' near list (`jshear.dem.compiled_steps`): pairs of
+        the neighbour list within r_i + r_j + near_margin, refreshed before any
+        particle can have moved near_margin / 2; 0 tests every listed pair each step.
+        The results don't depend on it (private: `jshear.dem.program(_near_margin=)`).
     """
 
     n_grains: int
@@ -95,6 +102,7 @@ class SystemConfig(NamedTuple):
     contact_kernel: str = "auto"
     compiled_rebuild: bool = True
     compiled_steps: bool = True
+    near_margin: float = NEAR_MARGIN
 
 
 class SceneConfig(NamedTuple):

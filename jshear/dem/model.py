@@ -13,11 +13,11 @@ import numpy as np
 from jax_md import dataclasses
 
 from jshear import devices as jdevices
-from jshear._checks import check_bool
+from jshear._checks import check_bool, check_float
 from jshear import params as jparams
 from jshear.dem import kernel
 from jshear.dem import packings as jpackings
-from jshear.dem.config import WALL_SPACING, DemParams, SceneConfig, SystemConfig
+from jshear.dem.config import NEAR_MARGIN, WALL_SPACING, DemParams, SceneConfig, SystemConfig
 from jshear.dem.pairs import attach_list, grown, regrow
 from jshear.dem.records import (DEFAULT_SERIES, NEEDS, NEEDS_SERIES, OBSERVABLES, frame_fn,
                                 record_shapes, records_fn)
@@ -81,11 +81,12 @@ def _prepare(cfg: SystemConfig, params: DemParams, states, timing: dict, group):
 
 
 def build(vws, params: DemParams, options, *, compiled_rebuild: bool = True,
-          compiled_steps: bool = True) -> Program:
+          compiled_steps: bool = True, near_margin: float = NEAR_MARGIN) -> Program:
     """The DEM shear scene as a sweep Program (`Model.build`).
 
-    compiled_rebuild, compiled_steps: `SystemConfig`'s (False: the JAX rebuild, XLA's
-    steps around the compiled contact step; for comparisons), in its static key.
+    compiled_rebuild, compiled_steps, near_margin: `SystemConfig`'s (False: the JAX
+    rebuild, XLA's steps around the compiled contact step; for comparisons), in its
+    static key.
 
     Raises:
       ValueError: bad options; contact_kernel="compiled" where the compiled kernel
@@ -93,7 +94,8 @@ def build(vws, params: DemParams, options, *, compiled_rebuild: bool = True,
     """
     _check_options(params, options)
     kernel.check_choice(params.contact_kernel)
-    paths = dict(compiled_rebuild=compiled_rebuild, compiled_steps=compiled_steps)
+    paths = dict(compiled_rebuild=compiled_rebuild, compiled_steps=compiled_steps,
+                 near_margin=near_margin)
     cfg = params.system()._replace(**paths)
     seeds, P, S = options.seeds, len(vws), len(options.seeds)
     records = options.records
@@ -223,7 +225,7 @@ MODEL = ModelSpec(
 
 
 def program(*, _compiled_rebuild: bool = True, _compiled_steps: bool = True,
-            **kwargs) -> Program:
+            _near_margin: float = NEAR_MARGIN, **kwargs) -> Program:
     """The DEM shear scene as a sweep Program, from the keyword arguments of
     `jshear.sweep("dem", ...)`: `vw` (the sweep axis: wall speeds >= 0, bottom wall +vw
     and top wall -vw in x), `seeds` (each seed is its own packing, prepared once and
@@ -244,8 +246,12 @@ def program(*, _compiled_rebuild: bool = True, _compiled_steps: bool = True,
     _compiled_rebuild, _compiled_steps: private, for tests and benchmarks that compare
     paths: False keeps the JAX rebuild, or XLA's steps, around the compiled contact step
     (`SystemConfig.compiled_rebuild`, `compiled_steps`: part of the program's static key).
+    _near_margin: private, the compiled steps' near-list margin (`SystemConfig.near_margin`,
+    >= 0; 0: no near list), for the benchmarks that choose its default.
     """
     paths = dict(compiled_rebuild=check_bool("_compiled_rebuild", _compiled_rebuild),
-                 compiled_steps=check_bool("_compiled_steps", _compiled_steps))
+                 compiled_steps=check_bool("_compiled_steps", _compiled_steps),
+                 near_margin=check_float("_near_margin", _near_margin, minimum=0.0,
+                                         maximum=1.0))
     return build_program(std_dataclasses.replace(MODEL, build=functools.partial(build, **paths)),
                          **kwargs)
