@@ -96,15 +96,17 @@ def prepare(n_grains, lx, dtype, contact_kernel="auto", skin=None, paths=None):
 
 
 # The paths a worker can time: the pure-JAX step; the compiled kernel as a sweep runs it
-# (the contact step, the rebuild and the steps between rebuilds compiled); the kernel with
-# XLA's steps around it (a program made with `_compiled_steps=False`); and with the JAX
-# rebuild as well (also `_compiled_rebuild=False`).
+# (the contact step, the rebuild and the steps between rebuilds compiled, the near list);
+# the kernel with XLA's steps around it (a program made with `_compiled_steps=False`);
+# and with the JAX rebuild as well (also `_compiled_rebuild=False`); the compiled steps
+# testing every listed pair each step (no near list: `_near_margin=0`).
 # "<path>@<skin>" runs a path with another neighbour-list skin.
 PATH_KERNEL = {"jax": ("jax", {}),
                "compiled": ("compiled", {}),
                "compiled-xla-steps": ("compiled", {"_compiled_steps": False}),
                "compiled-jax-rebuild": ("compiled", {"_compiled_steps": False,
-                                                     "_compiled_rebuild": False})}
+                                                     "_compiled_rebuild": False}),
+               "compiled-whole-list": ("compiled", {"_near_margin": 0.0})}
 
 
 def jshear_case(n_grains, lx, members, group, steps, dtype, path, vw=1.0):
@@ -263,8 +265,12 @@ def main():
     ap.add_argument("--cores", default="1,2", help="comma-separated: 1, 2 or both")
     ap.add_argument("--section", default="dem", help="RESULTS.md section to write")
     ap.add_argument("--goal", action="store_true",
-                    help="the four cases against LAMMPS only (section dem-goal): float64, one core, "
-                         "8 members at 800 grains and 2 at 3200, v_w = 1 and 10")
+                    help="the four cases against LAMMPS only: measure (a) (section dem-goal: "
+                         "float64, one core, 8 members at 800 grains and 2 at 3200, v_w = 1 "
+                         "and 10), then measure (b) (section dem-sweep, benchmarks/dem_sweep.py)")
+    ap.add_argument("--sweep", action="store_true",
+                    help="measure (b) alone: the sweep as a user runs it against LAMMPS "
+                         "(section dem-sweep, benchmarks/dem_sweep.py)")
     ap.add_argument("--skins", default=None,
                     help="comma-separated skins: the default skin's choice (section "
                          "dem-skin), the goal's cases on the kernel at each skin")
@@ -281,7 +287,9 @@ def main():
                                 paths.split(","), lammps_skins, float(vw))))
         return
     if args.goal:
-        return goal(args.steps)
+        goal(args.steps)
+    if args.goal or args.sweep:
+        return sweep_goal()
     if args.skins:
         return skins(args.steps, [float(x) for x in args.skins.split(",")], args.group)
 
@@ -358,7 +366,7 @@ def main():
 
 
 GOAL_CASES = [(800, 20.0, 8), (3200, 40.0, 2)]  # (grains, lx, members)
-GOAL_PATHS = ("compiled", "compiled-xla-steps", "compiled-jax-rebuild")
+GOAL_PATHS = ("compiled", "compiled@0.6", "compiled-whole-list")
 GOAL_LAMMPS_SKINS = (0.2, 0.3, 0.5)
 
 
@@ -367,7 +375,8 @@ def goal(steps):
     timing in rounds the kernel as the sweep runs it, two earlier states of the CPU path
     (GOAL_PATHS) and LAMMPS at each of GOAL_LAMMPS_SKINS, all at the same v_w on the same
     packing with the top wall at fixed height; members one at a time (group 1) and all
-    vmapped. The ratios are to the best LAMMPS skin of the row. Writes dem-goal."""
+    vmapped. The ratios are to the best LAMMPS skin of the row. Writes dem-goal (measure
+    (a) of the goal; `sweep_goal` is (b))."""
     load_before = os.getloadavg()[0]
     rows = []
     os.environ["DEM_BENCH_WALLS"] = "fixed"
@@ -392,12 +401,12 @@ def goal(steps):
              + ", ".join(f"{x:g}" for x in GOAL_LAMMPS_SKINS) + " (0.3 is its lj default), "
              "and the ratios are to its best. Rates: bulk particle-steps per second. "
              "jshear: the kernel as a sweep runs it (contact step, rebuild and the steps "
-             "between rebuilds compiled); with XLA's steps around the compiled contact "
-             "step and rebuild; and with the JAX rebuild too (the CPU path before the "
-             f"compiled rebuild). Load average (1 min, {os.cpu_count()} cores): {load_before:.2f} before, "
-             f"{os.getloadavg()[0]:.2f} after.", "",
-             "| grains | members | v_w | group | jshear | ratio | XLA steps | ratio | "
-             "JAX rebuild | ratio | LAMMPS best loop rate (skin) | LAMMPS at skin 0.3 | "
+             "between rebuilds compiled, with the near list), at the default skin and "
+             "at skin 0.6; and at the default skin testing every listed pair each step "
+             f"(no near list, `_near_margin=0`). Load average (1 min, {os.cpu_count()} cores): "
+             f"{load_before:.2f} before, {os.getloadavg()[0]:.2f} after.", "",
+             "| grains | members | v_w | group | jshear | ratio | skin 0.6 | ratio | "
+             "no near list | ratio | LAMMPS best loop rate (skin) | LAMMPS at skin 0.3 | "
              "its Performance line (best) |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for n, members, vw, group, r in rows:
         lmp = {k: v for k, v in r.items() if k.startswith("lammps")}
@@ -411,6 +420,76 @@ def goal(steps):
     lines += ["", "<!-- dem-goal:end -->"]
     from meso import publish
     publish("dem-goal", lines)
+
+
+def sweep_goal():
+    """Measure (b) of the goal (benchmarks/dem_sweep.py): each case in its own one-core
+    process; writes the dem-sweep section."""
+    import dem_sweep
+    load_before = os.getloadavg()[0]
+    env = dict(os.environ, XLA_FLAGS=ONE_CORE_XLA)
+    env.pop("DEM_BENCH_WALLS", None)
+    rows = []
+    for n, lx, seeds in dem_sweep.CASES:
+        for vw in (1.0, 10.0):
+            out = subprocess.run(["taskset", "-c", "0", sys.executable,
+                                  os.path.join(HERE, "dem_sweep.py"), str(n), str(lx),
+                                  str(seeds), str(vw)], capture_output=True, text=True,
+                                 env=env)
+            if out.returncode != 0:
+                raise RuntimeError(out.stderr[-3000:])
+            rows.append((n, seeds, vw, json.loads(out.stdout.strip().splitlines()[-1])))
+            print(rows[-1], flush=True)
+    out = subprocess.run(["taskset", "-c", "0", sys.executable,
+                          os.path.join(HERE, "dem_sweep.py"), "--check"],
+                         capture_output=True, text=True, env=env)
+    check = json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else None
+    every = rows[0][3]["every"]
+    d0, d1 = dem_sweep.DURATIONS
+    lines = ["<!-- dem-sweep:start -->",
+             "## The sweep as a user runs it, against LAMMPS (`python benchmarks/dem.py --sweep`)",
+             "", f"Machine: {machine()}; one core (`taskset -c 0`, one-thread XLA), float64. "
+             "Measure (b) of the DEM speed goal (benchmarks/dem_sweep.py): jshear's "
+             "`jshear.sweep(\"dem\", ...)` from a packings file, pressure-controlled (the "
+             f"default), its default records at sample_every = {dem_sweep.SAMPLE_EVERY:g} "
+             "written to an HDF5 file; LAMMPS on the same packings, same law, dt and "
+             "skins " + ", ".join(f"{x:g}" for x in dem_sweep.SKINS) + " (its best "
+             "counts), the top wall by `fix aveforce` + `fix setforce` + `fix nve`, the "
+             "same quantities by native computes and fix outputs sampled every "
+             f"{every} steps (of a {rows[0][3]['n_sub']}-step window) into `fix ave/time` "
+             "and `fix ave/chunk` window means. Rates (bulk particle-steps per second) "
+             f"from the difference of {d0:g} and {d1:g} time units of shear (one "
+             "compile, the packing's loading and LAMMPS's setup cancel), best of "
+             f"{dem_sweep.ROUNDS} rounds, every case once a round. 800 grains: 8 seeds "
+             "prepared by jshear; 3200: 2 seeds of the study's kept packings. Load average "
+             f"(1 min, {os.cpu_count()} cores): {load_before:.2f} before, "
+             f"{os.getloadavg()[0]:.2f} after.", "",
+             "| grains | seeds | v_w | jshear | LAMMPS best (skin) | ratio | LAMMPS at "
+             + ", ".join(f"{x:g}" for x in dem_sweep.SKINS) + " |", "|---|---|---|---|---|---|---|"]
+    for n, seeds, vw, r in rows:
+        lmp = {k: v for k, v in r["rates"].items() if k.startswith("lammps")}
+        best = max(lmp, key=lmp.get)
+        lines.append(f"| {n} | {seeds} | {vw:g} | {r['rates']['jshear']:.3g} | "
+                     f"{lmp[best]:.3g} ({best.split('@')[1]}) | "
+                     f"{r['rates']['jshear'] / lmp[best]:.2f} | "
+                     + ", ".join(f"{lmp[f'lammps@{x:g}']:.3g}" for x in dem_sweep.SKINS) + " |")
+    if check:
+        worst = max(check["sampling"].values())
+        lines += ["", f"Sampling every {check['every']} steps (LAMMPS, 800 grains, v_w = 10, "
+                  f"{check['windows']} windows): the run's means of the wall forces, energies "
+                  "and wall height differ from every-step sampling by at most "
+                  f"{worst:.2f} standard errors of the mean ("
+                  + ", ".join(f"{k} {v:.2f}" for k, v in check["sampling"].items())
+                  + "). jshear's means of the same run (every step) against LAMMPS's, in "
+                  "LAMMPS's standard errors: "
+                  + ", ".join(f"{k} {v:+.2f}" for k, v in check["jshear_minus_lammps_in_sem"].items())
+                  + " (E_kin " + f"{check['jshear']['ekin']:.4g} against {check['lammps']['ekin']:.4g}"
+                  + "; the two runs start from the same packing and part as chaos grows; "
+                  "LAMMPS's top wall takes m_eff = m_i m_w / (m_i + m_w) with its grains' "
+                  "mass, jshear's m_i: jshear.lammps.scene's docstring).", ""]
+    lines += ["", "<!-- dem-sweep:end -->"]
+    from meso import publish
+    publish("dem-sweep", lines)
 
 
 def skins(steps, values, group):

@@ -247,11 +247,34 @@ void fill_constants(const Scene<T>& sc, const State<T>& s, Tables<T>& tb) {
   }
 }
 
-// The moving entries at the step's positions and velocities.
+// The moving entries at the step's positions and velocities: the interleaved table of
+// the near list's step (margin > 0), or the arrays of member_step's.
 template <typename T>
 void fill_tables(const Scene<T>& sc, const State<T>& s, bool friction, Tables<T>& tb) {
   const int64_t n = sc.n, nw = sc.n_wall;
   const T lx = sc.law.lx;
+  if (sc.margin > T(0)) {
+    T* __restrict part = tb.part;
+    const T* __restrict pos = s.pos;
+    const T* __restrict vel = s.vel;
+    for (int64_t i = 0; i < n; ++i) {
+      T* e = part + kPart * i;
+      e[0] = pos[2 * i];
+      e[1] = pos[2 * i + 1];
+      e[2] = vel[2 * i];
+      e[3] = vel[2 * i + 1];
+      e[5] = friction ? s.omega[i] : T(0);
+    }
+    for (int64_t w = 0; w < 2; ++w)
+      for (int64_t k = 0; k < nw; ++k)
+        part[kPart * (n + w * nw + k)] =
+            floored_mod(s.wall_x0[w * nw + k] + s.wall_offset[w], lx);
+    for (int64_t k = 0; k < nw; ++k) {
+      part[kPart * (n + nw + k) + 1] = *s.top_z;
+      part[kPart * (n + nw + k) + 3] = *s.top_vz;
+    }
+    return;
+  }
   for (int64_t i = 0; i < n; ++i) {
     tb.x[i] = s.pos[2 * i];
     tb.z[i] = s.pos[2 * i + 1];
@@ -265,21 +288,6 @@ void fill_tables(const Scene<T>& sc, const State<T>& s, bool friction, Tables<T>
   for (int64_t k = 0; k < nw; ++k) {
     tb.z[n + nw + k] = *s.top_z;
     tb.vz[n + nw + k] = *s.top_vz;
-  }
-  if (sc.margin <= T(0)) return;
-  T* __restrict part = tb.part;
-  for (int64_t i = 0; i < n; ++i) {
-    T* e = part + kPart * i;
-    e[0] = s.pos[2 * i];
-    e[1] = s.pos[2 * i + 1];
-    e[2] = s.vel[2 * i];
-    e[3] = s.vel[2 * i + 1];
-    e[5] = friction ? s.omega[i] : T(0);
-  }
-  for (int64_t q = n; q < sc.n_total; ++q) part[kPart * q] = tb.x[q];
-  for (int64_t k = 0; k < nw; ++k) {
-    part[kPart * (n + nw + k) + 1] = *s.top_z;
-    part[kPart * (n + nw + k) + 3] = *s.top_vz;
   }
 }
 

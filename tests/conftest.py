@@ -266,6 +266,7 @@ HEAVY = {
 }
 # Whole modules of them (subprocesses and real processes throughout).
 HEAVY_MODULES = {"test_workers", "test_notebooks"}
+HEAVY.setdefault("test_bench_scripts", ("test_gpu_check_runs_small",))
 
 
 # The modules that take longest, longest first (measured with --durations): under xdist

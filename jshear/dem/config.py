@@ -33,7 +33,7 @@ WALL_GRAIN_DIAMETER = 1.4
 SKIN = 0.3
 # The near list's margin (jshear.dem.compiled_steps): measured in benchmarks/RESULTS.md,
 # "The near list's margin".
-NEAR_MARGIN = 0.1
+NEAR_MARGIN = 0.04
 MAX_NEIGHBORS = 8
 
 
