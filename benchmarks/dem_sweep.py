@@ -62,14 +62,15 @@ def every_of(n_sub):
     return min(divisors, key=lambda k: (abs(k - EVERY_TARGET), k))
 
 
-def jshear_case(n_grains, lx, seeds, vw):
-    """(run(duration) -> seconds, steps(duration)) for the jshear sweep of the case."""
+def jshear_case(n_grains, lx, seeds, vw, **extra):
+    """(run(duration) -> seconds, steps(duration)) for the jshear sweep of the case
+    (`extra`: more sweep keyword arguments)."""
     import jshear
     from jshear.dem import DemParams
     path = packings(n_grains, lx, seeds)
     out = os.path.join(tempfile.gettempdir(), f"jshear-bench-sweep-{os.getpid()}.h5")
     kw = dict(vw=[vw], seeds=seeds, n_grains=n_grains, lx=lx, sample_every=SAMPLE_EVERY,
-              packings=path)
+              packings=path, **extra)
 
     def run(duration):
         t = time.perf_counter()

@@ -515,10 +515,11 @@ JSHEAR_NEAR_GATHER(float)
 // counting sort by the lower index i: within a row, slot = partner order, as member_step's
 // step 2). The history of every listed pair outside it is set to zero (it doesn't touch
 // now, so the law would give it zero), so that only the near pairs' history is kept up
-// to date from here on. m.xi_out must be m.xi (dem_steps updates it in place).
+// to date from here on. m.xi_out must be m.xi (dem_steps updates it in place), and the
+// scratch must hold the last refresh's list unless `whole`.
 template <typename T>
 void near_refresh(const Law<T>& law, int64_t n, int64_t n_total, int64_t P, int64_t W,
-                  T margin, const Member<T>& m, Scratch<T>& sc, Near& near) {
+                  T margin, const Member<T>& m, Scratch<T>& sc, Near& near, bool whole) {
   const int64_t wn = W * n;
   sc.size(P, n);
   int64_t listed = P;
@@ -537,6 +538,27 @@ void near_refresh(const Law<T>& law, int64_t n, int64_t n_total, int64_t P, int6
       k += sc.touch[b] & (i >= 0) & (i < nb) & (j > i) & (j < nt);
     }
   }
+  // The history: the new near pairs' kept (in found's order), every other pair's zero.
+  // Since the last refresh only its near pairs' history can be nonzero (`whole`: a
+  // refresh after a rebuild, or of another member, zeroes it all).
+  if (law.friction) {
+    for (int64_t c = 0; c < k; ++c) {
+      sc.xo[c] = m.xi[found[c]];
+      sc.xo[sc.S + c] = m.xi[P + found[c]];
+    }
+    if (whole) {
+      for (int64_t p = 0; p < 2 * P; ++p) m.xi_out[p] = T(0);
+    } else {
+      for (int64_t c = 0; c < near.k; ++c) {
+        m.xi_out[sc.idx[c]] = T(0);
+        m.xi_out[P + sc.idx[c]] = T(0);
+      }
+    }
+    for (int64_t c = 0; c < k; ++c) {
+      m.xi_out[found[c]] = sc.xo[c];
+      m.xi_out[P + found[c]] = sc.xo[sc.S + c];
+    }
+  }
   int32_t* __restrict row_start = sc.row_start;
   for (int64_t i = 0; i <= n; ++i) row_start[i] = 0;
   for (int64_t c = 0; c < k; ++c) row_start[m.pair_i[found[c]] + 1] += 1;
@@ -552,17 +574,6 @@ void near_refresh(const Law<T>& law, int64_t n, int64_t n_total, int64_t P, int6
     sc.radsum[r] = m.part[kPart * i + 4] + m.part[kPart * j + 4];
   }
   near.k = k;
-  if (law.friction) {  // the near pairs' history kept, every other pair's zero
-    for (int64_t c = 0; c < k; ++c) {
-      sc.xo[c] = m.xi[sc.idx[c]];
-      sc.xo[sc.S + c] = m.xi[P + sc.idx[c]];
-    }
-    for (int64_t p = 0; p < 2 * P; ++p) m.xi_out[p] = T(0);
-    for (int64_t c = 0; c < k; ++c) {
-      m.xi_out[sc.idx[c]] = sc.xo[c];
-      m.xi_out[P + sc.idx[c]] = sc.xo[sc.S + c];
-    }
-  }
 }
 
 // One contact step on the near list (`near_refresh` made it from these pairs): the law on

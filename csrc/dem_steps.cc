@@ -439,7 +439,8 @@ void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Ta
       member_step<T>(sc.law, sc.n, sc.n_wall, sc.n_total, sc.P, sc.W, m, scratch);
     } else {
       if (!fresh || travel >= refresh_at) {
-        near_refresh<T>(sc.law, sc.n, sc.n_total, sc.P, sc.W, sc.margin, m, scratch, near);
+        near_refresh<T>(sc.law, sc.n, sc.n_total, sc.P, sc.W, sc.margin, m, scratch, near,
+                        !fresh);
         NEAR_PROF_REFRESH();
         travel = T(0);
         fresh = true;
