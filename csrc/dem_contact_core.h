@@ -220,12 +220,11 @@ inline bool run_law(const Law<float>& law, int64_t count, int64_t S, int64_t wn,
 // a box apart, which don't touch (lx >= 3 neighbour cutoffs): for a touching pair the
 // image, and so the test, is the law's to the bit. (The law then computes the image
 // itself, with the division, for the touching pairs.) Branch-free, so that it
-// vectorises; multiversioned as the law pass. With a margin > 0 it is the near list's
-// test instead: rsq < (r_i + r_j + margin)^2.
+// vectorises; multiversioned as the law pass. (The near list's test, near_touch, is this
+// one on the interleaved tables, with r_i + r_j + margin.)
 template <typename T>
 __attribute__((always_inline)) inline void touch_pass_impl(
-    int64_t listed, int64_t wn, int64_t n_total, T lx, T lz, T margin,
-    const int32_t* __restrict pi,
+    int64_t listed, int64_t wn, int64_t n_total, T lx, T lz, const int32_t* __restrict pi,
     const int32_t* __restrict pj, const int32_t* __restrict ps, const T* __restrict x,
     const T* __restrict z, const T* __restrict radius, T* __restrict rdx,
     T* __restrict rdz, int32_t* __restrict touch) {
@@ -238,22 +237,21 @@ __attribute__((always_inline)) inline void touch_pass_impl(
     i = (valid & (i >= 0) & (i < nt)) ? i : 0;
     j = (valid & (j >= 0) & (j < nt)) ? j : 0;
     const T rx = x[i] - x[j], rz = z[i] - z[j];
-    const T reach = (radius[i] + radius[j]) + margin;  // (+ 0: r_i + r_j exactly)
+    const T radsum = radius[i] + radius[j];
     const T dx = rx - lx * round_even(rx * inv_lx);
     const T dz = rz - lz * round_even(rz * inv_lz);
     rdx[p] = rx;
     rdz[p] = rz;
-    touch[p] = valid & (dx * dx + dz * dz < reach * reach);
+    touch[p] = valid & (dx * dx + dz * dz < radsum * radsum);
   }
 }
 
 #define JSHEAR_TOUCH_PASS(NAME, T)                                                        \
   JSHEAR_CLONES void NAME(int64_t listed, int64_t wn, int64_t n_total, T lx, T lz,        \
-                          T margin, const int32_t* pi, const int32_t* pj, const int32_t* ps,        \
+                          const int32_t* pi, const int32_t* pj, const int32_t* ps,        \
                           const T* x, const T* z, const T* radius, T* rdx, T* rdz,        \
                           int32_t* touch) {                                               \
-    touch_pass_impl<T>(listed, wn, n_total, lx, lz, margin, pi, pj, ps, x, z, radius, rdx,\
-                       rdz,                                                               \
+    touch_pass_impl<T>(listed, wn, n_total, lx, lz, pi, pj, ps, x, z, radius, rdx, rdz,   \
                        touch);                                                            \
   }
 JSHEAR_TOUCH_PASS(touch_pass, double)
@@ -365,7 +363,7 @@ void member_step(const Law<T>& law, int64_t n, int64_t n_wall, int64_t n_total, 
   const int32_t nb = int32_t(n), nt = int32_t(n_total);
   for (int64_t p0 = 0; p0 < listed; p0 += kBlock) {
     const int64_t len = std::min(kBlock, listed - p0);
-    touch_pass(len, wn, n_total, law.lx, law.lz, T(0), m.pair_i + p0, m.pair_j + p0,
+    touch_pass(len, wn, n_total, law.lx, law.lz, m.pair_i + p0, m.pair_j + p0,
                m.pair_slot + p0, m.x, m.z, m.radius, sc.rdx, sc.rdz, sc.touch);
     for (int64_t b = 0; b < len; ++b) {
       // (a branch here, measured faster than a branch-free compaction and gather)
@@ -435,8 +433,7 @@ struct Near {
 // pairs within r_i + r_j + margin at the minimum image (as the touch pass).
 template <typename T>
 __attribute__((always_inline)) inline void near_touch_impl(
-    int64_t listed, int64_t wn, int64_t n_total, T lx, T lz, T margin,
-    const int32_t* __restrict pi, const int32_t* __restrict pj, const int32_t* __restrict ps,
+    int64_t listed, int64_t wn, int64_t n_total, T lx, T lz, const int32_t* __restrict pi, const int32_t* __restrict pj, const int32_t* __restrict ps,
     const T* __restrict part, int32_t* __restrict touch) {
   const T inv_lx = T(1) / lx, inv_lz = T(1) / lz;
   const int32_t wn32 = int32_t(wn), nt = int32_t(n_total);
