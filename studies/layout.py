@@ -23,9 +23,11 @@ DISCARD = 200.0
 # Parts whose transient is at least DISCARD and longer where a v_w is still settling
 # (summarise.settling); the wall-roughness parts keep the LAMMPS reference's fixed 100.
 ADAPTIVE_DISCARD = ("dem40", "dem20")
-# skin 0.6: the rebuilds' cost at large v_w (measured at 800 grains, v_w = 3 and 10,
-# 2 devices: 0.3 -> 9.1e6, 0.45 -> 1.15e7, 0.6 -> 1.33e7, 0.8 -> 1.16e7, 1.0 -> 8.9e6
-# particle-steps/s; no change at v_w <= 1). The trajectory doesn't depend on the skin.
+# skin 0.6: fewer rebuilds at large v_w. Chosen when rebuilds were costly (800 grains,
+# v_w = 3 and 10, 2 devices: 0.3 -> 9.1e6, 0.6 -> 1.33e7 particle-steps/s) and kept by
+# the compiled steps' measure of 2026-12-24 (one core, the near list, 3200 grains x 2:
+# 1-6 % faster than the default 0.3 at v_w = 1 and 10, with the wall fixed and as the
+# sweep runs; docs/performance-work.md, issue 35). The trajectory doesn't depend on it.
 # One member at a time (the CPU default): 1.6-1.8e7 against 1.4e7 for vmapped pairs at
 # 3200 grains.
 DEM = dict(seeds=4, mu=0.3, sample_every=0.1, skin=0.6, max_neighbors=12)
