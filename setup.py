@@ -55,7 +55,7 @@ class BuildKernel(build_ext):
 
 setup(
     ext_modules=[Extension("jshear.dem._contact_kernel", ["csrc/dem_contact.cc", "csrc/dem_rebuild.cc", "csrc/dem_steps.cc"],
-                           depends=["csrc/dem_contact_core.h", "csrc/ffi_batch.h", "csrc/periodic.h",
+                           depends=["csrc/dem_contact_core.h", "csrc/dem_near.h", "csrc/ffi_batch.h", "csrc/periodic.h",
                                     "csrc/round_even.h"],
                            language="c++", optional=True)],
     cmdclass={"build_ext": BuildKernel},

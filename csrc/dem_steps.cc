@@ -19,8 +19,8 @@
 // (tests/test_compiled_steps.py). The forces keep the partner-order sums, so a trajectory
 // does not depend on when the list is rebuilt.
 //
-// The contact step runs on a near list (attribute margin > 0; dem_contact_core.h's
-// near_refresh and near_step): the listed pairs within r_i + r_j + margin, made anew at
+// The contact step runs on a near list (attribute margin > 0; dem_near.h's near_refresh
+// and near_step): the listed pairs within r_i + r_j + margin, made anew at
 // each call's first step and whenever the steps' travel bound (dt times the largest speed
 // of a grain or wall, summed over the steps since) reaches margin / 2. It gives the bits
 // of member_step, which tests every listed pair each step (margin = 0). Built with
@@ -47,6 +47,7 @@
 #include <vector>
 
 #include "dem_contact_core.h"
+#include "dem_near.h"
 
 #ifdef JSHEAR_PROFILE
 namespace {
