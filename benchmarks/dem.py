@@ -275,6 +275,11 @@ def main():
                     help="comma-separated skins: the default skin's choice (section "
                          "dem-skin), the goal's cases on the kernel at each skin")
     ap.add_argument("--group", default="1", help="--skins: the member group (1 or all)")
+    ap.add_argument("--flat", action="store_true",
+                    help="the cost per grain-step against size (section dem-flat): one "
+                         "member at 800, 3200 and 12800 grains, v_w = 1, one core")
+    ap.add_argument("--prepare", nargs=2, metavar=("N", "LX"),
+                    help="(internal) prepare and cache the packing of N grains, lx LX")
     ap.add_argument("--worker", nargs=8, metavar=("N", "LX", "MEMBERS", "GROUP", "DTYPE",
                                                   "PATHS", "LAMMPS", "VW"))
     args = ap.parse_args()
@@ -286,6 +291,11 @@ def main():
         print(json.dumps(worker(int(n), float(lx), int(m), group, args.steps, dtype,
                                 paths.split(","), lammps_skins, float(vw))))
         return
+    if args.prepare:
+        prepare(int(args.prepare[0]), float(args.prepare[1]), "float64")
+        return
+    if args.flat:
+        return flat(args.steps)
     if args.goal:
         goal(args.steps)
     if args.goal or args.sweep:
@@ -420,6 +430,52 @@ def goal(steps):
     lines += ["", "<!-- dem-goal:end -->"]
     from meso import publish
     publish("dem-goal", lines)
+
+
+FLAT_SIZES = [(800, 20.0), (3200, 40.0), (12800, 80.0)]
+
+
+def flat(steps):
+    """The cost per grain-step against size: one member, v_w = 1, the top wall fixed, the
+    kernel as the sweep runs it, every size in one one-core process timed in rounds (the
+    packings prepared first on every core). Writes the dem-flat section."""
+    load_before = os.getloadavg()[0]
+    os.environ["DEM_BENCH_WALLS"] = "fixed"
+    for n, lx in FLAT_SIZES:  # the packings, on every core (cached)
+        subprocess.run([sys.executable, os.path.abspath(__file__), "--prepare", str(n), str(lx)],
+                       check=True, env=dict(os.environ))
+    env = dict(os.environ, XLA_FLAGS=ONE_CORE_XLA)
+    code = ("import json, sys; sys.path.insert(0, %r); import jshear, dem, numpy as np\n"
+            "with jshear.x64():\n"
+            "    cases = {n: dem.jshear_case(n, lx, 1, 1, %d, 'float64', 'compiled', 1.0)"
+            " for n, lx in dem.FLAT_SIZES}\n"
+            "    best = dict.fromkeys(cases, np.inf)\n"
+            "    for _ in range(dem.REPEATS):\n"
+            "        for n, (run, _) in cases.items(): best[n] = min(best[n], run())\n"
+            "    print(json.dumps({n: f(best[n]) for n, (_, f) in cases.items()}))\n") % (HERE, steps)
+    out = subprocess.run(["taskset", "-c", "0", sys.executable, "-c", code],
+                         capture_output=True, text=True, env=env)
+    if out.returncode != 0:
+        raise RuntimeError(out.stderr[-3000:])
+    rows = json.loads(out.stdout.strip().splitlines()[-1])
+    base = rows[str(FLAT_SIZES[0][0])]["rate"]
+    command = " ".join(["python benchmarks/dem.py"] + sys.argv[1:])
+    lines = ["<!-- dem-flat:start -->", f"## The cost per grain-step against size (`{command}`)",
+             "", f"Machine: {machine()}; one core (`taskset -c 0`, one-thread XLA), float64, "
+             "one member, v_w = 1, the top wall fixed (as `--goal`'s measure (a)), the "
+             f"kernel as the sweep runs it; {steps} steps a round, best of {REPEATS} rounds, "
+             "every size once a round; each packing `prepare`'s (relaxed, sheared "
+             f"{PRESHEAR:g} time units). Load average (1 min, {os.cpu_count()} cores): "
+             f"{load_before:.2f} before, {os.getloadavg()[0]:.2f} after.", "",
+             "| grains | lx | bulk particle-steps/s | ns per grain-step | against 800 grains |",
+             "|---|---|---|---|---|"]
+    for n, lx in FLAT_SIZES:
+        r = rows[str(n)]
+        lines.append(f"| {n} | {lx:g} | {r['rate']:.3g} | {1e9 / r['rate']:.1f} | "
+                     f"{base / r['rate']:.2f} |")
+    lines += ["", "<!-- dem-flat:end -->"]
+    from meso import publish
+    publish("dem-flat", lines)
 
 
 def sweep_goal():
