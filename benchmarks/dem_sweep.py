@@ -126,28 +126,36 @@ def lammps_script(packing, vw, skin, every, n_sub, averages="series.txt",
     return lines
 
 
+def lammps_in(folder, packing, vw, script, *more):
+    """A LAMMPS instance that ran `script` and `more` commands in `folder` (made, with the
+    packing's data file and masses; LAMMPS's files are written there)."""
+    from jshear.lammps import open_lammps
+    from jshear.lammps.scene import write_data, write_masses
+    os.makedirs(folder, exist_ok=True)
+    write_data(os.path.join(folder, "packing.data"), packing, vw)
+    write_masses(os.path.join(folder, "masses.txt"), packing)
+    old = os.getcwd()
+    os.chdir(folder)
+    try:
+        lmp = open_lammps()
+        for cmd in list(script) + list(more):
+            lmp.command(cmd)
+    finally:
+        os.chdir(old)
+    return lmp
+
+
 def lammps_cases(n_grains, lx, seeds, vw, skin, every, n_sub):
     """One LAMMPS instance per seed, set up; run(steps) -> seconds of `run steps` on all."""
-    from jshear.lammps import open_lammps, read_packing
-    from jshear.lammps.scene import write_data, write_masses
+    from jshear.lammps import read_packing
     path = packings(n_grains, lx, seeds)
     folder = tempfile.mkdtemp(prefix="jshear-bench-lammps-")
     instances = []
     for seed in range(seeds):
         packing = read_packing(path, seed)
         sub = os.path.join(folder, str(seed))
-        os.makedirs(sub)
-        write_data(os.path.join(sub, "packing.data"), packing, vw)
-        write_masses(os.path.join(sub, "masses.txt"), packing)
-        old = os.getcwd()
-        os.chdir(sub)
-        try:
-            lmp = open_lammps()
-            for cmd in lammps_script(packing, vw, skin, every, n_sub):
-                lmp.command(cmd)
-            lmp.command("run 0")
-        finally:
-            os.chdir(old)
+        lmp = lammps_in(sub, packing, vw, lammps_script(packing, vw, skin, every, n_sub),
+                        "run 0")
         instances.append((sub, lmp))
 
     def run(steps):
@@ -197,8 +205,7 @@ def check_every(n_grains=800, lx=20.0, vw=10.0, duration=20.0, skin=0.3):
     against LAMMPS's every-step means."""
     import jshear
     from jshear.dem import DemParams
-    from jshear.lammps import open_lammps, read_packing
-    from jshear.lammps.scene import write_data, write_masses
+    from jshear.lammps import read_packing
     p = DemParams(n_grains=n_grains, lx=lx)
     n_sub, n_rec = p.record_counts(duration, SAMPLE_EVERY)
     every = every_of(n_sub)
@@ -206,20 +213,12 @@ def check_every(n_grains=800, lx=20.0, vw=10.0, duration=20.0, skin=0.3):
     folder = tempfile.mkdtemp(prefix="jshear-bench-check-")
     with jshear.x64():
         packing = read_packing(path, 0)
-        write_data(os.path.join(folder, "packing.data"), packing, vw)
-        write_masses(os.path.join(folder, "masses.txt"), packing)
-    old = os.getcwd()
-    os.chdir(folder)
-    try:
-        lmp = open_lammps()
-        for cmd in lammps_script(packing, vw, skin, every, n_sub, check_every=1):
-            lmp.command(cmd)
-        lmp.command(f"run {n_sub * n_rec}")
-        lmp.close()
-        sampled = np.loadtxt("series.txt")[:, 1:]
-        full = np.loadtxt("check.txt")[:, 1:]
-    finally:
-        os.chdir(old)
+        lmp = lammps_in(folder, packing, vw,
+                        lammps_script(packing, vw, skin, every, n_sub, check_every=1),
+                        f"run {n_sub * n_rec}")
+    lmp.close()
+    sampled = np.loadtxt(os.path.join(folder, "series.txt"))[:, 1:]
+    full = np.loadtxt(os.path.join(folder, "check.txt"))[:, 1:]
     names = ["F_bottom_x", "F_bottom_z", "F_top_x", "F_top_z", "ekin", "ekin_rot", "top_y"]
     sem = full.std(axis=0, ddof=1) / math.sqrt(len(full))
     diff = np.abs(sampled.mean(axis=0) - full.mean(axis=0)) / np.where(sem > 0, sem, np.inf)

@@ -214,6 +214,24 @@ inline bool run_law(const Law<float>& law, int64_t count, int64_t S, int64_t wn,
                       : law_pass_f32_normal(law, count, S, wn, sc);
 }
 
+// A listed pair's grains, both 0 where the pair is padding or out of range (read, never
+// used: the pair is not valid); returns whether it is valid.
+__attribute__((always_inline)) inline bool listed_pair(int32_t slot, int32_t wn32, int32_t nt,
+                                                       int32_t& i, int32_t& j) {
+  const bool valid = slot < wn32;
+  i = (valid & (i >= 0) & (i < nt)) ? i : 0;
+  j = (valid & (j >= 0) & (j < nt)) ? j : 0;
+  return valid;
+}
+
+// |d|^2 at the minimum image by round(d * (1 / side)) (the touch pass's image).
+template <typename T>
+__attribute__((always_inline)) inline T image_sq(T rx, T rz, T lx, T lz, T inv_lx, T inv_lz) {
+  const T dx = rx - lx * round_even(rx * inv_lx);
+  const T dz = rz - lz * round_even(rz * inv_lz);
+  return dx * dx + dz * dz;
+}
+
 // Which listed pairs touch: rsq < (r_i + r_j)^2 at the minimum image, as the law tests
 // it, with the image's integer round(d / side) taken as round(d * (1 / side)). The two
 // differ only where d / side is within rounding of a half-integer, i.e. for grains half
@@ -232,17 +250,13 @@ __attribute__((always_inline)) inline void touch_pass_impl(
   const int32_t wn32 = int32_t(wn), nt = int32_t(n_total);
 #pragma omp simd
   for (int64_t p = 0; p < listed; ++p) {
-    const bool valid = ps[p] < wn32;
     int32_t i = pi[p], j = pj[p];
-    i = (valid & (i >= 0) & (i < nt)) ? i : 0;
-    j = (valid & (j >= 0) & (j < nt)) ? j : 0;
+    const bool valid = listed_pair(ps[p], wn32, nt, i, j);
     const T rx = x[i] - x[j], rz = z[i] - z[j];
     const T radsum = radius[i] + radius[j];
-    const T dx = rx - lx * round_even(rx * inv_lx);
-    const T dz = rz - lz * round_even(rz * inv_lz);
     rdx[p] = rx;
     rdz[p] = rz;
-    touch[p] = valid & (dx * dx + dz * dz < radsum * radsum);
+    touch[p] = valid & (image_sq(rx, rz, lx, lz, inv_lx, inv_lz) < radsum * radsum);
   }
 }
 

@@ -33,17 +33,13 @@ __attribute__((always_inline)) inline void near_touch_impl(
   const int32_t wn32 = int32_t(wn), nt = int32_t(n_total);
 #pragma omp simd
   for (int64_t p = 0; p < listed; ++p) {
-    const bool valid = ps[p] < wn32;
     int32_t i = pi[p], j = pj[p];
-    i = (valid & (i >= 0) & (i < nt)) ? i : 0;
-    j = (valid & (j >= 0) & (j < nt)) ? j : 0;
+    const bool valid = listed_pair(ps[p], wn32, nt, i, j);
     const T* a = part + kPart * i;
     const T* b = part + kPart * j;
-    const T rx = a[0] - b[0], rz = a[1] - b[1];
     const T reach = (a[4] + b[4]) + margin;
-    const T dx = rx - lx * round_even(rx * inv_lx);
-    const T dz = rz - lz * round_even(rz * inv_lz);
-    touch[p] = valid & (dx * dx + dz * dz < reach * reach);
+    touch[p] = valid & (image_sq(a[0] - b[0], a[1] - b[1], lx, lz, inv_lx, inv_lz) <
+                        reach * reach);
   }
 }
 
