@@ -227,3 +227,21 @@ def test_not_a_kernel_falls_back(tmp_path):
     junk.write_text("not a shared object")
     _assert_fell_back(_load_in_subprocess(str(junk)), f"OSError: {junk}")
     _assert_fell_back(_load_in_subprocess(str(tmp_path / "missing.so")), "OSError: ")
+
+
+def test_kernel_object_is_newer_than_its_sources():
+    """In a checkout, the built kernel is at least as new as every file of csrc/: the build
+    is optional, so an edit that fails to compile leaves the old object in place, and the
+    tests would test that object; here they fail instead, naming the rebuild."""
+    from jshear.dem import kernel
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    csrc = os.path.join(root, "csrc")
+    lib = kernel.library_path()
+    if (not os.path.isdir(csrc) or lib is None or os.environ.get("JSHEAR_KERNEL_LIB")
+            or not os.path.abspath(lib).startswith(os.path.join(root, "jshear") + os.sep)):
+        pytest.skip("no kernel built in this checkout")
+    sources = [os.path.join(csrc, name) for name in os.listdir(csrc)]
+    newest = max(sources, key=os.path.getmtime)
+    assert os.path.getmtime(lib) >= os.path.getmtime(newest), (
+        f"{lib} is older than {newest}: its last build failed or was not run "
+        "(`pip install -e . --no-deps` rebuilds it and shows the compiler's errors)")
