@@ -119,7 +119,10 @@ def jshear_case(n_grains, lx, members, group, steps, dtype, path, vw=1.0):
 
     from jshear.devices import in_groups
     name, _, skin = path.partition("@")  # "compiled@0.2": the path at skin 0.2
+    name, _, margin = name.partition("#")  # "compiled#0.02": at near-list margin 0.02
     contact_kernel, paths = PATH_KERNEL[name]
+    if margin:
+        paths = dict(paths, _near_margin=float(margin))
     prog, carry, _ = prepare(n_grains, lx, dtype, contact_kernel, float(skin) if skin else None,
                              paths)
     carry = jax.tree_util.tree_map(lambda x: jnp.repeat(x, members, axis=0), carry)
@@ -241,9 +244,11 @@ def prog_law(prog):
     return ContactLaw(c["kn"], c["kt"], c["gamma_n"], c["gamma_t"], c["mu"], c["limit_damping"])
 
 
-def spawn(args, one_core):
+def spawn(args, one_core, script=None):
+    """`script` (default this one) with `args` in a process of its own (on one core, with
+    one-thread XLA, where `one_core`): the last line it prints, as JSON."""
     env = dict(os.environ)
-    cmd = [sys.executable, os.path.abspath(__file__)] + args
+    cmd = [sys.executable, os.path.abspath(script or __file__)] + args
     if one_core:
         env["XLA_FLAGS"] = ONE_CORE_XLA
         cmd = ["taskset", "-c", "0"] + cmd
@@ -274,12 +279,17 @@ def main():
     ap.add_argument("--skins", default=None,
                     help="comma-separated skins: the default skin's choice (section "
                          "dem-skin), the goal's cases on the kernel at each skin")
-    ap.add_argument("--group", default="1", help="--skins: the member group (1 or all)")
+    ap.add_argument("--margins", default=None,
+                    help="comma-separated near-list margins: the default margin's choice "
+                         "(section dem-margin), the goal's cases at each, the wall fixed")
+    ap.add_argument("--group", default="1", help="--skins, --margins: the member group "
+                    "(1 or all)")
     ap.add_argument("--flat", action="store_true",
                     help="the cost per grain-step against size (section dem-flat): one "
                          "member at 800, 3200 and 12800 grains, v_w = 1, one core")
     ap.add_argument("--prepare", nargs=2, metavar=("N", "LX"),
                     help="(internal) prepare and cache the packing of N grains, lx LX")
+    ap.add_argument("--flat-worker", action="store_true", help="(internal) --flat's rounds")
     ap.add_argument("--worker", nargs=8, metavar=("N", "LX", "MEMBERS", "GROUP", "DTYPE",
                                                   "PATHS", "LAMMPS", "VW"))
     args = ap.parse_args()
@@ -294,6 +304,9 @@ def main():
     if args.prepare:
         prepare(int(args.prepare[0]), float(args.prepare[1]), "float64")
         return
+    if args.flat_worker:
+        print(json.dumps(flat_worker(args.steps)))
+        return
     if args.flat:
         return flat(args.steps)
     if args.goal:
@@ -301,7 +314,11 @@ def main():
     if args.goal or args.sweep:
         return sweep_goal()
     if args.skins:
-        return skins(args.steps, [float(x) for x in args.skins.split(",")], args.group)
+        return settings(args.steps, "skin", [float(x) for x in args.skins.split(",")],
+                        args.group)
+    if args.margins:
+        return settings(args.steps, "margin", [float(x) for x in args.margins.split(",")],
+                        args.group)
 
     load_before = f"{os.getloadavg()[0]:.2f}"
     scenes = SCENES[:1] if args.quick else SCENES
@@ -435,6 +452,18 @@ def goal(steps):
 FLAT_SIZES = [(800, 20.0), (3200, 40.0), (12800, 80.0)]
 
 
+def flat_worker(steps):
+    """--flat's rounds, in this (one-core) process: {grains: facts of jshear_case}."""
+    import numpy as np
+    cases = {n: jshear_case(n, lx, 1, 1, steps, "float64", "compiled", 1.0)
+             for n, lx in FLAT_SIZES}
+    best = dict.fromkeys(cases, np.inf)
+    for _ in range(REPEATS):
+        for n, (run, _) in cases.items():
+            best[n] = min(best[n], run())
+    return {n: finish(best[n]) for n, (_, finish) in cases.items()}
+
+
 def flat(steps):
     """The cost per grain-step against size: one member, v_w = 1, the top wall fixed, the
     kernel as the sweep runs it, every size in one one-core process timed in rounds (the
@@ -444,20 +473,7 @@ def flat(steps):
     for n, lx in FLAT_SIZES:  # the packings, on every core (cached)
         subprocess.run([sys.executable, os.path.abspath(__file__), "--prepare", str(n), str(lx)],
                        check=True, env=dict(os.environ))
-    env = dict(os.environ, XLA_FLAGS=ONE_CORE_XLA)
-    code = ("import json, sys; sys.path.insert(0, %r); import jshear, dem, numpy as np\n"
-            "with jshear.x64():\n"
-            "    cases = {n: dem.jshear_case(n, lx, 1, 1, %d, 'float64', 'compiled', 1.0)"
-            " for n, lx in dem.FLAT_SIZES}\n"
-            "    best = dict.fromkeys(cases, np.inf)\n"
-            "    for _ in range(dem.REPEATS):\n"
-            "        for n, (run, _) in cases.items(): best[n] = min(best[n], run())\n"
-            "    print(json.dumps({n: f(best[n]) for n, (_, f) in cases.items()}))\n") % (HERE, steps)
-    out = subprocess.run(["taskset", "-c", "0", sys.executable, "-c", code],
-                         capture_output=True, text=True, env=env)
-    if out.returncode != 0:
-        raise RuntimeError(out.stderr[-3000:])
-    rows = json.loads(out.stdout.strip().splitlines()[-1])
+    rows = spawn(["--steps", str(steps), "--flat-worker"], True)
     base = rows[str(FLAT_SIZES[0][0])]["rate"]
     command = " ".join(["python benchmarks/dem.py"] + sys.argv[1:])
     lines = ["<!-- dem-flat:start -->", f"## The cost per grain-step against size (`{command}`)",
@@ -483,23 +499,17 @@ def sweep_goal():
     process; writes the dem-sweep section."""
     import dem_sweep
     load_before = os.getloadavg()[0]
-    env = dict(os.environ, XLA_FLAGS=ONE_CORE_XLA)
-    env.pop("DEM_BENCH_WALLS", None)
+    script = os.path.join(HERE, "dem_sweep.py")
     rows = []
     for n, lx, seeds in dem_sweep.CASES:
         for vw in (1.0, 10.0):
-            out = subprocess.run(["taskset", "-c", "0", sys.executable,
-                                  os.path.join(HERE, "dem_sweep.py"), str(n), str(lx),
-                                  str(seeds), str(vw)], capture_output=True, text=True,
-                                 env=env)
-            if out.returncode != 0:
-                raise RuntimeError(out.stderr[-3000:])
-            rows.append((n, seeds, vw, json.loads(out.stdout.strip().splitlines()[-1])))
+            r = spawn([str(n), str(lx), str(seeds), str(vw)], True, script)
+            rows.append((n, seeds, vw, r))
             print(rows[-1], flush=True)
-    out = subprocess.run(["taskset", "-c", "0", sys.executable,
-                          os.path.join(HERE, "dem_sweep.py"), "--check"],
-                         capture_output=True, text=True, env=env)
-    check = json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else None
+    try:
+        check = spawn(["--check"], True, script)
+    except RuntimeError:
+        check = None
     every = rows[0][3]["every"]
     d0, d1 = dem_sweep.DURATIONS
     lines = ["<!-- dem-sweep:start -->",
@@ -548,11 +558,21 @@ def sweep_goal():
     publish("dem-sweep", lines)
 
 
-def skins(steps, values, group):
-    """The goal's cases on the kernel (compiled contact step and rebuild) at each skin,
-    timed in rounds in one process per case; writes the dem-skin section."""
+# The settings --skins and --margins choose: (path of a value, RESULTS.md section, heading,
+# a column's label, the top wall).
+SETTINGS = {"skin": ("compiled@{:g}", "dem-skin", "The neighbour-list skin", "skin", "pressure"),
+            "margin": ("compiled#{:g}", "dem-margin", "The near list's margin", "margin",
+                       "fixed")}
+
+
+def settings(steps, kind, values, group):
+    """The goal's cases on the kernel at each value of a setting that doesn't change the
+    trajectory (`SETTINGS`: the skin, the near list's margin), timed in rounds in one
+    process per case; writes the setting's section."""
+    fmt, section, heading, label, walls = SETTINGS[kind]
     load_before = os.getloadavg()[0]
-    paths = [f"compiled@{v:g}" for v in values]
+    os.environ["DEM_BENCH_WALLS"] = walls
+    paths = [fmt.format(v) for v in values]
     rows = []
     for n, lx, members in GOAL_CASES:
         for vw in (1.0, 10.0):
@@ -561,23 +581,24 @@ def skins(steps, values, group):
             rows.append((n, members, vw, r))
             print(rows[-1], flush=True)
     command = " ".join(["python benchmarks/dem.py"] + sys.argv[1:])
-    lines = ["<!-- dem-skin:start -->", f"## The neighbour-list skin (`{command}`)", "",
-             f"Machine: {machine()}; one core, float64, the kernel (compiled contact step and "
-             f"rebuild), member group {group}, {steps} steps a round, best of {REPEATS} rounds "
-             "(each round runs every skin once); the packing of `dem.py`'s goal cases, rows "
-             "grown where a skin overflows them (width: slots per grain). Bulk "
+    lines = [f"<!-- {section}:start -->", f"## {heading} (`{command}`)", "",
+             f"Machine: {machine()}; one core, float64, the kernel as the sweep runs it, "
+             f"member group {group}, {steps} steps a round, best of {REPEATS} rounds "
+             f"(each round runs every {label} once); the packing of `dem.py`'s goal cases, "
+             f"the top wall {'fixed' if walls == 'fixed' else 'pressure-controlled'}, rows "
+             "grown where a setting overflows them (width: slots per grain). Bulk "
              "particle-steps per second (width). Load average (1 min, "
              f"{os.cpu_count()} cores): {load_before:.2f} before, {os.getloadavg()[0]:.2f} after.",
-             "", "| grains | members | v_w | " + " | ".join(f"skin {v:g}" for v in values)
+             "", "| grains | members | v_w | " + " | ".join(f"{label} {v:g}" for v in values)
              + " | best |", "|---|---|---|" + "---|" * (len(values) + 1)]
     for n, members, vw, r in rows:
         rates = [r[p]["rate"] for p in paths]
         cells = [f"{r[p]['rate']:.3g} ({r[p]['width']})" for p in paths]
         lines.append(f"| {n} | {members} | {vw:g} | " + " | ".join(cells)
                      + f" | {values[rates.index(max(rates))]:g} |")
-    lines += ["", "<!-- dem-skin:end -->"]
+    lines += ["", f"<!-- {section}:end -->"]
     from meso import publish
-    publish("dem-skin", lines)
+    publish(section, lines)
 
 
 if __name__ == "__main__":

@@ -39,9 +39,7 @@
 // Every buffer's type and shape, and t, are checked before any is read (`check`): a
 // mismatch is an invalid-argument error naming the buffer and both shapes.
 
-#include <chrono>
 #include <cmath>
-#include <cstdio>
 #include <cstdint>
 #include <string>
 #include <vector>
@@ -50,6 +48,8 @@
 #include "dem_near.h"
 
 #ifdef JSHEAR_PROFILE
+#include <chrono>
+#include <cstdio>
 namespace {
 struct NearProf {
   long steps = 0, refreshes = 0, pairs = 0;

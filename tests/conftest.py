@@ -143,6 +143,7 @@ def dem_small(dem_small_file):
 # preparation, a notebook, the pure-JAX rebuild at every step): `-m fast` leaves them out.
 # Measured with --durations; a new test that takes over ~3 s belongs here.
 HEAVY = {
+    "test_bench_scripts": ("test_gpu_check_runs_small",),
     "test_architecture": (
         "test_dem_any_record_count",
         "test_format_1_dem_file_loads_resumes_and_its_packings_serve",
@@ -266,7 +267,6 @@ HEAVY = {
 }
 # Whole modules of them (subprocesses and real processes throughout).
 HEAVY_MODULES = {"test_workers", "test_notebooks"}
-HEAVY.setdefault("test_bench_scripts", ("test_gpu_check_runs_small",))
 
 
 # The modules that take longest, longest first (measured with --durations): under xdist

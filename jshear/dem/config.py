@@ -31,8 +31,8 @@ PRESSURE = 1.0
 POLYDISPERSITY = 0.2
 WALL_GRAIN_DIAMETER = 1.4
 SKIN = 0.3
-# The near list's margin (jshear.dem.compiled_steps): measured in benchmarks/RESULTS.md,
-# "The near list's margin".
+# The near list's margin (jshear.dem.compiled_steps), by `python benchmarks/dem.py
+# --margins` (benchmarks/RESULTS.md, "The near list's margin").
 NEAR_MARGIN = 0.04
 MAX_NEIGHBORS = 8
 
