@@ -192,6 +192,9 @@ def test_switches_are_part_of_the_program(monkeypatch, start, dem_small_file):
         (False, False): (False, False)}
     with pytest.raises(ValueError, match="_compiled_steps must be True or False"):
         dem.program(vw=[1.0], seeds=[0], _compiled_steps="no", **SCENE)
+    for margin in (-0.1, 2.0, float("nan"), "wide"):
+        with pytest.raises(ValueError, match="_near_margin must be"):
+            dem.program(vw=[1.0], seeds=[0], _near_margin=margin, **SCENE)
 
 
 def test_bad_arguments_are_named(start):
