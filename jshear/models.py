@@ -31,7 +31,8 @@ class ObservableSpec:
     """The observables a model can compute and what each is made of.
 
     Attributes:
-      available: names a user may ask for (the default: all of them).
+      available: names a user may ask for.
+      default: those computed when none are asked for (None: all available).
       needs: {observable: records it is made of} (default: the record of its own name).
       needs_series: {observable: records it needs as full series}.
       default_series: records kept as full series by default (those that are computed).
@@ -41,6 +42,11 @@ class ObservableSpec:
     needs: dict = dataclasses.field(default_factory=dict)
     needs_series: dict = dataclasses.field(default_factory=dict)
     default_series: tuple = ()
+    default: tuple | None = None
+
+    @property
+    def computed_by_default(self) -> tuple:
+        return self.available if self.default is None else self.default
 
 
 class Model(Protocol):

@@ -24,7 +24,8 @@ SHARED_HELP = dict(
     n_blocks="time blocks, for block-averaged errors (chunks of work are whole blocks)",
     chunk_blocks="blocks per chunk of work (a checkpoint after each)",
     member_group="members run together in a compiled chunk: 'auto', 'all' or an int >= 1",
-    observables="what to compute and store (default: all of the model's)",
+    observables="what to compute and store (default: all of the model's but those it "
+                "computes only when asked, such as the DEM's profile_count)",
     series="records kept as full time series (default: the model's)",
     part="K/N: run only the K-th of N parts of the sweep (its seeds split into N groups); "
          "`jshear merge` joins the parts' files",
@@ -134,7 +135,7 @@ def resolve(model, *, seeds, seed=0, n_blocks=20, chunk_blocks=1, member_group=N
     check_int("n_blocks", n_blocks, minimum=1)
     check_int("chunk_blocks", chunk_blocks, minimum=1, maximum=n_blocks)
     if observables is None:
-        observables = model.observables.available
+        observables = model.observables.computed_by_default
     records, series = select_observables(observables, series, model.observables)
     group = resolve_member_group(model.member_group if member_group is None else member_group)
     return SweepOptions(seeds=seed_list, base_seed=int(seed), n_blocks=int(n_blocks),

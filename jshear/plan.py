@@ -73,8 +73,14 @@ def plan(pilot: Result | str | os.PathLike[str], name: str = "stress", *, target
         n_seeds = max(2, math.ceil(need / (length - unrecorded)))
     else:
         n_seeds = S_p if seeds is None else check_int("seeds", seeds, minimum=2)
-        length = unrecorded + need / n_seeds
-        length = math.ceil(length) if integer else float(f"{length:.3g}")
+        # The recorded part rounded up (3 digits; whole steps), so that a pilot already
+        # better than the target still gets a run that records something.
+        recorded = max(need / n_seeds, res.time_per_record)
+        if integer:
+            length = math.ceil(unrecorded + recorded)
+        else:
+            digits = 10.0 ** (math.floor(math.log10(recorded)) - 2)
+            length = float(f"{unrecorded + math.ceil(recorded / digits) * digits:.12g}")
     predicted = sem * np.sqrt(S_p * recorded_p / (n_seeds * (length - unrecorded)))
 
     t = res.timing

@@ -22,7 +22,7 @@ VW = [0.03, 0.1, 0.2, 0.3, 0.5, 1.0, 3.0, 10.0]
 DISCARD = 200.0
 # Parts whose transient is at least DISCARD and longer where a v_w is still settling
 # (summarise.settling); the wall-roughness parts keep the LAMMPS reference's fixed 100.
-ADAPTIVE_DISCARD = ("dem40", "dem20")
+ADAPTIVE_DISCARD = ("dem40", "dem20", "long20", "long40", "h20", "h80", "h160")
 # skin 0.6: fewer rebuilds at large v_w. Chosen when rebuilds were costly (800 grains,
 # v_w = 3 and 10, 2 devices: 0.3 -> 9.1e6, 0.6 -> 1.33e7 particle-steps/s) and kept by
 # the compiled steps' measure of 2026-12-24 (one core, the near list, 3200 grains x 2:
@@ -38,7 +38,33 @@ DEM = dict(seeds=4, mu=0.3, sample_every=0.1, skin=0.6, max_neighbors=12)
 # summaries in git (units.json) and summarise.py joins the finished ones into the part's
 # entry. Every unit shears the part's packings ("<part>/packings", kept in git), so the
 # joined entry is that of the one sweep from those packings (tests/test_study.py).
-SPLIT = ("dem40",)
+SPLIT = ("dem40", "long20", "long40", "h20", "h80", "h160")
+# A split part that shears another's packings (the same scene and seeds): its units
+# start from those, and it prepares none of its own.
+PACKINGS_OF = {"long40": "dem40"}
+
+# The open questions (issue 36, `open_questions.ipynb`): the default skin and neighbour
+# slots, as a user runs the faster DEM.
+OPEN = dict(seeds=4, mu=0.3, sample_every=0.1)
+# The long runs also keep the grains per profile bin (profile_count), for E_kin's split
+# into the mean flow's part and the fluctuations' (summarise.ekin_split).
+LONG_RECORDS = dict(
+    observables=("stress", "stress_top", "stress_bottom", "normal_stress", "ekin", "ekin_rot",
+                 "gap", "inertial_number", "velocity_profile", "profile_count", "n_sb",
+                 "avalanche_sizes"),
+    series=("stress", "ekin", "ekin_rot", "gap", "inertial_number", "velocity_profile",
+            "profile_count", "n_sb", "plastic_events"))
+# System size at a fixed width lx = 20: H ~ 20, 80, 160 d (H ~ 40 is dem20), n_grains from
+# H at the packed fraction (800 grains give H ~ 40). Durations in strain: each keeps at
+# least the lx = 40 study's kept strain at every v_w (1300 t.u. at H ~ 79, so 1300 H / 79),
+# after a transient of 200 H / 79 (>= 100) t.u.; H ~ 20 keeps 1000 t.u., since it is cheap.
+VW_SIZE = [0.1, 0.2, 0.3, 0.5, 1.0, 3.0]
+SIZES = {"h20": dict(n_grains=400, vw=VW_SIZE + [10.0], duration=1100.0, n_blocks=44,
+                     discard=100.0),
+         "h80": dict(n_grains=1600, vw=VW_SIZE, duration=1500.0, n_blocks=60, discard=200.0),
+         "h160": dict(n_grains=3200, vw=VW_SIZE, duration=3000.0, n_blocks=60, discard=400.0)}
+# The model at L = 20-640 (40 and 78 are the paper study's meso40 / meso78).
+MESO_L = (20, 80, 160, 320, 640)
 
 
 def parts() -> dict:
@@ -56,15 +82,32 @@ def parts() -> dict:
         runs[f"walls{spacing:.2f}"] = ("dem", dict(
             DEM, seeds=2, vw=[0.1, 0.3, 1.0, 3.0], n_grains=800, lx=20.0, duration=300.0,
             n_blocks=6, wall_spacing=spacing), 100.0)
-    # The model at the DEM's heights (one site per d): L = 78 and 40.
+    # The model at the DEM's heights (one site per d): L = 78 and 40; and L = 20-640.
     delta = [0.001, 0.01, 0.03, 0.06, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9,
              1.0, 1.2]
-    for L in (78, 40):
+    for L in (78, 40) + MESO_L:
         for gap in (2, 0):
             runs[f"meso{L}_gap{gap}"] = ("meso", dict(delta=delta, seeds=16, L=L,
                                                       steps=100000, burn_in=5000,
                                                       merge_gap=gap, n_blocks=10), 0.0)
+    runs.update(open_parts())
     return with_units(runs)
+
+
+def open_parts() -> dict:
+    """The open questions' DEM parts (issue 36): long runs for Fig. 6, and the height H
+    at a fixed width."""
+    runs = {
+        # E_kin / v_w^2 at large v_w over 10^4 t.u. (lx = 20) and 5000 (lx = 40, 2 seeds).
+        "long20": ("dem", dict(OPEN, vw=[1.0, 3.0, 10.0], n_grains=800, lx=20.0,
+                               duration=10000.0, n_blocks=100, **LONG_RECORDS), DISCARD),
+        "long40": ("dem", dict(OPEN, seeds=2, vw=[10.0], n_grains=3200, lx=40.0,
+                               duration=5000.0, n_blocks=50, **LONG_RECORDS), DISCARD),
+    }
+    for name, size in SIZES.items():
+        kw = {k: v for k, v in size.items() if k != "discard"}
+        runs[name] = ("dem", dict(OPEN, lx=20.0, **kw), size["discard"])
+    return runs
 
 
 def with_units(runs: dict) -> dict:
@@ -74,12 +117,19 @@ def with_units(runs: dict) -> dict:
         if name not in runs:
             continue
         model, kw, discard = runs[name]
-        runs[f"{name}/packings"] = (model, dict(kw, vw=kw["vw"][:1], duration=kw["sample_every"],
-                                                n_blocks=1), discard)
-        for v in kw["vw"]:
-            runs[unit_name(name, v)] = (model, dict(kw, vw=[v], packings=path_of(f"{name}/packings")),
+        if name not in PACKINGS_OF:
+            runs[f"{name}/packings"] = (model, dict(kw, vw=kw["vw"][:1],
+                                                    duration=kw["sample_every"], n_blocks=1),
                                         discard)
+        packings = path_of(f"{packings_part(name)}/packings")
+        for v in kw["vw"]:
+            runs[unit_name(name, v)] = (model, dict(kw, vw=[v], packings=packings), discard)
     return runs
+
+
+def packings_part(part: str) -> str:
+    """The split part whose packings `part`'s units shear (its own, or PACKINGS_OF's)."""
+    return PACKINGS_OF.get(part, part)
 
 
 def unit_name(part: str, vw: float) -> str:

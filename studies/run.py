@@ -35,7 +35,13 @@ def groups() -> dict:
     out = {"walls": [n for n in names if n.startswith("walls")],
            "meso": [n for n in names if n.startswith("meso")]}
     for name in layout.SPLIT:
-        out[name] = [f"{name}/packings"] + layout.units(name)
+        if name in names:
+            out[name] = [f"{layout.packings_part(name)}/packings"] + layout.units(name)
+    # The open questions' parts (issue 36).
+    out["sizes"] = [n for name in layout.SIZES for n in out.get(name, [])]
+    out["long"] = out.get("long20", []) + out.get("long40", [])
+    out["meso_sizes"] = [f"meso{L}_gap{gap}" for L in layout.MESO_L for gap in (2, 0)
+                         if f"meso{L}_gap{gap}" in names]
     return out
 
 

@@ -134,6 +134,78 @@ def localisation(res, discard):
     return dict(mean=_list(means), sem=_list(sems))
 
 
+def grain_mass(res, path: str | None = None) -> np.ndarray:
+    """The mean bulk grain mass of each seed `[S]`, from the packings of the sweep file
+    (or, for a unit that sheared kept packings, of those)."""
+    from jshear.io.read import read_packings
+    for source in (path, res.params.get("packings")):
+        if source and os.path.exists(source):
+            try:
+                saved, seeds, _ = read_packings(source)
+            except ValueError:
+                continue
+            rows = [seeds.index(int(s)) for s in res.seeds]
+            return np.asarray(saved["mass"], dtype=float)[rows].mean(axis=1)
+    raise ValueError("the E_kin split needs the grains' masses: no packings found")
+
+
+def ekin_split(res, discard, mass) -> dict:
+    """E_kin / v_w^2 split into where it lives, per v_w `[P]` (mean and error over seeds),
+    from the profile series (velocity_profile, profile_count) after `discard`:
+
+    - `flow`: the mean flow's, 1/2 m sum_b N_b v_b^2 of each seed's mean profile over the
+      kept window (v_b the mean v_x of the grains in bin b, N_b their mean number);
+    - `profile`: the record windows' profiles' fluctuations about it (moving bands);
+    - `grains`: the rest, E_kin less the windows' profile energy (the grains' own
+      velocities about their window's profile, v_z included);
+    - `total`: E_kin / v_w^2, and `total_eff`: E_kin / v_eff^2, with v_eff half the mean
+      profile's speed difference between the end bins, the shear the bulk gets once the
+      walls' slip is taken out;
+    - `linear`: a linear profile's 1/2 m sum_b N_b v_b^2 / v_w^2 without slip.
+    `half` repeats flow, grains and total over the kept window's first and last halves
+    (their difference: does the split still drift?), where it keeps 4 records or more.
+    """
+    t = res.data["time"][:res.n_recorded]
+    keep = np.flatnonzero(t > discard)
+    n_bins = res.data["velocity_profile"].shape[-1]
+    line = 1.0 - 2.0 * (np.arange(n_bins) + 0.5) / n_bins  # bottom +v_w, top -v_w
+
+    def parts(p, rows):
+        vw = float(res.param_values[p])
+        v = np.asarray(res.data["velocity_profile"][p][:, rows], dtype=float)   # [S, K, B]
+        n = np.asarray(res.data["profile_count"][p][:, rows], dtype=float)
+        ekin = np.asarray(res.data["ekin"][p][:, rows], dtype=float).mean(axis=1)  # [S]
+        n_mean = n.mean(axis=1)
+        v_mean = (n * v).sum(axis=1) / np.maximum(n.sum(axis=1), 1e-300)        # [S, B]
+        m = mass[:, None]
+        flow = 0.5 * (m * n_mean * v_mean**2).sum(axis=1)
+        window = 0.5 * mass * (n * v**2).sum(axis=2).mean(axis=1)
+        v_eff = 0.5 * (v_mean[:, 0] - v_mean[:, -1])
+        return dict(total=ekin / vw**2, flow=flow / vw**2, profile=(window - flow) / vw**2,
+                    grains=(ekin - window) / vw**2, total_eff=ekin / v_eff**2,
+                    v_eff=v_eff / vw,
+                    linear=0.5 * mass * (n_mean * line**2).sum(axis=1))
+
+    def mean_sem(rows_of):
+        per_p = [parts(p, rows_of(p)) for p in range(len(res.param_values))]
+        out = {}
+        for key in per_p[0]:
+            x = np.array([d[key] for d in per_p])                                  # [P, S]
+            sem = x.std(axis=1, ddof=1) / np.sqrt(x.shape[1]) if x.shape[1] > 1 else \
+                np.full(len(x), np.nan)
+            out[key] = dict(mean=_list(x.mean(axis=1)), sem=_list(sem))
+        return out
+
+    half = keep.size // 2
+    out = mean_sem(lambda p: keep)
+    if half >= 2:
+        first, last = mean_sem(lambda p: keep[:half]), mean_sem(lambda p: keep[half:])
+        out["half"] = {key: dict(first=first[key]["mean"], last=last[key]["mean"],
+                                 first_sem=first[key]["sem"], last_sem=last[key]["sem"])
+                       for key in ("total", "flow", "grains")}
+    return out
+
+
 SETTLE_BLOCK = 5.0      # time units per batch of the truncation rule
 MIN_KEPT = 50.0         # time units after the least transient before steady values
 
@@ -192,10 +264,10 @@ def _pick(by_discard: dict, discards) -> object:
     return [by_discard[d][p] for p, d in enumerate(discards)]
 
 
-def dem_summary(res, discard, adaptive: bool = True):
+def dem_summary(res, discard, adaptive: bool = True, path: str | None = None):
     """The summary of a DEM part. `discard` is the transient left out; with `adaptive`,
     the least one: each v_w's own is longer where its E_kin or stress is still settling
-    (`settling`)."""
+    (`settling`). `path`: its sweep file (the packings' masses, for `ekin_split`)."""
     n = res.n_recorded
     t_rec = n * res.time_per_record
     out = dict(model="dem", vw=_list(res.param_values), seeds=len(res.seeds),
@@ -241,6 +313,28 @@ def dem_summary(res, discard, adaptive: bool = True):
     v = mean / vw
     out["wall_slip"] = dict(bottom=_list(1 - v[:, 0]), top=_list(1 + v[:, -1]),
                             sem=_list(sem[:, [0, -1]].max(axis=1) / vw[:, 0]))
+    if "profile_count" in res.data and "velocity_profile" in res.data:
+        mass = grain_mass(res, path)
+        out["ekin_split"] = per_value(lambda d: ekin_split(res, d, mass))
+    return out
+
+
+# The errors the size series aims at (studies/open_questions.ipynb): the n_sb maximum's
+# and the stress minimum's neighbouring v_w differ by ~0.1-0.3 and ~0.005-0.01.
+PLAN_TARGETS = {"n_sb": 0.05, "stress": 0.002}
+
+
+def plan_rows(res, discard) -> dict:
+    """`jshear.plan` of a finished unit (one v_w) as its own pilot, at its seeds: for
+    each target error of PLAN_TARGETS, the duration it needs, its estimated wall seconds
+    and the unit's own error: {name: [row]} (a row per v_w, as the part's rows join)."""
+    import jshear
+    out = {}
+    for name, target in PLAN_TARGETS.items():
+        plan = jshear.plan(res, name, target_sem=target, discard=discard)
+        out[name] = [dict(target=target, duration=plan["duration"],
+                          wall_s=round(plan["estimated_wall_s"]),
+                          sem=_opt(plan["pilot_sem"][0]))]
     return out
 
 
@@ -264,10 +358,13 @@ def summarise_part(name: str, res=None) -> dict:
     model, _, discard = study.parts()[name]
     part = study.part_of(name)
     if model == "dem":
-        entry = dem_summary(res, discard, adaptive=(part or name) in study.ADAPTIVE_DISCARD)
+        entry = dem_summary(res, discard, adaptive=(part or name) in study.ADAPTIVE_DISCARD,
+                            path=study.path_of(name))
     else:
         entry = meso_summary(res)
     entry["cost"] = cost(name)
+    if model == "dem" and res.complete and part in study.SIZES:
+        entry["plan"] = plan_rows(res, discard)
     if part is not None:
         units = load(study.UNITS)
         units[name] = entry
@@ -284,7 +381,7 @@ def summarise_part(name: str, res=None) -> dict:
 
 # Entries' keys whose leaves all have the v_w axis first; transients' ekin and stress too.
 ROW_KEYS = ("vw", "discards", "settled", "kept", "strain_kept", "means", "drift",
-            "avalanches", "profile", "localisation", "wall_slip")
+            "avalanches", "profile", "localisation", "wall_slip", "ekin_split", "plan")
 
 
 def _concat(rows: list):

@@ -148,11 +148,13 @@ TINY = dict(DEM_SCENE, progress=False)
 
 def test_profile_in_run_equals_numpy_binning_of_frames(dem_small_file):
     """One step per record, frames at chunk ends: the last record of each chunk is the
-    profile of the frame's positions and velocities, binned here with numpy."""
+    profile of the frame's positions and velocities, binned here with numpy, and its
+    grain count per bin (profile_count)."""
     probe = dem.program(vw=[0.5], seeds=1, **{k: v for k, v in TINY.items() if k != "progress"})
     dt = probe.config["dt"]
     res = jshear.sweep("dem", vw=[0.5], seeds=[0], sample_every=dt, duration=40 * dt,
-                       n_blocks=4, observables=["velocity_profile", "gap"], frames=True,
+                       n_blocks=4, observables=["velocity_profile", "profile_count", "gap"],
+                       series=["velocity_profile", "profile_count", "gap"], frames=True,
                        packings=dem_small_file, **TINY)
     n_bins = res.params["n_profile_bins"]
     rw = res.params["wall_grain_diameter"] / 2
@@ -170,9 +172,19 @@ def test_profile_in_run_equals_numpy_binning_of_frames(dem_small_file):
         expected = vsum / np.maximum(count, 1)
         got = res.data["velocity_profile"][0, 0, k * chunk_len - 1]
         np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(res.data["profile_count"][0, 0, k * chunk_len - 1], count)
     # The gap record is the frame's wall distance (same step).
     np.testing.assert_allclose(res.data["gap"][0, 0, chunk_len - 1],
                                res.frames["pos"][0, 0, 1][-1, 1] - z_bottom, rtol=1e-12)
+
+
+def test_profile_count_only_when_asked(dem_small_file):
+    """By default every observable but profile_count is computed (files and programs of
+    sweeps that don't ask for it stay as they were)."""
+    res = jshear.load(dem_small_file)
+    assert "profile_count" not in res.blocks
+    assert {"velocity_profile", "n_sb", "ekin"} <= set(res.blocks)
+    assert "profile_count" in dem.OBSERVABLES
 
 
 def test_selection_computes_and_stores_only_what_is_asked(tmp_path, dem_small_file):

@@ -33,3 +33,12 @@ def test_plan_refuses_bad_input():
         jshear.plan(pilot, target_sem=1e-3, seeds=4, duration=2000)
     with pytest.raises(ValueError, match="no record 'gap'"):
         jshear.plan(pilot, "gap", target_sem=1e-3)
+
+
+def test_plan_of_a_pilot_better_than_its_target_records_something():
+    # A target far above the pilot's error: the plan still records (it used to round
+    # the run length down to the warm-up and divide by zero).
+    pilot = jshear.sweep("meso", **PILOT)
+    p = jshear.plan(pilot, "stress", target_sem=1e3 * float(np.max(pilot.sem("stress"))))
+    assert p["steps"] > 200 and np.all(np.isfinite(p["predicted_sem"]))
+    assert np.all(p["predicted_sem"] > np.asarray(pilot.sem("stress")))

@@ -268,3 +268,58 @@ def test_the_study_modules_import_no_cycle():
                    for n in imports[start])
     assert not [n for n in names if reaches(n, n)], imports
     assert "layout" in imports["summarise"] and "run" not in imports["summarise"]
+
+
+def test_open_parts_share_packings_split_ekin_and_plan(tiny_study, monkeypatch):
+    # A size-series part (its own packings, units planned with jshear.plan) and a long
+    # part that shears the first's packings and keeps profile_count: run as a user
+    # runs them, then E_kin's split against a numpy binning of the frames.
+    from jshear import dem
+    kw = dict(DEM_SCENE, seeds=2, n_blocks=4)
+    dt = dem.program(vw=[1.0], seeds=1, **DEM_SCENE).config["dt"]
+    kw = dict(kw, sample_every=0.1, duration=3.0)
+    parts = {"size_t": ("dem", dict(kw, vw=[0.3, 1.0]), 1.0),
+             "long_t": ("dem", dict(kw, vw=[1.0], **layout.LONG_RECORDS), 1.0)}
+    monkeypatch.setattr(layout, "SPLIT", ("size_t", "long_t"))
+    monkeypatch.setattr(layout, "PACKINGS_OF", {"long_t": "size_t"})
+    monkeypatch.setattr(layout, "SIZES", {"size_t": {}})
+    monkeypatch.setattr(layout, "parts", lambda: layout.with_units(parts))
+    assert "long_t/packings" not in layout.parts()
+    names = run.groups()["long_t"]
+    assert names == ["size_t/packings", "long_t/vw1"]
+    for name in run.expand(["size_t", "long_t"]):
+        assert run.run_part(name, time.time() + 600)
+    summary = summarise.load()
+    size = summary["size_t"]
+    assert size["complete"] and len(size["plan"]["n_sb"]) == 2 and "ekin_split" not in size
+    res = jshear.load(layout.path_of("size_t/vw1"))
+    plan = jshear.plan(res, "stress", target_sem=summarise.PLAN_TARGETS["stress"], discard=1.0)
+    assert size["plan"]["stress"][1]["duration"] == plan["duration"]
+    split = summary["long_t"]["ekin_split"]
+    total = np.array(split["total"]["mean"])
+    parts_sum = sum(np.array(split[k]["mean"]) for k in ("flow", "profile", "grains"))
+    np.testing.assert_allclose(parts_sum, total, rtol=1e-5)
+    # A record every step, one kept (the last, at the frame): its flow part is
+    # 1/2 m_mean sum_b (sum of v_x in b)^2 / N_b, binned here from the frame's positions.
+    names = ["ekin", "velocity_profile", "profile_count"]
+    path = os.path.join(layout.DATA, "steps.h5")
+    long = jshear.sweep("dem", **dict(DEM_SCENE, seeds=2, n_blocks=4, vw=[1.0],
+                                      sample_every=dt, duration=40 * dt, frames=True,
+                                      observables=names, series=names, progress=False,
+                                      out=path, packings=layout.path_of("size_t/packings")))
+    t = long.data["time"]
+    mass = summarise.grain_mass(long, path)
+    one = summarise.ekin_split(long, 0.5 * (t[-2] + t[-1]), mass)
+    pos, vel = long.frames["pos"][0, :, -1], long.frames["vel"][0, :, -1]
+    n, n_bins = long.params["n_grains"], long.data["velocity_profile"].shape[-1]
+    rw = long.params["wall_grain_diameter"] / 2
+    flows = []
+    for s in range(2):
+        edges = np.linspace(long.params["z_bottom"] + rw, pos[s, -1, 1] - rw, n_bins + 1)
+        z = np.clip(pos[s, :n, 1], edges[0], np.nextafter(edges[-1], 0))
+        vsum, _ = np.histogram(z, bins=edges, weights=vel[s, :, 0])
+        count, _ = np.histogram(z, bins=edges)
+        flows.append(0.5 * mass[s] * np.sum(vsum**2 / np.maximum(count, 1)))
+    assert long.frames["time"][-1] == pytest.approx(t[-1])
+    np.testing.assert_allclose(one["flow"]["mean"], [np.mean(flows)], rtol=1e-5)
+    np.testing.assert_allclose(one["profile"]["mean"], [0.0], atol=1e-9)

@@ -19,8 +19,8 @@ from jshear.dem import kernel
 from jshear.dem import packings as jpackings
 from jshear.dem.config import NEAR_MARGIN, WALL_SPACING, DemParams, SceneConfig, SystemConfig
 from jshear.dem.pairs import attach_list, grown, regrow
-from jshear.dem.records import (DEFAULT_SERIES, NEEDS, NEEDS_SERIES, OBSERVABLES, frame_fn,
-                                record_shapes, records_fn)
+from jshear.dem.records import (DEFAULT_OBSERVABLES, DEFAULT_SERIES, NEEDS, NEEDS_SERIES,
+                                OBSERVABLES, frame_fn, record_shapes, records_fn)
 from jshear.dem.scene import relax_fn, scene_fn
 from jshear.models import ModelSpec, ObservableSpec
 from jshear.options import build as build_program
@@ -213,7 +213,7 @@ MODEL = ModelSpec(
     # vmapped members of 800 grains on one core (benchmarks/RESULTS.md).
     member_group="auto",
     observables=ObservableSpec(available=OBSERVABLES, needs=NEEDS, needs_series=NEEDS_SERIES,
-                               default_series=DEFAULT_SERIES),
+                               default_series=DEFAULT_SERIES, default=DEFAULT_OBSERVABLES),
     phases=("prepare", "warmup", "shear"), length_param="duration",
     figures={"n_sb": "dem_fig4a_nsb", "stress": "dem_fig4c_stress",
              "avalanches": "dem_fig2_avalanches", "transients": "dem_fig1_transients",
@@ -236,7 +236,8 @@ def program(*, _compiled_rebuild: bool = True, _compiled_steps: bool = True,
     stress (mean of both walls), stress_top, stress_bottom (shear force / (lx P)),
     normal_stress (sigma_zz from the walls), ekin, ekin_rot (bulk kinetic energies), gap
     (wall centre lines), inertial_number (2 v_w / gap * d / sqrt(P / rho), d = 1),
-    velocity_profile (mean v_x per z bin, `[n_bins]`), n_sb (shear bands per window with
+    velocity_profile (mean v_x per z bin, `[n_bins]`), profile_count (the mean number of
+    grains per bin, `[n_bins]`; only when asked for), n_sb (shear bands per window with
     a plastic event; stores n_sb and plastic_events), avalanche_sizes (stores the stress
     series). Nothing else is computed. series: None keeps those of stress, ekin,
     ekin_rot, gap, inertial_number, velocity_profile, n_sb, plastic_events that are

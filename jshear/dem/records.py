@@ -16,7 +16,12 @@ from jshear.dem.step import observables
 
 STEP_RECORDS = ("stress", "stress_top", "stress_bottom", "normal_stress", "ekin", "ekin_rot",
                 "gap")
-OBSERVABLES = STEP_RECORDS + ("inertial_number", "velocity_profile", "n_sb", "avalanche_sizes")
+OBSERVABLES = STEP_RECORDS + ("inertial_number", "velocity_profile", "profile_count", "n_sb",
+                               "avalanche_sizes")
+BINNED = ("velocity_profile", "profile_count")
+# profile_count (n_bins floats per record) only when asked for: files and programs of
+# sweeps without it stay as they were.
+DEFAULT_OBSERVABLES = tuple(name for name in OBSERVABLES if name != "profile_count")
 DEFAULT_SERIES = ("stress", "ekin", "ekin_rot", "gap", "inertial_number", "velocity_profile",
                   "n_sb", "plastic_events")
 NEEDS = {"n_sb": ("n_sb", "plastic_events"), "avalanche_sizes": ("stress",)}
@@ -25,7 +30,7 @@ NEEDS_SERIES = {"avalanche_sizes": ("stress",)}
 
 def record_shapes(names, prof: ProfileConfig) -> dict:
     """Per-member shape of each record."""
-    return {name: (prof.n_bins,) if name == "velocity_profile" else () for name in names}
+    return {name: (prof.n_bins,) if name in BINNED else () for name in names}
 
 
 def records_fn(cfg: SystemConfig, n_sub: int, names, prof: ProfileConfig, density: float):
@@ -34,13 +39,14 @@ def records_fn(cfg: SystemConfig, n_sub: int, names, prof: ProfileConfig, densit
 
     The velocity profile is accumulated at every step, as binned sums (never the
     positions): its window value is sum(v_x) / sum(count) per bin over the interval's
-    grain-steps (an empty bin reads 0). n_sb counts the bands of the window's profile
+    grain-steps (an empty bin reads 0); profile_count is sum(count) / n_sub, the mean
+    number of grains in each bin (its weights: with it the mean-flow part of E_kin). n_sb counts the bands of the window's profile
     (`observables.shear_band_count`) when the window holds a plastic event, and 0
     otherwise; `plastic_events` (1 or 0) records which, so that the mean of n_sb over
     the windows with an event is sum(n_sb) / sum(plastic_events) (`Result.stats`).
     """
     dtype = jnp.dtype(cfg.dtype)
-    profile = "velocity_profile" in names or "n_sb" in names
+    profile = any(name in names for name in BINNED + ("n_sb",))
     inertial_scale = 2.0 / math.sqrt(cfg.pressure / density)  # gamma_dot = 2 v_w / gap, d = 1
 
     def record_fn(carry, vw):
@@ -57,6 +63,8 @@ def records_fn(cfg: SystemConfig, n_sub: int, names, prof: ProfileConfig, densit
             v_profile = sums[:, :, 0].sum(axis=0) / jnp.maximum(sums[:, :, 1].sum(axis=0), 1.0)
             if "velocity_profile" in names:
                 rec["velocity_profile"] = v_profile
+            if "profile_count" in names:
+                rec["profile_count"] = sums[:, :, 1].sum(axis=0) / n_sub
             if "n_sb" in names:
                 bands = jax.vmap(jobservables.shear_band_count, (0, None, None))(
                     v_profile, prof.span_bins, prof.cap)
