@@ -45,7 +45,8 @@ suppress_warnings = ["myst.header", "ref.python"]
 # The tutorials are the repository's stored notebooks, copied in at each build.
 NOTEBOOKS = {"meso.ipynb": "notebooks/meso.ipynb", "dem.ipynb": "notebooks/dem.ipynb",
              "mu_of_i.ipynb": "notebooks/mu_of_i.ipynb", "paper.ipynb": "notebooks/paper.ipynb",
-             "paper_scale.ipynb": "studies/paper_scale.ipynb"}
+             "paper_scale.ipynb": "studies/paper_scale.ipynb",
+             "open_questions.ipynb": "studies/open_questions.ipynb"}
 os.makedirs(os.path.join(HERE, "tutorials"), exist_ok=True)
 for name, source in NOTEBOOKS.items():
     shutil.copyfile(os.path.join(ROOT, source), os.path.join(HERE, "tutorials", name))

@@ -209,21 +209,41 @@ def test_join_restores_the_entry_it_was_cut_from_and_the_notebook_runs_on_a_part
     assert rows["v_w finished (a part run one v_w at a time)"].startswith("0.2, 0.3, 0.5: 3 of 8")
 
 
-def _execute_notebook():
+def _execute_notebook(name="paper_scale.ipynb", figures=6):
     import nbformat
     from nbclient import NotebookClient
-    path = os.path.join(STUDIES, "paper_scale.ipynb")
+    path = os.path.join(STUDIES, name)
     nb = nbformat.read(path, as_version=4)
     NotebookClient(nb, timeout=300, kernel_name="python3",
                    resources={"metadata": {"path": STUDIES}}).execute()
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     assert not [o for o in outputs if o.get("output_type") == "error"]
-    assert sum(o.get("output_type") == "display_data" for o in outputs) >= 6
+    assert sum(o.get("output_type") == "display_data" for o in outputs) >= figures
     return outputs
 
 
 def test_notebook_runs_on_the_committed_summary():
     _execute_notebook()
+
+
+def test_open_questions_notebook_runs_on_the_committed_summary():
+    text = " ".join(str(o.get("text", "")) + str(o.get("data", {}).get("text/markdown", ""))
+                    for o in _execute_notebook("open_questions.ipynb", figures=6))
+    assert "| question | what the runs say |" in text
+
+
+def test_peak_finds_a_parabolas_vertex_and_its_error():
+    import open_analysis
+    x = np.geomspace(0.1, 3.0, 6)
+    y = 2.0 - (np.log(x) - np.log(0.5)) ** 2
+    p = open_analysis.peak(x, y, np.full(6, 1e-6), "max")
+    assert p["at"] == pytest.approx(0.5, rel=1e-3) and p["edge"] == 0
+    assert p["value"] == pytest.approx(y.max(), abs=1e-5)
+    wide = open_analysis.peak(x, y, np.full(6, 0.3), "max")
+    assert wide["lo"] < 0.5 < wide["hi"] and wide["hi"] / wide["lo"] > 1.2
+    # A minimum at the range's end is flagged.
+    edge = open_analysis.peak(x, -np.log(x), np.full(6, 1e-3), "min")
+    assert edge["edge"] == 1.0 and edge["at"] == pytest.approx(3.0)
 
 
 def test_summary_is_small():

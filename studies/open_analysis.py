@@ -1,0 +1,355 @@
+"""The open questions' figures and verdicts (issue 36, `open_questions.ipynb`) from the
+study's summary: whether E_kin / v_w^2 flattens at large v_w (Fig. 6), and what the
+height H does to the n_sb maximum and the stress minimum at a fixed width.
+
+Every function takes the summary (`analysis.load()`) or one part's entry of it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+import analysis as A
+
+# lx = 20 at four heights: the size series (h20, h80, h160) and the paper study's dem20.
+HEIGHTS = ("h20", "dem20", "h80", "h160")
+# The model at L = 20-640, doubling (meso40 is the paper study's).
+MESO_L = (20, 40, 80, 160, 320, 640)
+# Fig. 6's long runs and the short runs of the paper study at the same sizes.
+LONG = {"long20": "dem20", "long40": "dem40"}
+
+
+def done(summary: dict, name: str) -> bool:
+    """Whether a part has steady means (a part run one v_w at a time: any finished)."""
+    e = summary.get(name)
+    return bool(e) and "means" in e
+
+
+def height(entry: dict) -> float:
+    """The mean gap between the walls' centre lines over the part's v_w (d)."""
+    return float(np.nanmean(A.arr(entry["means"]["gap"]["mean"])))
+
+
+# -- extrema with errors ---------------------------------------------------------------
+
+def vertex(x, y, k: int) -> float:
+    """The vertex, in ln x, of the parabola through points k-1, k, k+1 (ln x, y); at an
+    end, the end point."""
+    if k == 0 or k == len(x) - 1:
+        return float(x[k])
+    lx = np.log(x[k - 1:k + 2])
+    a, b, _ = np.polyfit(lx, y[k - 1:k + 2], 2)
+    v = -b / (2 * a) if a != 0 else lx[1]
+    return float(math.exp(min(max(v, lx[0]), lx[2])))
+
+
+def peak(x, y, sem, kind: str, draws: int = 2000, seed: int = 0) -> dict:
+    """Where a curve y(x) has its maximum (kind="max") or minimum, with an error: in each
+    of `draws` normal draws of the points (mean, sem), the vertex of the parabola through
+    the sampled extremum and its neighbours in ln x (`vertex`).
+
+    Returns:
+      dict: "at" (median position), "lo", "hi" (16th and 84th percentiles), "edge" (the
+      share of draws whose extremum is an end point: the true one may lie outside the
+      range), "value" and "value_sem" (the extremum's height: the sampled extremum's mean
+      and std over the draws).
+    """
+    x, y, sem = A.arr(x), A.arr(y), np.nan_to_num(A.arr(sem))
+    rng = np.random.default_rng(seed)
+    sample = rng.normal(y, sem, size=(draws, len(y)))
+    sign = 1 if kind == "max" else -1
+    idx = np.argmax(sign * sample, axis=1)
+    pos = np.array([vertex(x, s, k) for s, k in zip(sample, idx)])
+    height_ = sample[np.arange(draws), idx]
+    lo, at, hi = np.exp(np.percentile(np.log(pos), [16, 50, 84]))
+    return dict(at=float(at), lo=float(lo), hi=float(hi),
+                edge=float(np.mean((idx == 0) | (idx == len(x) - 1))),
+                value=float(height_.mean()), value_sem=float(height_.std()))
+
+
+def fmt_peak(p: dict) -> str:
+    where = f"{p['at']:.3g} (+{p['hi'] - p['at']:.2g} / -{p['at'] - p['lo']:.2g})"
+    return where + (f", at the range's end in {p['edge']:.0%} of draws" if p["edge"] > 0.05 else "")
+
+
+def exponent(x, y, y_err) -> tuple:
+    """The exponent b of y ~ x^b, by weighted least squares in ln-ln, and its error:
+    from the points' errors, scaled up by sqrt(chi^2 / dof) where the points scatter
+    about the line more than their errors say (a power law that doesn't hold over the
+    range). (nan, nan) with fewer than two points."""
+    x, y, y_err = A.arr(x), A.arr(y), A.arr(y_err)
+    if len(x) < 2:
+        return float("nan"), float("nan")
+    b, err = A.log_slope(x, y, y_err)
+    if len(x) > 2:
+        lx, ly, w = np.log(x), np.log(y), (y / np.maximum(y_err, 1e-300)) ** 2
+        a = np.sum(w * (ly - b * lx)) / w.sum()
+        chi2 = float(np.sum(w * (ly - a - b * lx) ** 2))
+        err *= max(1.0, math.sqrt(chi2 / (len(x) - 2)))
+    return b, err
+
+
+# -- system size at fixed width --------------------------------------------------------
+
+def size_rows(summary: dict) -> list:
+    """Per height (lx = 20): H, and the n_sb maximum and stress minimum located in v_w
+    and in the inertial number I, each with its error (`peak`)."""
+    rows = []
+    for name in HEIGHTS:
+        if not done(summary, name):
+            continue
+        e = summary[name]
+        sel = A.rows_of(e, [v for v in e["vw"] if 0.1 - 1e-9 <= v <= 3.0 + 1e-9])
+        vw = A.arr(e["vw"])[sel]
+        inertial = A.arr(e["means"]["inertial_number"]["mean"])[sel]
+        row = dict(part=name, H=height(e), vw=vw, I=inertial, n_vw=len(vw),
+                   complete=bool(e.get("complete")))
+        for obs, kind in (("n_sb", "max"), ("stress", "min")):
+            m, s = (a[sel] for a in A.mean_sem(e, obs))
+            row[obs] = (m, s)
+            row[f"{obs}_{kind}_vw"] = peak(vw, m, s, kind)
+            row[f"{obs}_{kind}_I"] = peak(inertial, m, s, kind)
+        rows.append(row)
+    return rows
+
+
+def scaling(rows: list, key: str) -> tuple:
+    """The exponent a of position ~ H^a over the heights, by weighted least squares in
+    ln-ln (each position's error from its 16-84 % spread), and its error; (nan, nan)
+    with fewer than two heights. a = 0: a fixed value; for v_w, a = 1 is a fixed I (I ~
+    v_w / H at fixed pressure)."""
+    use = [r for r in rows if r[key]["hi"] > r[key]["lo"]]
+    if len(use) < 2:
+        return float("nan"), float("nan")
+    H = np.array([r["H"] for r in use])
+    at = np.array([r[key]["at"] for r in use])
+    rel = np.array([0.5 * math.log(r[key]["hi"] / r[key]["lo"]) for r in use])
+    return exponent(H, at, at * rel)
+
+
+def plot_sizes(summary: dict, axes) -> None:
+    """n_sb and the stress against v_w (top) and against I (bottom), one line per H."""
+    for r in size_rows(summary):
+        label = f"H = {r['H']:.0f}" + ("" if r["complete"] else f" ({r['n_vw']} v_w)")
+        for col, obs in enumerate(("n_sb", "stress")):
+            m, s = r[obs]
+            for row, x in enumerate((r["vw"], r["I"])):
+                axes[row][col].errorbar(x, m, s, marker="o", ms=3, capsize=2, label=label)
+    for col, obs in enumerate(("$n_{sb}$", r"stress $\tau / P$")):
+        axes[0][col].set_xlabel("$v_w$")
+        axes[1][col].set_xlabel("inertial number $I$")
+        for row in range(2):
+            axes[row][col].set_xscale("log")
+            axes[row][col].set_ylabel(obs)
+    axes[0][0].legend(fontsize="x-small")
+
+
+def plot_positions(summary: dict, ax) -> None:
+    """The n_sb maximum's and the stress minimum's positions in v_w against H."""
+    rows = size_rows(summary)
+    for key, label in (("n_sb_max_vw", "$n_{sb}$ maximum"), ("stress_min_vw", "stress minimum")):
+        H = [r["H"] for r in rows]
+        at = np.array([r[key]["at"] for r in rows])
+        err = np.array([[r[key]["at"] - r[key]["lo"], r[key]["hi"] - r[key]["at"]] for r in rows]).T
+        ax.errorbar(H, at, err, marker="o", capsize=3, label=label)
+    if rows:
+        H = np.array([r["H"] for r in rows])
+        ref = rows[0]["n_sb_max_vw"]["at"]
+        ax.plot(H, ref * H / H[0], "k:", lw=1, label="fixed $I$ ($v_w \\propto H$)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("height $H$ (d), $l_x = 20$")
+    ax.set_ylabel("position in $v_w$")
+    ax.legend(fontsize="x-small")
+
+
+# -- the model at L = 20-640 -----------------------------------------------------------
+
+def meso_rows(summary: dict, gap: int = 2) -> list:
+    """Per L: the model's n_sb maximum and stress minimum over Delta (`peak`)."""
+    rows = []
+    for L in MESO_L:
+        e = summary.get(f"meso{L}_gap{gap}")
+        if not e or "means" not in e:
+            continue
+        delta = A.arr(e["delta"])
+        row = dict(L=L, delta=delta)
+        for obs, kind in (("n_sb", "max"), ("stress", "min")):
+            m, s = A.mean_sem(e, obs)
+            row[obs] = (m, s)
+            row[f"{obs}_{kind}"] = peak(delta, m, s, kind)
+        rows.append(row)
+    return rows
+
+
+def plot_meso(summary: dict, axes, gap: int = 2) -> None:
+    """The model's n_sb and stress against Delta, one line per L (first two axes), and
+    the positions of the n_sb maximum and the stress minimum against L (third)."""
+    rows = meso_rows(summary, gap)
+    for r in rows:
+        for ax, obs in zip(axes, ("n_sb", "stress")):
+            m, s = r[obs]
+            ax.errorbar(r["delta"], m, s, marker="o", ms=2, capsize=1, lw=1, label=f"L = {r['L']}")
+    for ax, obs in zip(axes, ("$n_{sb}$", "stress")):
+        ax.set_xscale("log")
+        ax.set_xlabel(r"$\Delta$")
+        ax.set_ylabel(obs)
+    axes[0].legend(fontsize="x-small", ncol=2)
+    L = [r["L"] for r in rows]
+    for key, label in (("n_sb_max", "$n_{sb}$ maximum"), ("stress_min", "stress minimum")):
+        at = np.array([r[key]["at"] for r in rows])
+        err = np.array([[r[key]["at"] - r[key]["lo"], r[key]["hi"] - r[key]["at"]] for r in rows]).T
+        axes[2].errorbar(L, at, err, marker="o", capsize=3, label=label)
+    axes[2].set_xscale("log")
+    axes[2].set_xlabel("L")
+    axes[2].set_ylabel(r"position in $\Delta$")
+    axes[2].legend(fontsize="x-small")
+
+
+# -- Fig. 6: E_kin / v_w^2 -------------------------------------------------------------
+
+def fig6_rows(summary: dict, part: str) -> list:
+    """Per v_w of a long part: E_kin / v_w^2 and its split (summarise.ekin_split), the
+    wall slip, the drift between the kept window's halves and the kept time, each with
+    its error."""
+    e = summary.get(part)
+    if not e or "ekin_split" not in e:
+        return []
+    split, slip = e["ekin_split"], e["wall_slip"]
+    rows = []
+    for p, vw in enumerate(e["vw"]):
+        def ms(key):
+            return split[key]["mean"][p], split[key]["sem"][p]
+        half = split["half"]["total"]
+        rows.append(dict(
+            vw=vw, total=ms("total"), flow=ms("flow"), profile=ms("profile"),
+            grains=ms("grains"), total_eff=ms("total_eff"), v_eff=ms("v_eff"),
+            linear=ms("linear"), slip=(0.5 * (slip["bottom"][p] + slip["top"][p]), slip["sem"][p]),
+            drift=(half["last"][p] - half["first"][p],
+                   math.hypot(half["last_sem"][p], half["first_sem"][p])),
+            kept=e["kept"][p], settled=e["settled"][p], seeds=e["seeds"]))
+    return rows
+
+
+def flatness(rows: list, key: str = "total", between=(3.0, 10.0)) -> tuple:
+    """The log slope of rows' `key` against v_w between two v_w, and its error."""
+    pick = [r for r in rows if any(math.isclose(r["vw"], v) for v in between)]
+    if len(pick) < 2:
+        return float("nan"), float("nan")
+    x = np.array([r["vw"] for r in pick])
+    y = np.array([r[key][0] for r in pick])
+    err = np.array([r[key][1] for r in pick])
+    return A.log_slope(x, y, err)
+
+
+def plot_fig6(summary: dict, axes) -> None:
+    """E_kin / v_w^2 against v_w: the paper study's short runs, the long runs and their
+    split (left); the long runs' parts as shares of E_kin (right)."""
+    ax, share = axes
+    for part, short in LONG.items():
+        if done(summary, short):
+            e = summary[short]
+            m, s = A.mean_sem(e, "ekin")
+            vw = A.arr(e["vw"])
+            ax.errorbar(vw, m / vw**2, s / vw**2, marker="o", ms=3, lw=1, alpha=0.5,
+                        label=f"{short} ({e['t_kept']:.0f} t.u. kept)")
+        rows = fig6_rows(summary, part)
+        if not rows:
+            continue
+        vw = np.array([r["vw"] for r in rows])
+        for key, marker in (("total", "s"), ("total_eff", "^"), ("flow", "v"), ("grains", "x")):
+            y = np.array([r[key] for r in rows])
+            label = {"total": "E_kin / v_w²", "total_eff": "E_kin / v_eff²",
+                     "flow": "mean flow", "grains": "grain fluctuations"}[key]
+            ax.errorbar(vw, y[:, 0], y[:, 1], marker=marker, capsize=2, label=f"{part}: {label}")
+            if key != "total_eff":
+                share.errorbar(vw, y[:, 0] / np.array([r["total"][0] for r in rows]),
+                               marker=marker, label=f"{part}: {label}")
+    for a in axes:
+        a.set_xscale("log")
+        a.set_xlabel("$v_w$")
+    ax.set_yscale("log")
+    ax.set_ylabel(r"$E_{kin} / v_w^2$")
+    share.set_ylabel("share of $E_{kin}$")
+    ax.legend(fontsize="xx-small")
+    share.legend(fontsize="xx-small")
+
+
+# -- the verdicts ----------------------------------------------------------------------
+
+def verdicts(summary: dict) -> list:
+    """(question, what the runs say) rows, every number with its error."""
+    rows = []
+    for part, short in LONG.items():
+        r = fig6_rows(summary, part)
+        if not r:
+            rows.append((f"Fig. 6 at {part}", "not run yet"))
+            continue
+        kept = min(x["kept"] for x in r)
+        drift = "; ".join(f"v_w = {x['vw']:g}: {A.fmt(*x['drift'])} (of {A.fmt(*x['total'])})"
+                          for x in r)
+        rows.append((f"{part}: E_kin / v_w² over ≥ {kept:.0f} t.u. kept ({r[0]['seeds']} seeds)",
+                     ", ".join(f"{x['vw']:g}: {A.fmt(*x['total'])}" for x in r)))
+        rows.append((f"{part}: drift, last half less first half of the kept window", drift))
+        for key, what in (("total", "E_kin / v_w²"), ("total_eff", "E_kin / v_eff² (slip out)"),
+                          ("flow", "mean flow / v_w²"), ("grains", "grain fluctuations / v_w²")):
+            slope, err = flatness(r, key)
+            if np.isfinite(slope):
+                rows.append((f"{part}: log slope of {what}, v_w = 3 to 10 (0: flat)",
+                             f"{A.fmt(slope, err)} ({abs(slope) / err:.1f} errors from flat)"))
+        rows.append((f"{part}: wall slip (1 - v_end / v_w, mean of both walls)",
+                     ", ".join(f"{x['vw']:g}: {A.fmt(*x['slip'])}" for x in r)))
+        rows.append((f"{part}: mean flow's share of E_kin",
+                     ", ".join(f"{x['vw']:g}: {x['flow'][0] / x['total'][0]:.2f}" for x in r)))
+    sizes = size_rows(summary)
+    if sizes:
+        for key, what in (("n_sb_max_vw", "n_sb maximum in v_w"), ("n_sb_max_I", "n_sb maximum in I"),
+                          ("stress_min_vw", "stress minimum in v_w"),
+                          ("stress_min_I", "stress minimum in I")):
+            rows.append((f"{what}, per H (lx = 20)",
+                         "; ".join(f"H = {r['H']:.0f}: {fmt_peak(r[key])}" for r in sizes)))
+            a, err = scaling(sizes, key)
+            if np.isfinite(a):
+                rows.append((f"{what}: exponent a of position ~ H^a",
+                             f"{A.fmt(a, err)} (fixed value: 0; for v_w, fixed I: ~1)"))
+        rows.append(("n_sb maximum's height, per H",
+                     "; ".join(f"H = {r['H']:.0f}: {A.fmt(r['n_sb_max_vw']['value'], r['n_sb_max_vw']['value_sem'])}"
+                               for r in sizes)))
+        H = np.array([r["H"] for r in sizes])
+        top = np.array([r["n_sb_max_vw"]["value"] for r in sizes])
+        top_e = np.array([r["n_sb_max_vw"]["value_sem"] for r in sizes])
+        if len(sizes) >= 2:
+            rows.append(("n_sb maximum's height ~ H^b", A.fmt(*exponent(H, top, top_e))))
+    meso = meso_rows(summary)
+    if meso:
+        rows.append(("model: n_sb maximum in Delta, per L",
+                     "; ".join(f"L = {r['L']}: {fmt_peak(r['n_sb_max'])}" for r in meso)))
+        rows.append(("model: stress minimum in Delta, per L",
+                     "; ".join(f"L = {r['L']}: {fmt_peak(r['stress_min'])}" for r in meso)))
+        rows.append(("model: n_sb maximum's height, per L",
+                     "; ".join(f"L = {r['L']}: {A.fmt(r['n_sb_max']['value'], r['n_sb_max']['value_sem'])}"
+                               for r in meso)))
+        L = np.array([r["L"] for r in meso], float)
+        top = np.array([r["n_sb_max"]["value"] for r in meso])
+        top_e = np.array([max(r["n_sb_max"]["value_sem"], 1e-6) for r in meso])
+        rows.append(("model: n_sb maximum's height ~ L^b, all L; the two largest",
+                     f"{A.fmt(*exponent(L, top, top_e))}; "
+                     f"{A.fmt(*exponent(L[-2:], top[-2:], top_e[-2:]))}"))
+    return rows
+
+
+def cost_rows(summary: dict) -> list:
+    """(part, core-hours measured, what it is) for the open questions' parts."""
+    names = list(LONG) + [h for h in HEIGHTS if h != "dem20"] + [
+        f"meso{L}_gap{g}" for L in MESO_L if L not in (40, 78) for g in (2, 0)]
+    out = []
+    for name in names:
+        e = summary.get(name)
+        if not e:
+            continue
+        wall = e.get("cost", {}).get("wall_s", 0.0)
+        units = f"{e.get('units_done', 1)} of {e.get('units', 1)}" if "units" in e else "1 of 1"
+        out.append((name, wall * A.CORES / 3600, units))
+    return out
