@@ -12,8 +12,13 @@ NON_FINITE = 1 << 0          # a position, velocity or force became NaN/inf
 EXCESS_OVERLAP = 1 << 1      # an overlap above max_overlap (0.2 d in the shear scene)
 ESCAPED = 1 << 2             # a grain left the space between the walls
 NEIGHBOR_OVERFLOW = 1 << 3   # the neighbour rows or the pair list ran out of capacity
+BOX_REACHED = 1 << 4         # the top wall rose to the (z-periodic) box's height
 
 _CAUSES = {
+    BOX_REACHED: ("the top wall rose to the box's height: the packing dilated to about twice "
+                  "its packed height, past the room the scene's box leaves (the other causes "
+                  "follow from it; a shear this fast makes a granular gas of it). A lower "
+                  "packing_start gives a taller box"),
     NON_FINITE: "non-finite value (NaN or inf) in the state",
     EXCESS_OVERLAP: "overlap above the allowed threshold (time step too large or stiffness too low?)",
     ESCAPED: "a grain escaped the walls",

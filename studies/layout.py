@@ -59,8 +59,8 @@ LONG_RECORDS = dict(
 # least the lx = 40 study's kept strain at every v_w (1300 t.u. at H ~ 79, so 1300 H / 79),
 # after a transient of 200 H / 79 (>= 100) t.u.; H ~ 20 keeps 1000 t.u., since it is cheap.
 VW_SIZE = [0.1, 0.2, 0.3, 0.5, 1.0, 3.0]
-SIZES = {"h20": dict(n_grains=400, vw=VW_SIZE + [10.0], duration=1100.0, n_blocks=44,
-                     discard=100.0),
+# (h20 at v_w = 10, I ~ 0.9, blew up within 25 t.u.: a grain escaped the walls.)
+SIZES = {"h20": dict(n_grains=400, vw=VW_SIZE, duration=1100.0, n_blocks=44, discard=100.0),
          "h80": dict(n_grains=1600, vw=VW_SIZE, duration=1500.0, n_blocks=60, discard=200.0),
          "h160": dict(n_grains=3200, vw=VW_SIZE, duration=3000.0, n_blocks=60, discard=400.0)}
 # The model at L = 20-640 (40 and 78 are the paper study's meso40 / meso78).

@@ -219,11 +219,22 @@ def main(argv=None) -> int:
     if unknown:
         ap.error(f"unknown part {unknown[0]!r}; parts are {', '.join(layout.parts())}")
     deadline = time.time() + 3600 * args.hours
+    failed = []
     for name in names:
-        if run_part(name, deadline) is False:
+        try:
+            outcome = run_part(name, deadline)
+        except jshear.SimulationError as err:
+            # A part's physics blew up (the status flags): say so and go on with the
+            # others; its file keeps the chunks before the failing one.
+            print(f"{name}: failed, not finished: {err}", flush=True)
+            failed.append(name)
+            continue
+        if outcome is False:
             print(f"stopped in {name} at the time budget; rerun to resume", flush=True)
-            return 0
-    return 0
+            break
+    if failed:
+        print(f"failed: {', '.join(failed)}", flush=True)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -394,6 +394,19 @@ def test_blow_up_is_a_clear_error():
     assert err.value.member["seed"] == 3
 
 
+def test_a_packing_dilated_to_the_box_is_named_as_such():
+    # Sheared this fast (I ~ 1) the 60 grains become a gas that lifts the top wall to the
+    # z-periodic box's height within ~7 time units; the error says so, not only that a
+    # grain escaped (which follows from it), and the status of the state holds the bit.
+    from jshear import status as jstatus
+    from conftest import DEM_SCENE
+    with pytest.raises(jshear.SimulationError, match=r"the top wall rose to the box's height") as err:
+        jshear.sweep("dem", vw=[10.0], seeds=[0], duration=20.0, sample_every=0.1,
+                     n_blocks=20, progress=False, **DEM_SCENE)
+    assert err.value.code & jstatus.BOX_REACHED
+    assert err.value.time < 15.0
+
+
 def _phase_mean_restitution(kn, dtype, n_pairs=16, restitution=0.5, seed=0):
     """Head-on collisions of n_pairs pairs at the automatic dt = t_c/50, each starting at
     a random phase of the time step; returns the measured restitution of each pair."""

@@ -343,3 +343,17 @@ def test_open_parts_share_packings_split_ekin_and_plan(tiny_study, monkeypatch):
     assert long.frames["time"][-1] == pytest.approx(t[-1])
     np.testing.assert_allclose(one["flow"]["mean"], [np.mean(flows)], rtol=1e-5)
     np.testing.assert_allclose(one["profile"]["mean"], [0.0], atol=1e-9)
+
+
+def test_a_part_that_blows_up_is_reported_and_the_others_run(tiny_study, monkeypatch):
+    ran = []
+
+    def fake(name, deadline):
+        ran.append(name)
+        if name == "dem_t":
+            raise jshear.SimulationError("dem member {'vw': 10.0, 'seed': 0}: a grain escaped")
+        return True
+    monkeypatch.setattr(run, "run_part", fake)
+    monkeypatch.setattr(jshear, "use_cpu_devices", lambda n: None)
+    assert run.main(["dem_t", "meso_t"]) == 1
+    assert ran == ["dem_t", "meso_t"]

@@ -15,10 +15,11 @@ from jax_md import dataclasses
 from jshear import devices as jdevices
 from jshear._checks import check_bool, check_float
 from jshear import params as jparams
+from jshear import status as jstatus
 from jshear.dem import kernel
 from jshear.dem import packings as jpackings
 from jshear.dem.config import NEAR_MARGIN, WALL_SPACING, DemParams, SceneConfig, SystemConfig
-from jshear.dem.pairs import attach_list, grown, regrow
+from jshear.dem.pairs import attach_list, cutoff, grown, regrow
 from jshear.dem.records import (DEFAULT_OBSERVABLES, DEFAULT_SERIES, NEEDS, NEEDS_SERIES,
                                 OBSERVABLES, frame_fn, record_shapes, records_fn)
 from jshear.dem.scene import relax_fn, scene_fn
@@ -168,7 +169,7 @@ def build(vws, params: DemParams, options, *, compiled_rebuild: bool = True,
         n_records=params.n_records, time_per_record=params.sample_every,
         work_per_step=params.n_grains, work_unit="particle_steps",
         phases=MODEL.phases,
-        status_fn=lambda carry: carry.state.status, time_fn=lambda carry: carry.state.time,
+        status_fn=functools.partial(status_of, cfg_shear), time_fn=lambda carry: carry.state.time,
         static_key=("dem", cfg_shear, params.steps_per_record, records, prof, params.density),
         # Files written before the compiled kernel existed ran the pure-JAX step.
         # and before wall_spacing existed had the default spacing.
@@ -222,6 +223,18 @@ MODEL = ModelSpec(
     check_axis=check_vw, build=build, default_discard=default_discard, compare_with="meso",
     extras={"profile_z": profile_z, "strain": strain, "pad_packings": jpackings.pad},
 )
+
+
+def status_of(cfg: SystemConfig, carry):
+    """The members' status codes `[M]`, with BOX_REACHED where the top wall has risen to
+    the box's height box_z (or to within the candidates' cutoff of the bottom wall's
+    image across the z-periodic box): the scene assumes the box is never reached, and
+    above it the cell list no longer holds the top wall's grains, so that grains pass
+    through it ("escape", as a consequence)."""
+    state = carry.state
+    reach = min(cfg.box_z, cfg.box_z + cfg.z_bottom - cutoff(cfg))
+    return state.status | jnp.where(state.top_z >= reach, jstatus.BOX_REACHED, 0).astype(
+        state.status.dtype)
 
 
 def program(*, _compiled_rebuild: bool = True, _compiled_steps: bool = True,
