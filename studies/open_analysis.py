@@ -91,6 +91,14 @@ def exponent(x, y, y_err) -> tuple:
     return b, err
 
 
+def _log_ticks(ax, values) -> None:
+    """A log axis labelled at `values` alone, in plain numbers."""
+    from matplotlib.ticker import NullLocator
+    ax.set_xscale("log")
+    ax.xaxis.set_minor_locator(NullLocator())
+    ax.set_xticks(values, [f"{v:g}" for v in values])
+
+
 # -- system size at fixed width --------------------------------------------------------
 
 def size_rows(summary: dict) -> list:
@@ -158,7 +166,7 @@ def plot_positions(summary: dict, ax) -> None:
         H = np.array([r["H"] for r in rows])
         ref = rows[0]["n_sb_max_vw"]["at"]
         ax.plot(H, ref * H / H[0], "k:", lw=1, label="fixed $I$ ($v_w \\propto H$)")
-    ax.set_xscale("log")
+    _log_ticks(ax, [round(r["H"]) for r in rows])
     ax.set_yscale("log")
     ax.set_xlabel("height $H$ (d), $l_x = 20$")
     ax.set_ylabel("position in $v_w$")
@@ -202,7 +210,7 @@ def plot_meso(summary: dict, axes, gap: int = 2) -> None:
         at = np.array([r[key]["at"] for r in rows])
         err = np.array([[r[key]["at"] - r[key]["lo"], r[key]["hi"] - r[key]["at"]] for r in rows]).T
         axes[2].errorbar(L, at, err, marker="o", capsize=3, label=label)
-    axes[2].set_xscale("log")
+    _log_ticks(axes[2], L)
     axes[2].set_xlabel("L")
     axes[2].set_ylabel(r"position in $\Delta$")
     axes[2].legend(fontsize="x-small")
@@ -337,6 +345,24 @@ def verdicts(summary: dict) -> list:
         rows.append(("model: n_sb maximum's height ~ L^b, all L; the two largest",
                      f"{A.fmt(*exponent(L, top, top_e))}; "
                      f"{A.fmt(*exponent(L[-2:], top[-2:], top_e[-2:]))}"))
+    return rows
+
+
+def plan_table(summary: dict) -> list:
+    """(H, v_w, duration run, then per target of summarise.PLAN_TARGETS: the error
+    reached, the target and the duration `jshear.plan` says it needs at 4 seeds) rows of
+    the size series' finished units."""
+    rows = []
+    for name in HEIGHTS:
+        e = summary.get(name)
+        if not e or "plan" not in e:
+            continue
+        for p, vw in enumerate(e["vw"]):
+            cells = []
+            for obs in ("n_sb", "stress"):
+                r = e["plan"][obs][p]
+                cells.append((obs, r["sem"], r["target"], r["duration"]))
+            rows.append((height(e), vw, e["params"]["duration"], cells))
     return rows
 
 
