@@ -287,6 +287,41 @@ def plot_fig6(summary: dict, axes) -> None:
 
 # -- the verdicts ----------------------------------------------------------------------
 
+def fig6_verdict(rows: list) -> str:
+    """Flat or not from v_w = 3 to 10 (within 2 errors of a zero log slope), with the
+    walls' slip in and out, and whether the kept window is steady (no drift between its
+    halves beyond 2 errors, and MSER's point inside the run)."""
+    def flat(key):
+        slope, err = flatness(rows, key)
+        if not np.isfinite(slope):
+            return "n/a"
+        return (f"{'flat' if abs(slope) < 2 * err else 'not flat'} "
+                f"(log slope {A.fmt(slope, err)})")
+    steady = [r["vw"] for r in rows if abs(r["drift"][0]) < 2 * r["drift"][1] and r["settled"]]
+    return (f"E_kin / v_w²: {flat('total')}; slip out, E_kin / v_eff²: {flat('total_eff')}; "
+            f"mean flow / v_w²: {flat('flow')}; grains / v_w²: {flat('grains')}. Steady (no "
+            f"drift beyond 2 errors, MSER settled) at v_w = "
+            f"{', '.join(f'{v:g}' for v in steady) or 'none'}")
+
+
+def size_verdict(sizes: list, obs: str = "n_sb_max") -> str:
+    """Fixed v_w, fixed I, or neither: whose position's exponent in H is within 2 errors
+    of 0."""
+    out = []
+    for axis in ("vw", "I"):
+        a, err = scaling(sizes, f"{obs}_{axis}")
+        if not np.isfinite(a):
+            return "fewer than two heights with an interior extremum"
+        fixed = abs(a) < 2 * err
+        out.append((axis, a, err, fixed))
+    names = {"vw": "a fixed v_w", "I": "a fixed I"}
+    held = [names[axis] for axis, _, _, fixed in out if fixed]
+    said = "; ".join(f"in {'v_w' if axis == 'vw' else 'I'}: H^{A.fmt(a, err)}" for axis, a, err, _ in out)
+    if len(held) == 2:
+        return f"can't tell: both within 2 errors ({said})"
+    return (f"at {held[0]}" if held else "at neither a fixed v_w nor a fixed I") + f" ({said})"
+
+
 def verdicts(summary: dict) -> list:
     """(question, what the runs say) rows, every number with its error."""
     rows = []
@@ -295,6 +330,7 @@ def verdicts(summary: dict) -> list:
         if not r:
             rows.append((f"Fig. 6 at {part}", "not run yet"))
             continue
+        rows.append((f"Fig. 6 at {part}, v_w = 3 to 10: flat?", fig6_verdict(r)))
         kept = min(x["kept"] for x in r)
         drift = "; ".join(f"v_w = {x['vw']:g}: {A.fmt(*x['drift'])} (of {A.fmt(*x['total'])})"
                           for x in r)
@@ -313,6 +349,9 @@ def verdicts(summary: dict) -> list:
                      ", ".join(f"{x['vw']:g}: {x['flow'][0] / x['total'][0]:.2f}" for x in r)))
     sizes = size_rows(summary)
     if sizes:
+        rows.append(("Does the n_sb maximum sit at a fixed v_w or a fixed I? (lx = 20)",
+                     size_verdict(sizes, "n_sb_max")))
+        rows.append(("And the stress minimum?", size_verdict(sizes, "stress_min")))
         for key, what in (("n_sb_max_vw", "n_sb maximum in v_w"), ("n_sb_max_I", "n_sb maximum in I"),
                           ("stress_min_vw", "stress minimum in v_w"),
                           ("stress_min_I", "stress minimum in I")):
