@@ -125,10 +125,11 @@ def size_rows(summary: dict) -> list:
 
 def scaling(rows: list, key: str) -> tuple:
     """The exponent a of position ~ H^a over the heights, by weighted least squares in
-    ln-ln (each position's error from its 16-84 % spread), and its error; (nan, nan)
-    with fewer than two heights. a = 0: a fixed value; for v_w, a = 1 is a fixed I (I ~
+    ln-ln (each position's error from its 16-84 % spread), and its error, over the
+    heights whose extremum lies inside the v_w range in most draws; (nan, nan) with
+    fewer than two. a = 0: a fixed value; for v_w, a = 1 is a fixed I (I ~
     v_w / H at fixed pressure)."""
-    use = [r for r in rows if r[key]["hi"] > r[key]["lo"]]
+    use = [r for r in rows if r[key]["hi"] > r[key]["lo"] and r[key]["edge"] < 0.5]
     if len(use) < 2:
         return float("nan"), float("nan")
     H = np.array([r["H"] for r in use])
@@ -219,31 +220,54 @@ def plot_meso(summary: dict, axes, gap: int = 2) -> None:
 # -- Fig. 6: E_kin / v_w^2 -------------------------------------------------------------
 
 def fig6_rows(summary: dict, part: str) -> list:
-    """Per v_w of a long part: E_kin / v_w^2 and its split (summarise.ekin_split), the
-    wall slip, the drift between the kept window's halves and the kept time, each with
-    its error."""
+    """Per v_w of a long part: E_kin / v_w^2 (the record's mean and error over seeds and
+    time blocks) and its split (summarise.ekin_split), the wall slip, the drift between
+    the kept window's halves and the kept time, each with its error; and, for a v_w
+    the long part lacks, the paper study's row at the same size (`LONG`; `source`),
+    where it is steady (no split there: it has no profile_count)."""
     e = summary.get(part)
     if not e or "ekin_split" not in e:
         return []
-    split, slip = e["ekin_split"], e["wall_slip"]
+    split = e["ekin_split"]
     rows = []
     for p, vw in enumerate(e["vw"]):
         def ms(key):
             return split[key]["mean"][p], split[key]["sem"][p]
         half = split["half"]["total"]
         rows.append(dict(
-            vw=vw, total=ms("total"), flow=ms("flow"), profile=ms("profile"),
-            grains=ms("grains"), total_eff=ms("total_eff"), v_eff=ms("v_eff"),
-            linear=ms("linear"), slip=(0.5 * (slip["bottom"][p] + slip["top"][p]), slip["sem"][p]),
+            _common(e, p), flow=ms("flow"), profile=ms("profile"), grains=ms("grains"),
+            total_eff=ms("total_eff"), v_eff=ms("v_eff"), linear=ms("linear"),
             drift=(half["last"][p] - half["first"][p],
-                   math.hypot(half["last_sem"][p], half["first_sem"][p])),
-            kept=e["kept"][p], settled=e["settled"][p], seeds=e["seeds"]))
-    return rows
+                   math.hypot(half["last_sem"][p], half["first_sem"][p])), source=part))
+    short = summary.get(LONG[part])
+    if short and "means" in short:
+        for p, vw in enumerate(short["vw"]):
+            if vw < 1 or any(math.isclose(vw, r["vw"]) for r in rows) or not short["settled"][p]:
+                continue
+            v = A.arr(short["profile"]["v"][p])
+            v_eff = 0.5 * (v[0] - v[-1])
+            d = short["drift"]["ekin"]
+            row = dict(_common(short, p), v_eff=(v_eff, float("nan")),
+                       drift=(d["diff"][p] / vw**2, d["diff_sem"][p] / vw**2),
+                       source=LONG[part])
+            row["total_eff"] = (row["total"][0] / v_eff**2, row["total"][1] / v_eff**2)
+            rows.append(row)
+    return sorted(rows, key=lambda r: r["vw"])
+
+
+def _common(e: dict, p: int) -> dict:
+    """A part's row p: E_kin / v_w^2 from its record's mean, the slip, kept time."""
+    vw = e["vw"][p]
+    m, s = (a[p] for a in A.mean_sem(e, "ekin"))
+    slip = e["wall_slip"]
+    return dict(vw=vw, total=(m / vw**2, s / vw**2),
+                slip=(0.5 * (slip["bottom"][p] + slip["top"][p]), slip["sem"][p]),
+                kept=e["kept"][p], settled=e["settled"][p], seeds=e["seeds"])
 
 
 def flatness(rows: list, key: str = "total", between=(3.0, 10.0)) -> tuple:
     """The log slope of rows' `key` against v_w between two v_w, and its error."""
-    pick = [r for r in rows if any(math.isclose(r["vw"], v) for v in between)]
+    pick = [r for r in rows if key in r and any(math.isclose(r["vw"], v) for v in between)]
     if len(pick) < 2:
         return float("nan"), float("nan")
     x = np.array([r["vw"] for r in pick])
@@ -266,14 +290,15 @@ def plot_fig6(summary: dict, axes) -> None:
         rows = fig6_rows(summary, part)
         if not rows:
             continue
-        vw = np.array([r["vw"] for r in rows])
         for key, marker in (("total", "s"), ("total_eff", "^"), ("flow", "v"), ("grains", "x")):
-            y = np.array([r[key] for r in rows])
+            have = [r for r in rows if key in r]
+            vw = np.array([r["vw"] for r in have])
+            y = np.array([r[key] for r in have])
             label = {"total": "E_kin / v_w²", "total_eff": "E_kin / v_eff²",
                      "flow": "mean flow", "grains": "grain fluctuations"}[key]
             ax.errorbar(vw, y[:, 0], y[:, 1], marker=marker, capsize=2, label=f"{part}: {label}")
-            if key != "total_eff":
-                share.errorbar(vw, y[:, 0] / np.array([r["total"][0] for r in rows]),
+            if key in ("flow", "grains"):
+                share.errorbar(vw, y[:, 0] / np.array([r["total"][0] for r in have]),
                                marker=marker, label=f"{part}: {label}")
     for a in axes:
         a.set_xscale("log")
@@ -331,11 +356,11 @@ def verdicts(summary: dict) -> list:
             rows.append((f"Fig. 6 at {part}", "not run yet"))
             continue
         rows.append((f"Fig. 6 at {part}, v_w = 3 to 10: flat?", fig6_verdict(r)))
-        kept = min(x["kept"] for x in r)
         drift = "; ".join(f"v_w = {x['vw']:g}: {A.fmt(*x['drift'])} (of {A.fmt(*x['total'])})"
                           for x in r)
-        rows.append((f"{part}: E_kin / v_w² over ≥ {kept:.0f} t.u. kept ({r[0]['seeds']} seeds)",
-                     ", ".join(f"{x['vw']:g}: {A.fmt(*x['total'])}" for x in r)))
+        rows.append((f"{part}: E_kin / v_w² (kept t.u., seeds, run)",
+                     ", ".join(f"{x['vw']:g}: {A.fmt(*x['total'])} ({x['kept']:.0f}, "
+                               f"{x['seeds']}, {x['source']})" for x in r)))
         rows.append((f"{part}: drift, last half less first half of the kept window", drift))
         for key, what in (("total", "E_kin / v_w²"), ("total_eff", "E_kin / v_eff² (slip out)"),
                           ("flow", "mean flow / v_w²"), ("grains", "grain fluctuations / v_w²")):
@@ -346,7 +371,10 @@ def verdicts(summary: dict) -> list:
         rows.append((f"{part}: wall slip (1 - v_end / v_w, mean of both walls)",
                      ", ".join(f"{x['vw']:g}: {A.fmt(*x['slip'])}" for x in r)))
         rows.append((f"{part}: mean flow's share of E_kin",
-                     ", ".join(f"{x['vw']:g}: {x['flow'][0] / x['total'][0]:.2f}" for x in r)))
+                     ", ".join(f"{x['vw']:g}: {x['flow'][0] / x['total'][0]:.3f}" for x in r
+                               if "flow" in x)))
+        rows.append((f"{part}: v_eff / v_w (half the mean profile's end-bin difference)",
+                     ", ".join(f"{x['vw']:g}: {x['v_eff'][0]:.3f}" for x in r)))
     sizes = size_rows(summary)
     if sizes:
         rows.append(("Does the n_sb maximum sit at a fixed v_w or a fixed I? (lx = 20)",

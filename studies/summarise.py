@@ -149,9 +149,13 @@ def grain_mass(res, path: str | None = None) -> np.ndarray:
     raise ValueError("the E_kin split needs the grains' masses: no packings found")
 
 
+SPLIT_BLOCKS = 10   # time blocks of the kept window for the split's within-seed errors
+
+
 def ekin_split(res, discard, mass) -> dict:
-    """E_kin / v_w^2 split into where it lives, per v_w `[P]` (mean and error over seeds),
-    from the profile series (velocity_profile, profile_count) after `discard`:
+    """E_kin / v_w^2 split into where it lives, per v_w `[P]` (mean over seeds; error the
+    larger of the seeds' and the SPLIT_BLOCKS time blocks' within seeds), from the
+    profile series (velocity_profile, profile_count) after `discard`:
 
     - `flow`: the mean flow's, 1/2 m sum_b N_b v_b^2 of each seed's mean profile over the
       kept window (v_b the mean v_x of the grains in bin b, N_b their mean number);
@@ -186,20 +190,30 @@ def ekin_split(res, discard, mass) -> dict:
                     v_eff=v_eff / vw,
                     linear=0.5 * mass * (n_mean * line**2).sum(axis=1))
 
-    def mean_sem(rows_of):
-        per_p = [parts(p, rows_of(p)) for p in range(len(res.param_values))]
+    def mean_sem(rows, blocks=0):
+        """Means over seeds; the error the larger of the seeds' and, with `blocks`, that
+        of each seed's values in that many contiguous blocks of `rows` (as
+        observables.ensemble_mean_sem does for a record)."""
+        P = len(res.param_values)
+        per_p = [parts(p, rows) for p in range(P)]
+        chunks = np.array_split(rows, blocks) if blocks and rows.size >= 2 * blocks else []
+        per_block = [[parts(p, c) for c in chunks] for p in range(P)]
         out = {}
         for key in per_p[0]:
             x = np.array([d[key] for d in per_p])                                  # [P, S]
-            sem = x.std(axis=1, ddof=1) / np.sqrt(x.shape[1]) if x.shape[1] > 1 else \
-                np.full(len(x), np.nan)
+            S = x.shape[1]
+            sem = x.std(axis=1, ddof=1) / np.sqrt(S) if S > 1 else np.full(P, np.nan)
+            if chunks:
+                b = np.array([[d[key] for d in row] for row in per_block])         # [P, B, S]
+                sem_s = b.std(axis=1, ddof=1) / np.sqrt(len(chunks))               # [P, S]
+                sem = np.fmax(sem, np.sqrt((sem_s**2).sum(axis=1)) / S)
             out[key] = dict(mean=_list(x.mean(axis=1)), sem=_list(sem))
         return out
 
     half = keep.size // 2
-    out = mean_sem(lambda p: keep)
+    out = mean_sem(keep, SPLIT_BLOCKS)
     if half >= 2:
-        first, last = mean_sem(lambda p: keep[:half]), mean_sem(lambda p: keep[half:])
+        first, last = mean_sem(keep[:half]), mean_sem(keep[half:])
         out["half"] = {key: dict(first=first[key]["mean"], last=last[key]["mean"],
                                  first_sem=first[key]["sem"], last_sem=last[key]["sem"])
                        for key in ("total", "flow", "grains")}

@@ -113,7 +113,9 @@ def test_a_split_part_joins_into_the_whole_sweeps_summary(tiny_study, monkeypatc
     kw = dict(_tiny_parts()["dem_t"][1], packings=layout.path_of("dem_t/packings"))
     whole = summarise.dem_summary(jshear.sweep("dem", progress=False, **kw), 1.0)
     assert joined["complete"] and joined["units_done"] == joined["units"] == 2
-    for key in summarise.ROW_KEYS + ("transients", "t_kept", "t_recorded", "seeds"):
+    rows = [k for k in summarise.ROW_KEYS if k in whole]   # a part's own (no ekin_split here)
+    assert rows == [k for k in summarise.ROW_KEYS if k in joined]
+    for key in rows + ["transients", "t_kept", "t_recorded", "seeds"]:
         assert joined[key] == whole[key], key
     units = summarise.load(layout.UNITS)
     assert sorted(units) == ["dem_t/vw0.3", "dem_t/vw1"]
@@ -192,7 +194,9 @@ def test_join_restores_the_entry_it_was_cut_from_and_the_notebook_runs_on_a_part
     monkeypatch.setattr(layout, "SPLIT", ("dem20",))
     units = _units_of(whole, "dem20")
     joined = summarise.join("dem20", units)
-    for key in summarise.ROW_KEYS + ("transients", "t_recorded", "params", "seeds"):
+    rows = [k for k in summarise.ROW_KEYS if k in whole]
+    assert rows == [k for k in summarise.ROW_KEYS if k in joined]
+    for key in rows + ["transients", "t_recorded", "params", "seeds"]:
         assert joined[key] == whole[key], key
     assert joined["complete"] and joined["t_kept"] == whole["t_kept"]
     some = {k: units[k] for k in list(units)[2:5]}
