@@ -129,7 +129,8 @@ def scaling(rows: list, key: str) -> tuple:
     heights whose extremum lies inside the v_w range in most draws; (nan, nan) with
     fewer than two. a = 0: a fixed value; for v_w, a = 1 is a fixed I (I ~
     v_w / H at fixed pressure)."""
-    use = [r for r in rows if r[key]["hi"] > r[key]["lo"] and r[key]["edge"] < 0.5]
+    use = [r for r in rows if r[key]["hi"] > r[key]["lo"] and r[key]["edge"] < 0.5
+           and r["complete"]]
     if len(use) < 2:
         return float("nan"), float("nan")
     H = np.array([r["H"] for r in use])
@@ -156,8 +157,9 @@ def plot_sizes(summary: dict, axes) -> None:
 
 
 def plot_positions(summary: dict, ax) -> None:
-    """The n_sb maximum's and the stress minimum's positions in v_w against H."""
-    rows = size_rows(summary)
+    """The n_sb maximum's and the stress minimum's positions in v_w against H (the
+    heights with all their v_w)."""
+    rows = [r for r in size_rows(summary) if r["complete"]]
     for key, label in (("n_sb_max_vw", "$n_{sb}$ maximum"), ("stress_min_vw", "stress minimum")):
         H = [r["H"] for r in rows]
         at = np.array([r[key]["at"] for r in rows])
@@ -392,10 +394,11 @@ def verdicts(summary: dict) -> list:
         rows.append(("n_sb maximum's height, per H",
                      "; ".join(f"H = {r['H']:.0f}: {A.fmt(r['n_sb_max_vw']['value'], r['n_sb_max_vw']['value_sem'])}"
                                for r in sizes)))
-        H = np.array([r["H"] for r in sizes])
-        top = np.array([r["n_sb_max_vw"]["value"] for r in sizes])
-        top_e = np.array([r["n_sb_max_vw"]["value_sem"] for r in sizes])
-        if len(sizes) >= 2:
+        whole = [r for r in sizes if r["complete"]]   # a height with some v_w: no maximum yet
+        H = np.array([r["H"] for r in whole])
+        top = np.array([r["n_sb_max_vw"]["value"] for r in whole])
+        top_e = np.array([r["n_sb_max_vw"]["value_sem"] for r in whole])
+        if len(whole) >= 2:
             rows.append(("n_sb maximum's height ~ H^b", A.fmt(*exponent(H, top, top_e))))
     meso = meso_rows(summary)
     if meso:

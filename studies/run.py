@@ -139,7 +139,7 @@ def remaining_s(name: str, path: str, n_blocks: int) -> float | None:
     median wall time of its chunks in costs.jsonl; for a unit not run yet, that of the
     cheapest unit of its part that has run (a guess from below: faster v_w cost more);
     None before any has."""
-    import h5py
+    import jshear
     walls = {}
     for r in layout.read_costs():
         if layout.part_of(r["part"]) == layout.part_of(name) and not r["part"].endswith("/packings"):
@@ -149,8 +149,9 @@ def remaining_s(name: str, path: str, n_blocks: int) -> float | None:
     chunk = np.median(walls[name]) if name in walls else min(map(np.median, walls.values()))
     done = 0
     if os.path.exists(path) and readable(path):
-        with h5py.File(path, "r") as f:
-            done = int(f.attrs.get("chunks_done", 0))
+        # A running sweep's file is a header over its commits (format 3): its chunk count
+        # is the loaded Result's, not an attribute of the header.
+        done = int(jshear.load(path).chunks_done)
     return float(chunk) * (n_blocks - done)
 
 

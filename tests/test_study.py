@@ -361,3 +361,19 @@ def test_a_part_that_blows_up_is_reported_and_the_others_run(tiny_study, monkeyp
     monkeypatch.setattr(jshear, "use_cpu_devices", lambda n: None)
     assert run.main(["dem_t", "meso_t"]) == 1
     assert ran == ["dem_t", "meso_t"]
+
+
+def test_a_unit_in_progress_counts_its_chunks_done(tiny_study, monkeypatch):
+    # A running sweep's file is a header over its commits: the chunks it has done come
+    # from the loaded Result (a header attribute would say none, and a unit nearly done
+    # would be stopped as if it had not begun).
+    monkeypatch.setattr(layout, "SPLIT", ("dem_t",))
+    monkeypatch.setattr(layout, "parts", lambda: layout.with_units(_tiny_parts()))
+    assert run.run_part("dem_t/packings", time.time() + 600)
+    name = "dem_t/vw0.3"
+    assert not run.run_part(name, time.time() + 1e-3)   # one chunk of 3, then stopped
+    path = layout.path_of(name)
+    walls = [json.loads(line)["wall_s"] for line in open(layout.COSTS)
+             if json.loads(line)["part"] == name]
+    assert jshear.load(path).chunks_done == 1
+    assert run.remaining_s(name, path, 3) == pytest.approx(np.median(walls) * 2)
