@@ -14,10 +14,12 @@ import pytest
 import jshear
 from jshear import stopping
 
-# One member whose chunks each take many seconds of one compiled call (the warm-up ~80 s
-# on the 2-core VM, estimated from 10 000-step chunks of ~2 s): the process is ended long
-# before, so this costs nothing.
-LONG_CHUNKS = dict(delta=[0.3], seeds=1, L=2048, steps=600_000, burn_in=400_000, n_blocks=2)
+# One member whose chunks each take many seconds of one compiled call: 1M steps at L = 2048
+# (~10 s alone on the 2-core AMD EPYC VM, measured at 1.0 s per 100 000 steps; 100 000-step
+# chunks ended before the second signal came when the machine was quiet). The process is
+# ended inside its second chunk, so this costs about one chunk.
+LONG_CHUNKS = dict(delta=[0.3], seeds=1, L=2048, steps=6_000_000, burn_in=4_000_000,
+                   n_blocks=2)
 
 
 def _wait_for(predicate, proc, timeout=120.0):
