@@ -12,11 +12,14 @@ import math
 import numpy as np
 
 import analysis as A
+import layout
 
-# lx = 20 at four heights: the size series (h20, h80, h160) and the paper study's dem20.
-HEIGHTS = ("h20", "dem20", "h80", "h160")
-# The model at L = 20-640, doubling (meso40 is the paper study's).
-MESO_L = (20, 40, 80, 160, 320, 640)
+# lx = 20 at four heights: the size series (layout.SIZES) and the paper study's dem20
+# (H ~ 40), in order of height.
+HEIGHTS = tuple(sorted(list(layout.SIZES) + ["dem20"],
+                       key=lambda n: 800 if n == "dem20" else layout.SIZES[n]["n_grains"]))
+# The model at L = 20-640, doubling: the open questions' (layout.MESO_L) and meso40.
+MESO_L = tuple(sorted((40,) + layout.MESO_L))
 # Fig. 6's long runs and the short runs of the paper study at the same sizes.
 LONG = {"long20": "dem20", "long40": "dem40"}
 
@@ -438,8 +441,8 @@ def plan_table(summary: dict) -> list:
 
 def cost_rows(summary: dict) -> list:
     """(part, core-hours measured, what it is) for the open questions' parts."""
-    names = list(LONG) + [h for h in HEIGHTS if h != "dem20"] + [
-        f"meso{L}_gap{g}" for L in MESO_L if L not in (40, 78) for g in (2, 0)]
+    names = list(LONG) + list(layout.SIZES) + [
+        f"meso{L}_gap{g}" for L in layout.MESO_L for g in (2, 0)]
     out = []
     for name in names:
         e = summary.get(name)

@@ -139,7 +139,8 @@ def remaining_s(name: str, path: str, n_blocks: int) -> float | None:
     median wall time of its chunks in costs.jsonl; for a unit not run yet, that of the
     cheapest unit of its part that has run (a guess from below: faster v_w cost more);
     None before any has."""
-    import jshear
+    import h5py
+    from jshear.io.read import progress_of
     walls = {}
     for r in layout.read_costs():
         if layout.part_of(r["part"]) == layout.part_of(name) and not r["part"].endswith("/packings"):
@@ -150,8 +151,9 @@ def remaining_s(name: str, path: str, n_blocks: int) -> float | None:
     done = 0
     if os.path.exists(path) and readable(path):
         # A running sweep's file is a header over its commits (format 3): its chunk count
-        # is the loaded Result's, not an attribute of the header.
-        done = int(jshear.load(path).chunks_done)
+        # is its last committed state's, not an attribute of the header.
+        with h5py.File(path, "r") as f:
+            done = int(progress_of(f)[0]["chunks_done"])
     return float(chunk) * (n_blocks - done)
 
 
