@@ -349,7 +349,10 @@ def size_verdict(sizes: list, obs: str = "n_sb_max") -> str:
     said = "; ".join(f"in {'v_w' if axis == 'vw' else 'I'}: H^{A.fmt(a, err)}" for axis, a, err, _ in out)
     if len(held) == 2:
         return f"can't tell: both within 2 errors ({said})"
-    return (f"at {held[0]}" if held else "at neither a fixed v_w nor a fixed I") + f" ({said})"
+    if held:
+        return f"at {held[0]} ({said})"
+    nearer = min(out, key=lambda o: abs(o[1]) / o[2])[0]
+    return f"at neither a fixed v_w nor a fixed I; nearer {names[nearer]} ({said})"
 
 
 def verdicts(summary: dict) -> list:

@@ -134,11 +134,15 @@ def fits(name: str, path: str, n_blocks: int, deadline: float) -> bool:
     return False
 
 
+OWN_CHUNKS = 3   # a unit's own chunks that outweigh its first, compiling one
+
+
 def remaining_s(name: str, path: str, n_blocks: int) -> float | None:
     """Wall seconds a unit needs to its end: its chunks left (one block each) times the
-    median wall time of its chunks in costs.jsonl; for a unit not run yet, that of the
-    cheapest unit of its part that has run (a guess from below: faster v_w cost more);
-    None before any has."""
+    median wall time of its chunks in costs.jsonl once it has run `OWN_CHUNKS`; before
+    that, that of the cheapest unit of its part that has run, itself included (a guess
+    from below: faster v_w cost more, and a sitting's first chunk carries its
+    compilation, 27 s against 18 s at H ~ 160); None before any has."""
     import h5py
     from jshear.io.read import progress_of
     walls = {}
@@ -147,7 +151,8 @@ def remaining_s(name: str, path: str, n_blocks: int) -> float | None:
             walls.setdefault(r["part"], []).append(r["wall_s"])
     if not walls:
         return None
-    chunk = np.median(walls[name]) if name in walls else min(map(np.median, walls.values()))
+    own = walls.get(name, [])
+    chunk = np.median(own) if len(own) >= OWN_CHUNKS else min(map(np.median, walls.values()))
     done = 0
     if os.path.exists(path) and readable(path):
         # A running sweep's file is a header over its commits (format 3): its chunk count

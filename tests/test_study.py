@@ -377,3 +377,36 @@ def test_a_unit_in_progress_counts_its_chunks_done(tiny_study, monkeypatch):
              if json.loads(line)["part"] == name]
     assert jshear.load(path).chunks_done == 1
     assert run.remaining_s(name, path, 3) == pytest.approx(np.median(walls) * 2)
+
+
+def test_a_units_first_chunk_does_not_stand_for_its_rate(tiny_study, monkeypatch):
+    # A sitting's first chunk carries its compilation: until a unit has run a few chunks
+    # of its own, its need comes from the cheapest unit of its part (itself included).
+    monkeypatch.setattr(layout, "SPLIT", ("dem_t",))
+
+    def cost(part, wall_s):
+        with open(layout.COSTS, "a") as f:
+            f.write(json.dumps({"part": part, "wall_s": wall_s}) + "\n")
+    for _ in range(4):
+        cost("dem_t/vw0.1", 10.0)
+    cost("dem_t/packings", 1.0)
+    cost("dem_t/vw0.3", 30.0)
+    absent = os.path.join(layout.DATA, "none.h5")
+    assert run.remaining_s("dem_t/vw0.3", absent, 5) == pytest.approx(50.0)
+    cost("dem_t/vw0.3", 12.0)
+    cost("dem_t/vw0.3", 13.0)
+    assert run.remaining_s("dem_t/vw0.3", absent, 5) == pytest.approx(65.0)
+
+
+@pytest.mark.parametrize("slope, said", [(0.0, "at a fixed v_w ("), (1.0, "at a fixed I ("),
+                                         (0.3, "at neither a fixed v_w nor a fixed I; nearer a fixed v_w"),
+                                         (0.7, "at neither a fixed v_w nor a fixed I; nearer a fixed I")])
+def test_the_size_verdict_names_the_nearer_scaling(slope, said):
+    # I ~ v_w / H at fixed pressure: a maximum at v_w ~ H^slope sits at I ~ H^(slope - 1).
+    import open_analysis
+
+    def at(x):
+        return dict(at=x, lo=0.98 * x, hi=1.02 * x, edge=0.0)
+    rows = [dict(H=H, complete=True, n_sb_max_vw=at(H**slope), n_sb_max_I=at(0.1 * H**(slope - 1)))
+            for H in (20.0, 40.0, 80.0, 160.0)]
+    assert open_analysis.size_verdict(rows).startswith(said)
