@@ -14,10 +14,9 @@ import numpy as np
 import analysis as A
 import layout
 
-# lx = 20 at four heights: the size series (layout.SIZES) and the paper study's dem20
-# (H ~ 40), in order of height.
-HEIGHTS = tuple(sorted(list(layout.SIZES) + ["dem20"],
-                       key=lambda n: 800 if n == "dem20" else layout.SIZES[n]["n_grains"]))
+# lx = 20 at four heights: the paper study's dem20 (H ~ 40) and the size series
+# (layout.SIZES); `size_rows` puts them in order of height.
+HEIGHTS = ("dem20",) + tuple(layout.SIZES)
 # The model at L = 20-640, doubling: the open questions' (layout.MESO_L) and meso40.
 MESO_L = tuple(sorted((40,) + layout.MESO_L))
 # Fig. 6's long runs and the short runs of the paper study at the same sizes.
@@ -106,7 +105,7 @@ def _log_ticks(ax, values) -> None:
 
 def size_rows(summary: dict) -> list:
     """Per height (lx = 20): H, and the n_sb maximum and stress minimum located in v_w
-    and in the inertial number I, each with its error (`peak`)."""
+    and in the inertial number I, each with its error (`peak`), in order of H."""
     rows = []
     for name in HEIGHTS:
         if not done(summary, name):
@@ -123,7 +122,7 @@ def size_rows(summary: dict) -> list:
             row[f"{obs}_{kind}_vw"] = peak(vw, m, s, kind)
             row[f"{obs}_{kind}_I"] = peak(inertial, m, s, kind)
         rows.append(row)
-    return rows
+    return sorted(rows, key=lambda r: r["H"])
 
 
 def scaling(rows: list, key: str) -> tuple:

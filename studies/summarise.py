@@ -169,6 +169,7 @@ def ekin_split(res, discard, mass) -> dict:
     `half` repeats flow, grains and total over the kept window's first and last halves
     (their difference: does the split still drift?), where it keeps 4 records or more.
     """
+    from jshear.observables import ensemble_mean_sem
     t = res.data["time"][:res.n_recorded]
     keep = np.flatnonzero(t > discard)
     n_bins = res.data["velocity_profile"].shape[-1]
@@ -191,9 +192,9 @@ def ekin_split(res, discard, mass) -> dict:
                     linear=0.5 * mass * (n_mean * line**2).sum(axis=1))
 
     def mean_sem(rows, blocks=0):
-        """Means over seeds; the error the larger of the seeds' and, with `blocks`, that
-        of each seed's values in that many contiguous blocks of `rows` (as
-        observables.ensemble_mean_sem does for a record)."""
+        """Means over seeds; the error the larger of the seeds' and, with `blocks`, the
+        time-block error of observables.ensemble_mean_sem over each seed's values in that
+        many contiguous blocks of `rows` (equal weights)."""
         P = len(res.param_values)
         per_p = [parts(p, rows) for p in range(P)]
         chunks = np.array_split(rows, blocks) if blocks and rows.size >= 2 * blocks else []
@@ -205,8 +206,8 @@ def ekin_split(res, discard, mass) -> dict:
             sem = x.std(axis=1, ddof=1) / np.sqrt(S) if S > 1 else np.full(P, np.nan)
             if chunks:
                 b = np.array([[d[key] for d in row] for row in per_block])         # [P, B, S]
-                sem_s = b.std(axis=1, ddof=1) / np.sqrt(len(chunks))               # [P, S]
-                sem = np.fmax(sem, np.sqrt((sem_s**2).sum(axis=1)) / S)
+                by_time = ensemble_mean_sem(b.swapaxes(1, 2), np.ones(len(chunks)))
+                sem = np.fmax(sem, by_time["sem_time"])
             out[key] = dict(mean=_list(x.mean(axis=1)), sem=_list(sem))
         return out
 

@@ -365,8 +365,8 @@ def test_a_part_that_blows_up_is_reported_and_the_others_run(tiny_study, monkeyp
 
 def test_a_unit_in_progress_counts_its_chunks_done(tiny_study, monkeypatch):
     # A running sweep's file is a header over its commits: the chunks it has done come
-    # from the loaded Result (a header attribute would say none, and a unit nearly done
-    # would be stopped as if it had not begun).
+    # from its last committed state (a header attribute would say none, and a unit nearly
+    # done would be stopped as if it had not begun).
     monkeypatch.setattr(layout, "SPLIT", ("dem_t",))
     monkeypatch.setattr(layout, "parts", lambda: layout.with_units(_tiny_parts()))
     assert run.run_part("dem_t/packings", time.time() + 600)
