@@ -41,6 +41,10 @@ from jshear.result import Result
 # refuse a sweep whose chunk would need more than this share of the available memory.
 CHUNK_MEMORY_SHARE = 0.25
 
+# A test's hook: called with the chunk's kind ("warmup" or "run") as each chunk starts,
+# in flight (tests/test_signals.py holds a chunk with it, in place of a long one).
+_chunk_started = None
+
 
 def _masked_scan(step_fn, state, param, n_active, length):
     """Scan `step_fn` `length` times; steps at index >= n_active leave the state as is."""
@@ -183,6 +187,8 @@ class _Chunks:
     def run(self, name: str, carry, n_active: int):
         """One chunk; on neighbour overflow the capacity grows and the chunk reruns."""
         program = self.program
+        if _chunk_started is not None:
+            _chunk_started(name)
 
         def attempt(carry):
             carry = jax.device_put(carry, self.home)  # a no-op but for the first chunk

@@ -140,133 +140,9 @@ def dem_small(dem_small_file):
 
 
 # The tests of the default suite that take seconds each (a subprocess, a sweep with
-# preparation, a notebook, the pure-JAX rebuild at every step): `-m fast` leaves them out.
-# Measured with --durations; a new test that takes over ~3 s belongs here.
-HEAVY = {
-    "test_bench_scripts": ("test_gpu_check_runs_small",),
-    "test_architecture": (
-        "test_dem_any_record_count",
-        "test_format_1_dem_file_loads_resumes_and_its_packings_serve",
-        "test_meso_any_record_count",
-    ),
-    "test_compiled_steps": (
-        "test_derivatives_are_the_references",
-        "test_matches_the_reference",
-    ),
-    "test_crash_safety": (
-        "test_random_kills",
-        "test_sigkill_at_every_point_of_a_chunk_commit",
-        "test_sigkill_at_every_point_of_a_dem_commit",
-        "test_sigkill_at_every_point_of_the_first_commits",
-        "test_sigterm_of_the_command_line_exits_143_and_resumes",
-    ),
-    "test_dem": (
-        "test_a_compiled_run_reads_back_on_a_machine_without_the_kernel",
-        "test_blow_up_is_a_clear_error",
-        "test_energy_conserved_without_damping_and_friction",
-        "test_frictionless_carries_no_history_or_rotation",
-        "test_frictionless_scene_state_and_packings",
-        "test_head_on_restitution_and_duration",
-        "test_history_same_whether_rebuilt_every_step_or_rarely",
-        "test_member_groups_equal_one_vmapped_batch",
-        "test_neighbour_overflow_grows_and_matches",
-        "test_packing_sheared_in_float32_and_at_another_dt",
-        "test_pair_history_antisymmetric",
-        "test_pair_list_overflow_grows_the_rows",
-        "test_stiff_contacts_keep_restitution_at_automatic_dt",
-        "test_vmap_equals_loop_and_seed_reproducible",
-        "test_wall_spacing_sets_the_wall_grains",
-    ),
-    "test_dem_observables": (
-        "test_figures_from_a_dem_sweep",
-        "test_inertial_number_with_other_pressure_and_density",
-        "test_shear_band_count_matches_numpy_on_random_profiles",
-    ),
-    "test_dem_resume": (
-        "test_walls_same_whether_rebuilt_every_step_or_as_needed",
-    ),
-    "test_devices": (
-        "test_command_line_devices",
-        "test_two_cpu_devices_give_the_one_device_files",
-    ),
-    "test_environment": (
-        "test_enable_compilation_cache_is_the_users_opt_in",
-        "test_import_and_sweeps_leave_jax_as_the_user_set_it",
-        "test_the_command_line_turns_the_cache_on_unless_told_off",
-    ),
-    "test_kernel": (
-        "test_choice_stored_in_the_result",
-        "test_fallback_to_jax_with_one_warning",
-        "test_kernel_matches_jax",
-        "test_kernel_under_vmap_scan_and_map",
-        "test_scene_trajectory_matches_jax",
-    ),
-    "test_kernel_build": (
-        "test_kernel_of_a_newer_jaxlib_falls_back",
-        "test_not_a_kernel_falls_back",
-    ),
-    "test_lammps": (
-        "test_grains_touching_at_the_start_match_lammps",
-        "test_oblique_frictional_collision_matches_lammps",
-    ),
-    "test_lammps_bridge": (
-        "test_scene_variants_agree_with_lammps",
-        "test_trajectories_agree_with_lammps",
-    ),
-    "test_lock": (
-        "test_a_held_file_is_refused_at_once_and_nothing_is_touched",
-    ),
-    "test_meso": (
-        "test_matches_numpy_reference",
-        "test_quasistatic_stress_a_little_below_quarter",
-        "test_same_seed_same_result_and_seeds_differ",
-        "test_stress_minimum_below_band_maximum",
-        "test_vmap_equals_loop_over_members",
-    ),
-    "test_notebooks": (
-        "test_notebook_executes",
-    ),
-    "test_parts": (
-        "test_dem_parts_merge_to_the_single_sweep",
-    ),
-    "test_plan": (
-        "test_plan_reaches_its_target",
-    ),
-    "test_random": (
-        "test_uniform_statistics",
-    ),
-    "test_rebuild": (
-        "test_across_the_periodic_boundary_and_on_cell_boundaries",
-        "test_candidate_and_cell_list_overflow_flagged_alike",
-        "test_float32_without_x64",
-        "test_pair_list_overflow_flagged_alike",
-        "test_random_scenes",
-        "test_rows_one_slot_short_flagged_alike",
-        "test_sheared_packings",
-        "test_sweep_chunk_same_records_with_either_rebuild",
-        "test_under_vmap",
-    ),
-    "test_signals": (
-        "test_a_second_signal_stops_a_long_chunk_at_once",
-    ),
-    "test_study": (
-        "test_a_split_part_joins_into_the_whole_sweeps_summary",
-        "test_join_restores_the_entry_it_was_cut_from_and_the_notebook_runs_on_a_part",
-        "test_notebook_runs_on_the_committed_summary",
-    ),
-    "test_sweep_io": (
-        "test_cli_sweep_and_plot",
-    ),
-    "test_workers": (
-        "test_a_killed_driver_resumes_every_part",
-        "test_a_killed_worker_is_retried_and_nothing_is_lost",
-        "test_dask_local_cluster",
-        "test_sigterm_to_the_driver_stops_its_workers",
-        "test_two_workers_equal_one_process",
-    ),
-}
-# Whole modules of them (subprocesses and real processes throughout).
-HEAVY_MODULES = {"test_workers", "test_notebooks"}
+# preparation, a notebook, the pure-JAX rebuild at every step) carry `@pytest.mark.heavy`
+# (a whole module: `pytestmark = pytest.mark.heavy`); `-m fast` leaves them out. Measured
+# with --durations: a new test that takes over ~3 s is marked heavy.
 
 
 # The modules that take longest, longest first (measured with --durations): under xdist
@@ -284,12 +160,8 @@ def _module_order(item) -> int:
 
 def pytest_collection_modifyitems(config, items):
     """Order the modules longest first (a stable sort: each module's tests keep their
-    order) and mark each test `heavy` (HEAVY) or `fast` (the rest that isn't `slow`)."""
+    order) and mark `fast` each test marked neither `heavy` nor `slow`."""
     items.sort(key=_module_order)
     for item in items:
-        module = item.module.__name__.rsplit(".", 1)[-1]
-        name = getattr(item, "originalname", item.name)
-        if name in HEAVY.get(module, ()) or module in HEAVY_MODULES:
-            item.add_marker(pytest.mark.heavy)
-        elif not item.get_closest_marker("slow"):
+        if not (item.get_closest_marker("heavy") or item.get_closest_marker("slow")):
             item.add_marker(pytest.mark.fast)

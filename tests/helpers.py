@@ -3,6 +3,9 @@ path)."""
 
 from __future__ import annotations
 
+import ast
+import pathlib
+
 import numpy as np
 
 # A small meso sweep of 2 x 5 members in four blocks: the parts, workers and merge tests'.
@@ -32,3 +35,57 @@ def assert_same_result(a, b) -> None:
     np.testing.assert_array_equal(a.seeds, b.seeds)
     np.testing.assert_array_equal(a.param_values, b.param_values)
     assert a.params == b.params
+
+
+def import_graph(root: pathlib.Path, under: pathlib.Path | None = None) -> dict:
+    """{module: set of the modules it imports}, for the `.py` files under `under`
+    (default: `root`), named as imported from `root` (a folder on sys.path), read from
+    the source: imports at any depth, function-local ones included. Imports of modules
+    outside those files are left out."""
+    files = {}
+    for path in (under or root).rglob("*.py"):
+        parts = list(path.relative_to(root).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        files[".".join(parts)] = path
+    graph = {}
+    for name, path in files.items():
+        edges = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                targets = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            else:
+                continue
+            edges |= {t for t in targets if t in files and t != name}
+        # `from pkg.x import y` names module pkg.x, not the package above it.
+        graph[name] = {e for e in edges if not any(o.startswith(e + ".") for o in edges)
+                       or not name.startswith(e)}
+    return graph
+
+
+def find_cycle(graph: dict):
+    """A cycle of the graph as a list of modules (its first one again at the end), or
+    None."""
+    state, stack = {}, []
+
+    def visit(node):
+        state[node] = "open"
+        stack.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == "open":
+                return stack[stack.index(nxt):] + [nxt]
+            if nxt not in state:
+                found = visit(nxt)
+                if found:
+                    return found
+        state[node] = "done"
+        stack.pop()
+        return None
+    for node in sorted(graph):
+        if node not in state:
+            found = visit(node)
+            if found:
+                return found
+    return None

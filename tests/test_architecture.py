@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from conftest import DEM_SMALL
 
-from helpers import assert_same_result
+from helpers import assert_same_result, find_cycle, import_graph
 
 import jshear
 import toy_model
@@ -25,75 +25,8 @@ DATA = pathlib.Path(__file__).parent / "data"
 
 # --- import cycles -------------------------------------------------------------------
 
-def _module_name(path: pathlib.Path) -> str:
-    rel = path.relative_to(PACKAGE.parent).with_suffix("")
-    parts = list(rel.parts)
-    if parts[-1] == "__init__":
-        parts = parts[:-1]
-    return ".".join(parts)
-
-
-def _is_module(name: str) -> bool:
-    rel = pathlib.Path(*name.split("."))
-    return ((PACKAGE.parent / rel).with_suffix(".py").exists()
-            or (PACKAGE.parent / rel / "__init__.py").exists())
-
-
-def import_graph() -> dict:
-    """{module: set of jshear modules it imports}, read from the source (imports at any
-    depth, function-local ones included)."""
-    graph = {}
-    for path in PACKAGE.rglob("*.py"):
-        name = _module_name(path)
-        edges = set()
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.Import):
-                targets = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                targets = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
-            else:
-                continue
-            for t in targets:
-                if t.startswith("jshear") and _is_module(t) and t != name:
-                    edges.add(t)
-        # `from jshear.x import y` names module jshear.x, not the package above it.
-        graph[name] = {e for e in edges if not any(o.startswith(e + ".") for o in edges)
-                       or not name.startswith(e)}
-    return graph
-
-
-def find_cycle(graph: dict):
-    """A cycle of the graph as a list of modules, or None."""
-    state, stack = {}, []
-
-    def visit(node):
-        state[node] = "open"
-        stack.append(node)
-        for nxt in sorted(graph.get(node, ())):
-            if state.get(nxt) == "open":
-                return stack[stack.index(nxt):] + [nxt]
-            if nxt not in state:
-                found = visit(nxt)
-                if found:
-                    return found
-        state[node] = "done"
-        stack.pop()
-        return None
-    for node in sorted(graph):
-        if node not in state:
-            found = visit(node)
-            if found:
-                return found
-    return None
-
-
-def test_find_cycle_finds_a_planted_cycle():
-    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
-    assert find_cycle({"a": {"b"}, "b": set(), "c": {"a", "b"}}) is None
-
-
 def test_no_import_cycles_among_jshear_modules():
-    graph = import_graph()
+    graph = import_graph(PACKAGE.parent, PACKAGE)
     assert "jshear.dem.step" in graph and "jshear.driver" in graph
     assert "jshear.program" in graph["jshear.driver"]  # the reader sees real edges
     assert find_cycle(graph) is None, find_cycle(graph)
@@ -227,6 +160,7 @@ def test_blocks_and_chunks_cover_every_record_once(n_records):
             assert covered == list(range(n_records)), (n_records, n_blocks, chunk_blocks)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("steps,burn_in,n_blocks,chunk_blocks", [
     (111, 10, 5, 1), (111, 10, 5, 2), (57, 0, 7, 3), (30, 13, 4, 4), (23, 1, 22, 5)])
 def test_meso_any_record_count(steps, burn_in, n_blocks, chunk_blocks, tmp_path):
@@ -245,6 +179,7 @@ def test_meso_any_record_count(steps, burn_in, n_blocks, chunk_blocks, tmp_path)
     np.testing.assert_array_equal(jshear.load(path).data["stress"], res.data["stress"])
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("duration,n_blocks,chunk_blocks", [(1.1, 5, 1), (0.7, 3, 2)])
 def test_dem_any_record_count(duration, n_blocks, chunk_blocks, dem_small_file):
     res = jshear.sweep("dem", vw=[1.0], seeds=[0], packings=dem_small_file,
@@ -332,6 +267,7 @@ def test_format_2_file_in_place_is_adopted_and_resumes(tmp_path):
         assert f.attrs["format_version"] == 3 and "commits" not in f.attrs
 
 
+@pytest.mark.heavy
 def test_format_1_dem_file_loads_resumes_and_its_packings_serve(tmp_path):
     """tests/data/dem_v1_partial.h5: a DEM sweep of format 1 stopped after 1 of 2 chunks,
     with its packings and checkpoint (leaves by index)."""

@@ -26,6 +26,7 @@ def _module(name):
         sys.path.remove(str(BENCHMARKS))
 
 
+@pytest.mark.heavy
 def test_gpu_check_runs_small():
     """Both dtypes run, their status is clear, and the pure-JAX path agrees with the
     CPU's (the compiled kernel where built) after a record's steps: to rounding in

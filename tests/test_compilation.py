@@ -1,4 +1,4 @@
-"""Compile once per process, and phase times that exclude compilation (issue: a repeated
+"""Compile once per process, and phase times that exclude compilation (a repeated
 sweep that doesn't compile again)."""
 
 import numpy as np

@@ -116,6 +116,7 @@ def _kill_everywhere(full, tmp_path, monkeypatch, method, nth, done_before, swee
     return names, inits
 
 
+@pytest.mark.heavy
 @FORK_OK
 def test_sigkill_at_every_point_of_a_chunk_commit(full, tmp_path, monkeypatch):
     """The commit of recorded chunk 2 (commit 4): a SIGKILL before each of its steps
@@ -138,6 +139,7 @@ def test_sigkill_at_every_point_of_the_final_write(full, tmp_path, monkeypatch):
     assert not inits
 
 
+@pytest.mark.heavy
 @FORK_OK
 @pytest.mark.parametrize("method, nth, done", [("commit_init", 1, 0), ("commit_warmup", 1, 0)])
 def test_sigkill_at_every_point_of_the_first_commits(full, tmp_path, monkeypatch, method,
@@ -145,6 +147,7 @@ def test_sigkill_at_every_point_of_the_first_commits(full, tmp_path, monkeypatch
     _kill_everywhere(full, tmp_path, monkeypatch, method, nth, done)
 
 
+@pytest.mark.heavy
 @FORK_OK
 @pytest.mark.parametrize("method, nth, done", [
     ("commit_chunk", 2, 1), pytest.param("commit_init", 1, 0, marks=pytest.mark.slow),
@@ -239,6 +242,7 @@ def _started(proc, folder, at_least: int, timeout: float = 120):
 LONG = dict(KW, steps=6000, burn_in=100, n_blocks=12, L=64)
 
 
+@pytest.mark.heavy
 def test_sigterm_of_the_command_line_exits_143_and_resumes(tmp_path):
     path = tmp_path / "term.h5"
     cmd = [sys.executable, "-m", "jshear", "sweep", "meso", "--out", os.fspath(path),
@@ -294,6 +298,7 @@ def _random_kills(tmp_path, n_kills: int, seed: int):
     assert not os.path.exists(f"{path}.lock")
 
 
+@pytest.mark.heavy
 def test_random_kills(tmp_path):
     _random_kills(tmp_path, 4, seed=1)
 

@@ -27,6 +27,7 @@ def _law(restitution=0.5, mu=0.3, kn=1e4, limit_damping=True):
     return contact.ContactLaw(kn, 2 / 7 * kn, gamma_n, 0.5 * gamma_n, mu, limit_damping), t_c
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("limit_damping", [True, False])
 @pytest.mark.parametrize("restitution", [0.5, 0.9])
 def test_head_on_restitution_and_duration(dtype, limit_damping, restitution):
@@ -127,27 +128,60 @@ def _gas(n_side=6, seed=0, mu=0.3, restitution=0.5, dtype="float64", max_neighbo
                            contact_kernel=contact_kernel), law, radius
 
 
-def test_energy_conserved_without_damping_and_friction():
-    (run, carry), law, radius = _gas(mu=0.0, restitution=1.0)
-    _, traj = run(carry, 20000)
-    pos, vel = np.asarray(traj["pos"]), np.asarray(traj["vel"])
-    omega = np.asarray(traj["omega"])
-    mass = np.pi * radius**2
-    box = 6 * 1.02
-    d = pos[:, :, None, :] - pos[:, None, :, :]
-    d -= box * np.round(d / box)
-    r = np.sqrt((d**2).sum(-1)) + np.eye(len(radius))[None] * 10
-    overlap = np.clip(radius[:, None] + radius[None, :] - r, 0, None)
-    energy = (0.5 * (mass * (vel**2).sum(-1)).sum(-1) + 0.25 * law.kn * (overlap**2).sum((1, 2)))
-    assert omega.shape[-1] == 0  # no friction: no rotation is carried
-    drift = np.abs(energy - energy[0]).max() / energy[0]
-    # Velocity Verlet at dt = t_c/50: the energy oscillates during contacts by O(dt^2)
-    # and does not drift; bound 1e-3 over 20000 steps with many collisions.
-    assert drift < 1e-3, drift
-    n_contacts = (overlap > 0).sum((1, 2)) / 2
-    assert n_contacts.max() >= 2  # the gas collides
+def _head_on_pairs(dt_over_t_c: float, n_pairs: int = 64):
+    """`n_pairs` elastic head-on collisions of equal discs (d = 1, closing speed 1, no
+    friction, no damping), far apart in one periodic box and each starting its contact at
+    another phase of the step (the gaps span one step of dt = t_c/50), integrated at dt =
+    dt_over_t_c * t_c for the same time: approach, contact and 1.5 t_c of separation.
+
+    Returns:
+      (deviation, residual, steps in contact): `[n_pairs]` each pair's largest relative
+      energy error over the run (kinetic plus spring energy kn overlap^2 / 2), its error
+      after the collision, and the number of steps its grains overlap.
+    """
+    law, t_c = _law(1.0, mu=0.0)
+    k = np.arange(n_pairs)
+    gap = (1 + k / n_pairs) * t_c / 50
+    z = 1.0 + 2.0 * k
+    pos = np.concatenate([np.stack([np.full(n_pairs, 1.0), z], -1),
+                          np.stack([2.0 + gap, z], -1)])
+    vel = np.repeat([[0.5, 0.0], [-0.5, 0.0]], n_pairs, axis=0)
+    dt = dt_over_t_c * t_c
+    run, carry = dem.free_grains(pos, vel, np.full(2 * n_pairs, 0.5), law=law, dt=dt,
+                                 box=(4.0, 2.0 * n_pairs), dtype="float64")
+    _, traj = run(carry, int(round((t_c / 25 + 2.5 * t_c) / dt)))
+    x, v = np.asarray(traj["pos"]), np.asarray(traj["vel"])
+    assert np.asarray(traj["omega"]).shape[-1] == 0  # no friction: no rotation is carried
+    a, b = slice(0, n_pairs), slice(n_pairs, None)
+    overlap = np.clip(1.0 - np.linalg.norm(x[:, b] - x[:, a], axis=-1), 0, None)  # [T, pairs]
+    mass = np.pi / 4
+    kinetic = 0.5 * mass * ((v[:, a] ** 2).sum(-1) + (v[:, b] ** 2).sum(-1))
+    energy = kinetic + 0.5 * law.kn * overlap**2
+    error = energy / (0.25 * mass) - 1
+    assert np.all(v[-1, a, 0] < 0) and np.all(overlap[-1] == 0)  # each pair bounced apart
+    return np.abs(error).max(0), np.abs(error[-1]), (overlap > 0).sum(0)
 
 
+@pytest.mark.heavy
+def test_energy_error_falls_as_dt_squared_without_damping_and_friction():
+    """Velocity Verlet promises an energy error of O(dt^2), bounded, with no drift: at dt
+    and dt/2 over the same time, the error during a contact falls 4-fold. What is left
+    after a collision falls at least as fast (it comes from the contact's start and end
+    inside a step: measured 8-fold, O(dt^3)). In float64: in float32 the rounding of the
+    positions (~1e-6 of an overlap ~3e-3) flattens the ratio at dt = t_c/100 (measured 3.0).
+
+    Measured (64 pairs): RMS largest error 8.09e-4 at t_c/50, 2.02e-4 at t_c/100, ratio
+    3.996; residual ratio 8.0."""
+    coarse, fine = _head_on_pairs(1 / 50), _head_on_pairs(1 / 100)
+    assert np.all(coarse[2] >= 45) and np.all(fine[2] >= 95)  # contacts resolved, t_c each
+    rms = lambda e: np.sqrt(np.mean(e**2))
+    ratio = rms(coarse[0]) / rms(fine[0])
+    assert 3 < ratio < 5.5, (ratio, rms(coarse[0]), rms(fine[0]))
+    assert 1e-4 < rms(coarse[0]) < 1e-2  # the contact's O(dt^2) oscillation, well above rounding
+    assert rms(coarse[1]) / rms(fine[1]) > 3, (rms(coarse[1]), rms(fine[1]))
+
+
+@pytest.mark.heavy
 @pytest.mark.parametrize("path", PATHS)
 def test_history_same_whether_rebuilt_every_step_or_rarely(path):
     (run_rare, carry_rare), _, _ = _gas(seed=1, skin=0.5, contact_kernel=path)
@@ -178,6 +212,7 @@ def _history_by_pair(partner, xi):
     return out
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("path", PATHS)
 def test_pair_list_overflow_grows_the_rows(path):
     """The law runs once per pair from a list of 0.4 W n pairs. On this square lattice
@@ -204,6 +239,7 @@ def test_free_grains_steps_refused_before_running():
         run(carry, 2.5)
 
 
+@pytest.mark.heavy
 def test_pair_history_antisymmetric():
     (run, carry), _, _ = _gas(seed=2)
     _, traj = run(carry, 1000)
@@ -246,6 +282,7 @@ def test_shear_sweep_records_and_physics(small_sweep):
     assert not np.allclose(res.data["gap"][0, 0], res.data["gap"][0, 1])
 
 
+@pytest.mark.heavy
 def test_vmap_equals_loop_and_seed_reproducible(small_sweep, dem_small_file):
     single = jshear.sweep("dem", vw=[1.0], seeds=[1], **SMALL)
     np.testing.assert_allclose(single.data["stress"][0, 0], small_sweep.data["stress"][1, 1],
@@ -262,6 +299,7 @@ def test_vmap_equals_loop_and_seed_reproducible(small_sweep, dem_small_file):
                                        rtol=1e-9, atol=1e-12, err_msg=name)
 
 
+@pytest.mark.heavy
 def test_member_groups_equal_one_vmapped_batch(dem_small_file):
     # Members one after another (and in groups of 3: one group padded) inside the
     # compiled chunk, or all vmapped together: the same runs.
@@ -349,6 +387,7 @@ def test_packings_with_history_per_slot_load_to_the_same_run(tmp_path, dem_small
         jshear.sweep("dem", packings=old, **kw)
 
 
+@pytest.mark.heavy
 def test_neighbour_overflow_grows_and_matches(dem_small_file):
     kw = dict(SMALL, vw=[1.0], seeds=[0], packings=dem_small_file)
     small_w = jshear.sweep("dem", max_neighbors=4, **kw)
@@ -387,6 +426,7 @@ def test_bad_parameters_refused(kwargs, match):
         jshear.sweep("dem", **params)
 
 
+@pytest.mark.heavy
 def test_blow_up_is_a_clear_error():
     # A soft contact under the load: overlaps of order the grain size are flagged.
     with pytest.raises(jshear.SimulationError, match=r"overlap above the allowed threshold") as err:
@@ -424,6 +464,7 @@ def _phase_mean_restitution(kn, dtype, n_pairs=16, restitution=0.5, seed=0):
     return v[:, 1] - v[:, 0]
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("kn", [1e4, pytest.param(1e5, marks=pytest.mark.slow),
                                 pytest.param(1e6, marks=pytest.mark.slow), 1e7])
 def test_stiff_contacts_keep_restitution_at_automatic_dt(kn, dtype):
@@ -441,6 +482,7 @@ def test_stiff_contacts_keep_restitution_at_automatic_dt(kn, dtype):
             dem.program(vw=[1.0], seeds=1, kn=kn, dtype="float32")
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("path", PATHS)
 def test_frictionless_carries_no_history_or_rotation(path):
     """mu = 0: the tangential force is exactly zero whatever the history, so the system
@@ -465,6 +507,7 @@ def test_frictionless_carries_no_history_or_rotation(path):
     np.testing.assert_array_equal(np.asarray(full["omega"]), 0.0)
 
 
+@pytest.mark.heavy
 def test_packing_sheared_in_float32_and_at_another_dt(small_sweep, dem_small_file):
     """A packing is a state: it may be sheared at another dt, or rounded to float32."""
     base = dict(SMALL, vw=[1.0], seeds=[0], packings=dem_small_file, duration=0.6, n_blocks=2)
@@ -495,6 +538,7 @@ def test_fixed_walls_hold_the_gap(dem_small_file):
         jshear.sweep("dem", walls="moving", **kw)
 
 
+@pytest.mark.heavy
 def test_frictionless_scene_state_and_packings(tmp_path):
     """A mu = 0 shear scene runs without friction state; friction=True carries it, from
     the same packing, to the same result (to rounding: XLA compiles the two programs'
@@ -512,6 +556,7 @@ def test_frictionless_scene_state_and_packings(tmp_path):
 
 # --- Wall roughness: the mean spacing of the wall grains -------------------------------
 
+@pytest.mark.heavy
 def test_wall_spacing_sets_the_wall_grains():
     assert dem.DemParams(lx=20.0).n_wall == 19  # the default 1.05 d
     assert dem.DemParams(lx=20.0, n_grains=800, wall_spacing=1.25).n_wall == 16
@@ -613,6 +658,7 @@ print(json.dumps(dict(kernel=res.params["contact_kernel"], frames=list(frames["p
 """
 
 
+@pytest.mark.heavy
 @pytest.mark.skipif(not kernel.available(), reason="the compiled contact kernel is not built")
 def test_a_compiled_run_reads_back_on_a_machine_without_the_kernel(dem_small_file, tmp_path):
     """Parameters are validated by value only: a file of a contact_kernel="compiled" run

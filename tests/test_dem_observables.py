@@ -74,6 +74,7 @@ def test_shear_band_cap_acts_as_specified():
     assert _bands_numpy(profile, 5, cap=3.0) == 2
 
 
+@pytest.mark.heavy
 @pytest.mark.usefixtures("x64")
 def test_shear_band_count_matches_numpy_on_random_profiles():
     rng = np.random.default_rng(0)
@@ -232,6 +233,7 @@ def _errorbar_data(ax):
     return np.asarray(line.get_xdata()), np.asarray(line.get_ydata())
 
 
+@pytest.mark.heavy
 def test_figures_from_a_dem_sweep(frames_sweep, tmp_path):
     """Each figure draws what the result holds: its panels, labels and every line's data
     against the result's own means, series and distributions; and is saved."""
@@ -356,6 +358,7 @@ def test_derived_quantities(frames_sweep):
     np.testing.assert_allclose(nsb, per_seed.mean(axis=1), rtol=1e-12)
 
 
+@pytest.mark.heavy
 def test_inertial_number_with_other_pressure_and_density():
     """I = 2 v_w / gap * d / sqrt(P / rho): at P = 4, rho = 2 the scale is 1 / sqrt(2),
     which P = rho = 1 can't show."""

@@ -37,6 +37,7 @@ def packings(tmp_path_factory):
     return path
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("path", PATHS)
 def test_walls_same_whether_rebuilt_every_step_or_as_needed(packings, path):
     """One compiled program, two schedules: a rebuild before every step, or only where a

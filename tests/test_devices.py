@@ -50,6 +50,7 @@ def _python(code: str, env_devices: str | None, cwd):
     return done.stdout
 
 
+@pytest.mark.heavy
 def test_two_cpu_devices_give_the_one_device_files(tmp_path, dem_small_file):
     dem = dict(DEM_SMALL, vw=[0.3, 1.0, 3.0], seeds=1, packings=str(dem_small_file),
                frames=True, duration=2.0, n_blocks=4)
@@ -78,6 +79,7 @@ def test_two_cpu_devices_give_the_one_device_files(tmp_path, dem_small_file):
     _assert_same_file(one, tmp_path / "dem21.h5", skip=("checkpoint/partner", "checkpoint/xi"))
 
 
+@pytest.mark.heavy
 def test_command_line_devices(tmp_path):
     code = """
         import sys

@@ -56,6 +56,7 @@ def _user_env(tmp_path, **extra) -> dict:
     return env
 
 
+@pytest.mark.heavy
 def test_import_and_sweeps_leave_jax_as_the_user_set_it(tmp_path, dem_small_file):
     kw = dict(DEM_SMALL, duration=0.4, n_blocks=2)
     out = subprocess.run([sys.executable, "-c", USER_SCRIPT, str(dem_small_file), json.dumps(kw)],
@@ -71,6 +72,7 @@ def test_import_and_sweeps_leave_jax_as_the_user_set_it(tmp_path, dem_small_file
     assert not os.path.exists(tmp_path / "home" / ".cache"), "wrote into the user's home cache"
 
 
+@pytest.mark.heavy
 def test_the_command_line_turns_the_cache_on_unless_told_off(tmp_path):
     args = [sys.executable, "-m", "jshear", "sweep", "meso", "--delta", "0.2", "--seeds", "2",
             "--L", "12", "--steps", "200", "--burn-in", "20", "--n-blocks", "2",
@@ -96,6 +98,7 @@ def test_the_command_line_turns_the_cache_on_unless_told_off(tmp_path):
     assert (off_home / "home" / ".cache" / "jshear" / "jax").is_dir()
 
 
+@pytest.mark.heavy
 def test_enable_compilation_cache_is_the_users_opt_in(tmp_path):
     script = ("import jax, jshear, json; a = jax.config.jax_compilation_cache_dir; "
               "b = jshear.enable_compilation_cache(%r); "

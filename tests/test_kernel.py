@@ -144,6 +144,7 @@ def regimes(cfg, state, vw, lists):
                 sticking=touching & (ft < cap * (1 - 1e-6)))
 
 
+@pytest.mark.heavy
 @needs_kernel
 @pytest.mark.parametrize("friction", [True, False])
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
@@ -181,6 +182,7 @@ def _batch(members):
     return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *members)
 
 
+@pytest.mark.heavy
 @needs_kernel
 @pytest.mark.parametrize("friction", [True, False])
 @pytest.mark.parametrize("vmap_method", ["broadcast_all", "sequential"])
@@ -229,6 +231,7 @@ def test_derivatives_are_those_of_the_jax_step():
 
 # --- Whole runs on the kernel path -------------------------------------------------
 
+@pytest.mark.heavy
 @needs_kernel
 def test_scene_trajectory_matches_jax(dem_small_file):
     """2000 steps of the sheared 60-grain scene (walls, friction, rebuilds): the kernel
@@ -264,6 +267,7 @@ def test_contact_kernel_parameter_checked():
     assert dem.DemParams(contact_kernel="jax").system().contact_kernel == "jax"
 
 
+@pytest.mark.heavy
 @needs_kernel
 def test_choice_stored_in_the_result(dem_small_file):
     kw = dict(DEM_SCENE_SHORT, vw=[1.0], seeds=[0], packings=dem_small_file, duration=0.2,
@@ -293,6 +297,7 @@ def _two_grains(contact_kernel):
                            law=law, dt=1e-3, box=(20.0, 20.0), contact_kernel=contact_kernel)
 
 
+@pytest.mark.heavy
 def test_fallback_to_jax_with_one_warning(unavailable):
     assert not kernel.available()
     assert "OSError" in kernel.unavailable_reason()

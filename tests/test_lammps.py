@@ -69,6 +69,7 @@ def _law_and_dt():
     return contact.ContactLaw(kn, 2 / 7 * kn, gamma_n, 0.5 * gamma_n, 0.3, True), t_c / 50
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("path", PATHS)
 def test_oblique_frictional_collision_matches_lammps(lmp, path):
     law, dt = _law_and_dt()
@@ -93,6 +94,7 @@ def test_oblique_frictional_collision_matches_lammps(lmp, path):
     np.testing.assert_allclose(got_omega, ref_omega, rtol=0, atol=1e-8)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("path", PATHS)
 def test_grains_touching_at_the_start_match_lammps(lmp, path):
     """Two grains that overlap at the start and slide past each other: the forces before

@@ -48,6 +48,7 @@ def _position_error(a, b, lx):
     return np.abs(d).max(axis=tuple(range(1, d.ndim)))
 
 
+@pytest.mark.heavy
 @pytest.mark.lammps
 @needs_lammps
 def test_trajectories_agree_with_lammps(packing_file, tmp_path):
@@ -83,6 +84,7 @@ def test_trajectories_agree_with_lammps(packing_file, tmp_path):
     plots.velocity_profiles(res)
 
 
+@pytest.mark.heavy
 @pytest.mark.lammps
 @needs_lammps
 @pytest.mark.parametrize("variant", [dict(walls="fixed"), dict(mu=0.0)],

@@ -31,6 +31,7 @@ def _scan_apply(model, mu0, delta, fresh):
     return jax.jit(jax.vmap(one, in_axes=(0, 0, 1)))(mu0, delta, fresh)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("boundary", ["open", "periodic"])
 @pytest.mark.parametrize("radius,merge_gap", [(1, 0), (1, 2), (0, 0), (2, 1)])
 @pytest.mark.parametrize("measure", ["mean", "peak"])
@@ -69,6 +70,7 @@ def test_large_delta_no_band(delta, boundary):
     assert np.all(np.asarray(rec.n_failed) == 40)
 
 
+@pytest.mark.heavy
 def test_quasistatic_stress_a_little_below_quarter():
     # Upper bound 1/4: the weakest site is the minimum of three fresh uniform numbers
     # (mean 1/4), and sites left weak earlier in the avalanche can only lower it.
@@ -81,6 +83,7 @@ def test_quasistatic_stress_a_little_below_quarter():
     assert sem < 2e-3
 
 
+@pytest.mark.heavy
 def test_stress_minimum_below_band_maximum():
     deltas = [0.001, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]
     res = jshear.sweep("meso", delta=deltas, seeds=4, L=80, steps=8000, burn_in=1000,
@@ -94,6 +97,7 @@ def test_stress_minimum_below_band_maximum():
     assert n_sb[i_max] > 3
 
 
+@pytest.mark.heavy
 def test_vmap_equals_loop_over_members(dtype):
     kw = dict(delta=[0.05, 0.4], seeds=3, L=32, steps=700, burn_in=100, dtype=dtype.name,
               series=("stress", "n_failed", "n_sb"), n_blocks=6, chunk_blocks=2)
@@ -110,6 +114,7 @@ def test_vmap_equals_loop_over_members(dtype):
     assert res.data["stress"].dtype == dtype
 
 
+@pytest.mark.heavy
 def test_same_seed_same_result_and_seeds_differ():
     kw = dict(delta=[0.2], seeds=[5, 6], L=40, steps=500, burn_in=50, progress=False)
     a, b = jshear.sweep("meso", **kw), jshear.sweep("meso", **kw)

@@ -49,10 +49,10 @@ def test_avalanche_sizes_synthetic():
     # level 0: above for 3 samples, below for 2, above for 4, below for 1, above 2
     series = np.array([1, 1, 1, -1, -1, 1, 1, 1, 1, -1, 1, 1], float)
     # Passes at 3, 5, 9, 10; the leading and trailing excursions are censored.
-    np.testing.assert_array_equal(observables.avalanche_sizes(series, 0.0), [2, 4, 1])
-    np.testing.assert_array_equal(observables.avalanche_sizes(series, 0.0, kind="below"), [2, 1])
+    np.testing.assert_array_equal(observables.avalanche_sizes(series, 0.0, kind="both"), [2, 4, 1])
+    np.testing.assert_array_equal(observables.avalanche_sizes(series, 0.0), [2, 1])
     np.testing.assert_array_equal(observables.avalanche_sizes(series, 0.0, kind="above"), [4])
-    np.testing.assert_array_equal(observables.avalanche_sizes(series, 0.0, dt=0.5), [1, 2, 0.5])
+    np.testing.assert_array_equal(observables.avalanche_sizes(series, 0.0, kind="both", dt=0.5), [1, 2, 0.5])
     assert observables.avalanche_sizes(np.ones(5), 0.0).size == 0
     with pytest.raises(ValueError, match="kind must be one of"):
         observables.avalanche_sizes(series, 0.0, kind="up")

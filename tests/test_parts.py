@@ -27,6 +27,7 @@ def test_meso_parts_merge_to_the_single_sweep(tmp_path):
     assert_same_result(again, whole)
 
 
+@pytest.mark.heavy
 def test_dem_parts_merge_to_the_single_sweep(tmp_path, dem_small_file):
     kw = dict(DEM_SMALL, vw=[0.1, 1.0], seeds=2, packings=dem_small_file, duration=1.0,
               n_blocks=2, frames=True)

@@ -9,6 +9,7 @@ PILOT = dict(delta=[0.05, 0.5], seeds=4, L=40, steps=1200, burn_in=200, n_blocks
              progress=False)
 
 
+@pytest.mark.heavy
 def test_plan_reaches_its_target():
     pilot = jshear.sweep("meso", **PILOT)
     target = 0.4 * float(np.max(pilot.sem("stress")))

@@ -34,6 +34,7 @@ def test_known_answers(counter, key, expected):
     assert tuple(int(x) for x in out) == expected
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_uniform_statistics(dtype):
     key = jax.random.PRNGKey(7)

@@ -106,6 +106,7 @@ def sheared(dem_small_file):
     return cfg, carries
 
 
+@pytest.mark.heavy
 @needs_compiled
 @pytest.mark.usefixtures("x64")
 @pytest.mark.parametrize("which", [0, 1, 2])
@@ -139,6 +140,7 @@ def scene_batch(seeds, dtype="float64", friction=True, width=12):
     return members[0][0], _batch([m[1] for m in members])
 
 
+@pytest.mark.heavy
 @needs_compiled
 @pytest.mark.usefixtures("x64")
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
@@ -162,6 +164,7 @@ def jaxmd_d2(cfg, a, b):
     return d[0] * d[0] + d[1] * d[1]
 
 
+@pytest.mark.heavy
 @needs_compiled
 @pytest.mark.usefixtures("x64")
 def test_across_the_periodic_boundary_and_on_cell_boundaries():
@@ -201,6 +204,7 @@ def test_across_the_periodic_boundary_and_on_cell_boundaries():
         assert (j in idx[i]) == (jaxmd_d2(cfg, edges[4 + 2 * k], edges[5 + 2 * k]) < cut2)
 
 
+@pytest.mark.heavy
 @needs_compiled
 @pytest.mark.usefixtures("x64")
 def test_rows_one_slot_short_flagged_alike():
@@ -240,6 +244,7 @@ def lattice(width):
     return cfg, _batch([state])
 
 
+@pytest.mark.heavy
 @needs_compiled
 @pytest.mark.usefixtures("x64")
 def test_pair_list_overflow_flagged_alike():
@@ -255,6 +260,7 @@ def test_pair_list_overflow_flagged_alike():
     assert not overflowed(ref).any() and rows_filled(ref)[1][0] == 3 * cfg.n_grains
 
 
+@pytest.mark.heavy
 @needs_compiled
 @pytest.mark.usefixtures("x64")
 def test_candidate_and_cell_list_overflow_flagged_alike():
@@ -287,6 +293,7 @@ def test_candidate_and_cell_list_overflow_flagged_alike():
     assert overflowed(ref).all()
 
 
+@pytest.mark.heavy
 def test_float32_without_x64():
     """float32 outside jax's 64-bit mode (jax-md then divides the positions by its cell
     size in float32)."""
@@ -303,6 +310,7 @@ def test_float32_without_x64():
 
 # --- vmap, derivatives, fallback ------------------------------------------------------
 
+@pytest.mark.heavy
 @needs_compiled
 @pytest.mark.usefixtures("x64")
 def test_under_vmap():
@@ -382,6 +390,7 @@ def test_switched_off():
 
 # --- Whole chunks of a sweep -------------------------------------------------------------
 
+@pytest.mark.heavy
 @needs_compiled
 @pytest.mark.usefixtures("x64")
 @pytest.mark.parametrize("vw", [1.0, 10.0])

@@ -4,6 +4,7 @@ analysis, and the notebook on the committed summary."""
 import json
 import math
 import os
+import pathlib
 import sys
 import time
 
@@ -74,6 +75,7 @@ def test_parts_resume_restore_and_summarise(tiny_study):
     assert "n_sb maximum (paper: v_w = 0.3)" in rows
 
 
+@pytest.mark.heavy
 def test_a_split_part_joins_into_the_whole_sweeps_summary(tiny_study, monkeypatch):
     # dem_t run as its packings and one sweep per v_w, joined: the summary of the one
     # sweep of both v_w from those packings, row for row, and costs from its units.
@@ -185,6 +187,7 @@ def _units_of(entry: dict, part: str) -> dict:
     return units
 
 
+@pytest.mark.heavy
 def test_join_restores_the_entry_it_was_cut_from_and_the_notebook_runs_on_a_part(
         tmp_path, monkeypatch):
     # The finished lx = 20 part, cut into units and joined back: the same rows. Joined
@@ -207,33 +210,94 @@ def test_join_restores_the_entry_it_was_cut_from_and_the_notebook_runs_on_a_part
     path = tmp_path / "summary.json"
     path.write_text(json.dumps(summary))
     monkeypatch.setenv("JSHEAR_STUDY_SUMMARY", str(path))
-    text = " ".join(str(o.get("text", "")) for o in _execute_notebook())
+    text = " ".join(str(o.get("text", "")) for o in _execute_notebook()[0])
     assert "3 of 8 v_w finished" in text
     rows = dict(analysis.claims(summary, "dem40"))
     assert rows["v_w finished (a part run one v_w at a time)"].startswith("0.2, 0.3, 0.5: 3 of 8")
 
 
-def _execute_notebook(name="paper_scale.ipynb", figures=6):
+VALUES_MARK = "jshear-notebook-values "
+
+
+def _execute_notebook(name="paper_scale.ipynb", values=None):
+    """The notebook executed on the summary (JSHEAR_STUDY_SUMMARY's, else the committed
+    one): its outputs, and the JSON of `values`, an expression of the notebook's own
+    variables evaluated after its last cell (None: nothing). Every cell whose committed
+    outputs hold a figure draws one again."""
     import nbformat
     from nbclient import NotebookClient
     path = os.path.join(STUDIES, name)
     nb = nbformat.read(path, as_version=4)
+    stored = [c.get("outputs", []) for c in nb.cells]
+    if values is not None:
+        nb.cells.append(nbformat.v4.new_code_cell(
+            "import json as _json\n" f"print({VALUES_MARK!r} + _json.dumps({values}, "
+            "default=lambda x: np.asarray(x).tolist()))"))
     NotebookClient(nb, timeout=300, kernel_name="python3",
                    resources={"metadata": {"path": STUDIES}}).execute()
+    pngs = lambda outputs: sum("image/png" in o.get("data", {}) for o in outputs)
+    plotting = [i for i, outputs in enumerate(stored) if pngs(outputs)]
+    assert plotting, name
+    assert [i for i in plotting if not pngs(nb.cells[i].get("outputs", []))] == []
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
-    assert not [o for o in outputs if o.get("output_type") == "error"]
-    assert sum(o.get("output_type") == "display_data" for o in outputs) >= figures
-    return outputs
+    if values is None:
+        return outputs, None
+    text = "".join(o.get("text", "") for o in nb.cells[-1].outputs)
+    return outputs, json.loads(text[text.index(VALUES_MARK) + len(VALUES_MARK):])
 
 
+def _as_quoted(got, quoted, decimals):
+    """`got` is the text's `quoted` numbers to their last quoted digit (one unit of it)."""
+    got, quoted = np.asarray(got, float), np.asarray(quoted, float)
+    unit = 10.0 ** -np.asarray(decimals, float)
+    assert got.shape == quoted.shape and np.all(np.abs(got - quoted) <= 1.01 * unit), (got, quoted)
+
+
+@pytest.mark.heavy
 def test_notebook_runs_on_the_committed_summary():
-    _execute_notebook()
+    _, v = _execute_notebook(values=(
+        'dict(vw40=S["dem40"]["vw"], vw20=S["dem20"]["vw"], '
+        'n_sb40=A.mean_sem(S["dem40"], "n_sb"), stress40=A.mean_sem(S["dem40"], "stress"), '
+        'n_sb20=A.mean_sem(S["dem20"], "n_sb"), stress20=A.mean_sem(S["dem20"], "stress"))'))
+    vw = np.asarray(v["vw40"])
+    assert v["vw20"] == v["vw40"] == [0.03, 0.1, 0.2, 0.3, 0.5, 1.0, 3.0, 10.0]
+    (n40, n40_err), (s40, s40_err) = np.asarray(v["n_sb40"]), np.asarray(v["stress40"])
+    (n20, _), (s20, _) = np.asarray(v["n_sb20"]), np.asarray(v["stress20"])
+    # "At lx = 40": the n_sb and stress at every v_w, with their errors.
+    _as_quoted(n40, [1.94, 1.58, 2.52, 2.64, 2.64, 2.39, 2.56, 2.01], 2)
+    _as_quoted(n40_err, [0.11, 0.09, 0.06, 0.03, 0.05, 0.04, 0.10, 0.01], 2)
+    _as_quoted(s40, [0.2485, 0.2414, 0.2410, 0.2494, 0.2572, 0.2729, 0.327, 0.448],
+               [4, 4, 4, 4, 4, 4, 3, 3])
+    _as_quoted(s40_err, [0.0017, 0.0028, 0.0012, 0.0009, 0.0012, 0.0010, 0.002, 0.002],
+               [4, 4, 4, 4, 4, 4, 3, 3])
+    _as_quoted(s20[3:], [0.251, 0.262, 0.291, 0.375, 0.478], 3)  # "lx = 20: ..."
+    # n_sb > 1 at every v_w at both sizes; the maximum at 0.3-0.5 (lx = 40), at 1 with
+    # 2.33 (lx = 20); the stress's minimum inside the range at 0.1-0.2 (lx = 40).
+    assert np.all(n40 > 1) and np.all(n20 > 1)
+    assert vw[np.argmax(n40)] in (0.3, 0.5) and vw[np.argmax(n20)] == 1.0
+    _as_quoted(n20.max(), 2.33, 2)
+    assert vw[np.argmin(s40)] in (0.1, 0.2)
 
 
 def test_open_questions_notebook_runs_on_the_committed_summary():
+    outputs, v = _execute_notebook("open_questions.ipynb", values=(
+        'dict(fig6=[(r["vw"], *r["total"]) for r in O.fig6_rows(S, "long20")], '
+        'sizes=[(r["H"], r["vw"][np.argmax(r["n_sb"][0])], r["n_sb"][0].max(), '
+        'r["n_sb"][1][np.argmax(r["n_sb"][0])]) for r in O.size_rows(S)])'))
     text = " ".join(str(o.get("text", "")) + str(o.get("data", {}).get("text/markdown", ""))
-                    for o in _execute_notebook("open_questions.ipynb", figures=6))
+                    for o in outputs)
     assert "| question | what the runs say |" in text
+    # "E_kin/v_w² is 57.7 ± 1.0, 65.2 ± 0.3 and 33.7 ± 0.4 at v_w = 1, 3 and 10" (lx = 20).
+    fig6 = np.asarray(v["fig6"])
+    assert fig6[:, 0].tolist() == [1.0, 3.0, 10.0]
+    _as_quoted(fig6[:, 1:], [[57.7, 1.0], [65.2, 0.3], [33.7, 0.4]], 1)
+    # The n_sb maximum "1.82 ± 0.02, 2.33 ± 0.03, 2.96 ± 0.06 and 4.68 ± 0.04 at H ≈ 22,
+    # 42, 80 and 157" (each within its quoted error), H ≈ 157's at v_w = 1.
+    H, at, top, err = np.asarray(v["sizes"]).T
+    assert np.round(H).tolist() == [22, 42, 80, 157]
+    quoted = np.array([1.82, 2.33, 2.96, 4.68])
+    assert np.all(np.abs(top - quoted) <= np.array([0.02, 0.03, 0.06, 0.04])), top
+    assert at[-1] == 1.0 and abs(top[-1] - 4.68) < 0.01 and abs(err[-1] - 0.04) < 0.01
 
 
 def test_peak_finds_a_parabolas_vertex_and_its_error():
@@ -273,25 +337,13 @@ def test_settling_finds_each_transient_and_flags_a_drift():
 
 def test_the_study_modules_import_no_cycle():
     """studies/: run.py and summarise.py share layout.py, and no module imports one that
-    (at module level, directly or not) imports it back."""
-    import ast
-    names = {n[:-3] for n in os.listdir(STUDIES) if n.endswith(".py")}
-    imports = {}
-    for name in names:
-        tree = ast.parse(open(os.path.join(STUDIES, f"{name}.py")).read())
-        found = set()
-        for node in tree.body:  # module level only: a function's import runs later
-            if isinstance(node, ast.Import):
-                found |= {a.name.split(".")[0] for a in node.names}
-            elif isinstance(node, ast.ImportFrom) and node.module:
-                found.add(node.module.split(".")[0])
-        imports[name] = found & names
-
-    def reaches(start, goal, seen=()):
-        return any(n == goal or (n not in seen and reaches(n, goal, seen + (n,)))
-                   for n in imports[start])
-    assert not [n for n in names if reaches(n, n)], imports
+    (directly or not, at any depth) imports it back."""
+    from helpers import find_cycle, import_graph
+    imports = import_graph(pathlib.Path(STUDIES))
+    assert {"run", "summarise", "layout", "analysis"} <= set(imports)
+    assert find_cycle(imports) is None, find_cycle(imports)
     assert "layout" in imports["summarise"] and "run" not in imports["summarise"]
+    assert "summarise" in imports["run"]  # the reader sees real edges (a function's import)
 
 
 def test_open_parts_share_packings_split_ekin_and_plan(tiny_study, monkeypatch):

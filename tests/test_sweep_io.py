@@ -87,6 +87,7 @@ def test_result_statistics_and_avalanches():
         res.mean("stress", discard=-1)
 
 
+@pytest.mark.heavy
 def test_cli_sweep_and_plot(tmp_path):
     out = tmp_path / "cli.h5"
     env = {**os.environ, "MPLBACKEND": "Agg"}

@@ -15,6 +15,9 @@ from helpers import MESO, assert_same_result
 import jshear
 from jshear.io import lock
 
+# Real processes throughout: the whole module is heavy.
+pytestmark = pytest.mark.heavy
+
 LONG = dict(MESO, steps=6000, burn_in=100, n_blocks=30)
 
 
