@@ -91,15 +91,18 @@ def _sweep_kwargs(args, model) -> dict:
     return kwargs
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The command line of every registered model."""
+def build_parser(model: str | None = None) -> argparse.ArgumentParser:
+    """The command line of every registered model; given `model`, the sweep options of
+    that model alone (the others are not imported: `sweep meso` starts without jax-md)."""
     parser = argparse.ArgumentParser(prog="python -m jshear", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p_sweep = sub.add_parser("sweep", help="run a sweep and write an HDF5 file")
     kinds = p_sweep.add_subparsers(dest="model", required=True)
     for name in models.names():
-        model = models.get(name)
         mp = kinds.add_parser(name, help=f"the {name} model")
+        if model is not None and name != model:
+            continue
+        spec = models.get(name)
         mp.add_argument("--out", required=True, help="HDF5 file written as the sweep goes")
         mp.add_argument("--no-progress", action="store_true")
         mp.add_argument("--overwrite", action="store_true",
@@ -112,8 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
         mp.add_argument("--workers", default=None,
                         help="run on this many worker processes ('auto': the cores "
                              "available), merged into --out")
-        _add_shared(mp, model)
-        for field in jparams.fields(model.params_type):
+        _add_shared(mp, spec)
+        for field in jparams.fields(spec.params_type):
             _add_param(mp, field)
     p_merge = sub.add_parser("merge", help="join the files of the parts of a sweep "
                              "(run with --part K/N) into one sweep file")
@@ -156,9 +159,17 @@ def _start_devices(argv) -> str | None:
     return None
 
 
+def _sweep_model(argv) -> str | None:
+    """The registered model that `sweep MODEL ...` names, else None."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if len(argv) > 1 and argv[0] == "sweep" and argv[1] in models.names():
+        return argv[1]
+    return None
+
+
 def main(argv=None) -> int:
     error = _start_devices(argv)
-    args = build_parser().parse_args(argv)
+    args = build_parser(_sweep_model(argv)).parse_args(argv)
     if error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -30,7 +30,6 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax_md import dataclasses as jmd_dataclasses
 
 from jshear import _x64, observables
 from jshear import params as jparams
@@ -49,7 +48,15 @@ RNGS = ("philox", "threefry")
 _MEASURE_FACTOR = {"mean": 0.5, "onset": 0.0, "peak": 1.0}
 
 
-@jmd_dataclasses.dataclass
+def _pytree_dataclass(cls):
+    """`cls` as a frozen dataclass registered as a pytree whose fields are all leaves
+    (what jax-md's dataclass makes, without importing jax-md for the meso model)."""
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    return jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=[])
+
+
+@_pytree_dataclass
 class MesoState:
     """State of one lattice.
 
@@ -65,7 +72,7 @@ class MesoState:
     step: jax.Array
 
 
-@jmd_dataclasses.dataclass
+@_pytree_dataclass
 class MesoRecord:
     """What one step records.
 

@@ -39,6 +39,7 @@ def _wait_for(path, proc, timeout=120):
         time.sleep(0.02)
 
 
+@pytest.mark.heavy
 def test_a_held_file_is_refused_at_once_and_nothing_is_touched(tmp_path, capsys):
     """Another process holds the sweep file's lock: a sweep into it is refused at once,
     naming the file, the holder's pid and host, before it reads or removes anything
@@ -167,3 +168,95 @@ def test_a_lock_that_fails_otherwise_is_a_write_error(tmp_path, monkeypatch):
     monkeypatch.setattr(fcntl, "flock", broken)
     with pytest.raises(commits.WriteError, match=r"locking .*s\.h5\.lock.* \(EIO\)"):
         lock.acquire(os.fspath(tmp_path / "s.h5"))
+
+
+# -- without fcntl (Windows) -----------------------------------------------------------
+# Run first in a child process: fcntl made unimportable, and MSVCRT, a stand-in for
+# Windows's msvcrt.locking made of POSIX record locks, which like Windows's lock a byte
+# range of the file from its current position. (It is set as the lock module's msvcrt,
+# not imported as msvcrt: the standard library would take this for Windows.)
+NO_FCNTL = """
+    import errno, fcntl as _fcntl, os, sys, types
+
+    def locking(fd, mode, nbytes):
+        op = _fcntl.LOCK_UN if mode == 0 else _fcntl.LOCK_EX | _fcntl.LOCK_NB
+        try:
+            _fcntl.lockf(fd, op, nbytes, os.lseek(fd, 0, os.SEEK_CUR))
+        except BlockingIOError:
+            raise OSError(errno.EACCES, os.strerror(errno.EACCES)) from None
+    MSVCRT = types.SimpleNamespace(locking=locking, LK_UNLCK=0, LK_NBLCK=2)
+    sys.modules["fcntl"] = None
+"""
+
+
+def _run_without_fcntl(tmp_path, body: str, name: str = "child.py", wait: bool = True):
+    script = tmp_path / name
+    script.write_text(textwrap.dedent(NO_FCNTL) + textwrap.dedent(body))
+    proc = subprocess.Popen([sys.executable, os.fspath(script)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    if not wait:
+        return proc
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    return out
+
+
+def test_without_fcntl_jshear_imports_and_goes_on_unlocked(tmp_path):
+    """Neither fcntl nor msvcrt: jshear imports, and a lock is taken and released with a
+    RuntimeWarning that nothing stops a second writer."""
+    out = _run_without_fcntl(tmp_path, """
+        import warnings
+        import jshear
+        from jshear.io import lock
+        assert lock.fcntl is None and lock.msvcrt is None
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            held = lock.acquire("s.h5")
+        assert held.fd is None, held.fd
+        assert any(w.category is RuntimeWarning and "doesn't support file locks"
+                   in str(w.message) for w in caught), [str(w.message) for w in caught]
+        held.release()
+        assert not os.path.exists("s.h5.lock")
+        print("unlocked ok")
+    """)
+    assert "unlocked ok" in out
+
+
+@pytest.mark.heavy  # three child processes, each importing jshear
+def test_the_msvcrt_path_refuses_a_second_holder_and_not_after_it_died(tmp_path):
+    """Without fcntl, through msvcrt.locking: a second process is refused, naming the
+    holder read from the lock file (the record lies before the locked byte); the holder
+    killed, the next one takes the lock, and its release removes the lock file."""
+    holder = _run_without_fcntl(tmp_path, """
+        import time
+        from jshear.io import lock
+        lock.msvcrt = MSVCRT
+        held = lock.acquire("s.h5")
+        assert held.fd is not None
+        open("ready", "w").close()
+        time.sleep(600)
+    """, name="holder.py", wait=False)
+    try:
+        _wait_for(tmp_path / "ready", holder)
+        out = _run_without_fcntl(tmp_path, """
+            from jshear.io import lock
+            lock.msvcrt = MSVCRT
+            try:
+                lock.acquire("s.h5")
+            except lock.SweepLocked as err:
+                print("refused", err.holder["pid"], str(err))
+        """)
+        assert out.startswith(f"refused {holder.pid} ") and f"pid {holder.pid}" in out
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    out = _run_without_fcntl(tmp_path, """
+        from jshear.io import lock
+        lock.msvcrt = MSVCRT
+        held = lock.acquire("s.h5")
+        assert held.fd is not None and lock.acquire("s.h5") is held  # re-entrant
+        held.release()
+        held.release()
+        print("taken", os.path.exists("s.h5.lock"))
+    """)
+    assert out.strip() == "taken False"

@@ -17,7 +17,15 @@ from jshear._version import __version__
 
 FORMAT = "jshear-sweep"
 FORMAT_VERSION = 3
-READABLE_VERSIONS = (1, 2, 3)
+WRITTEN_BY = {
+    1: "jshear's first 0.1.0 development versions",
+    2: "jshear 0.1.0",
+    3: "jshear 0.2.0.dev0 and later",
+}
+"""The jshear versions that write each format version, for the messages that explain a
+file's format (CHANGELOG.md's table says what each one changed). Late 0.1.0 development
+versions, which still said 0.1.0, wrote format 3 too; every format listed here is read."""
+READABLE_VERSIONS = tuple(sorted(WRITTEN_BY))
 
 # A file path, as `open` takes it.
 FilePath = Union[str, "os.PathLike[str]"]
@@ -216,6 +224,8 @@ def py(value):
 
 def check_version(path, version):
     if version not in READABLE_VERSIONS:
+        written = ", ".join(f"{v} by {WRITTEN_BY[v]}" for v in READABLE_VERSIONS)
         raise ValueError(f"{path!r} is a jshear sweep file of format version {version}; this "
                          f"jshear ({__version__}) reads format versions "
-                         f"{', '.join(map(str, READABLE_VERSIONS))}: update jshear to read it")
+                         f"{', '.join(map(str, READABLE_VERSIONS))} (format {written}): "
+                         f"update jshear to read it")

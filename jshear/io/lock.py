@@ -1,24 +1,27 @@
 """One writer per sweep file: a lock that the operating system releases when its holder
 dies, taken before a sweep writes or removes anything of its file (`acquire`).
 
-The lock is `flock` on the file `<out>.lock` beside the sweep file; its holder writes
-its pid, host and command into it, so that a second writer is refused at once with an
-error that names them (`SweepLocked`). A process killed with SIGKILL leaves the lock
-file behind, but not the lock: the next run takes it. A writer that finishes removes
-the file while it still holds the lock; a process that opened the same file just before
-finds it gone (or replaced) once it gets the lock, and opens it again.
+The lock is on the file `<out>.lock` beside the sweep file (`flock`; on Windows, where
+there is no fcntl, `msvcrt.locking` of one byte far past the record, since a locked range
+can't be read by another process); its holder writes its pid, host and command into it,
+so that a second writer is refused at once with an error that names them (`SweepLocked`).
+A process killed with SIGKILL leaves the lock file behind, but not the lock: the next run
+takes it. A writer that finishes removes the file while it still holds the lock; a
+process that opened the same file just before finds it gone (or replaced) once it gets
+the lock, and opens it again. (Windows removes no file that is open: there the holder
+closes the file first, and a file another process opened in the meantime stays, with its
+lock.)
 
 Within one process the lock is re-entrant for the thread that holds it (a driver merges
 into the file it holds) and refused to any other thread. Where the file system doesn't
 support locks (some NFS mounts: ENOLCK, EOPNOTSUPP), the sweep goes on unlocked with a
-RuntimeWarning saying so.
+RuntimeWarning saying so; so does a platform with neither fcntl nor msvcrt.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
-import fcntl
 import json
 import os
 import socket
@@ -29,9 +32,22 @@ import warnings
 
 from jshear import commits
 
+try:
+    import fcntl
+except ImportError:  # Windows
+    fcntl = None
+try:
+    import msvcrt
+except ImportError:
+    msvcrt = None
+
 LOCK_SUFFIX = ".lock"
 # flock's errors where the file system has no (working) locks: go on unlocked.
 UNSUPPORTED = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOTSUP, errno.ENOSYS)
+# msvcrt.locking's errors where another process holds the range.
+_HELD_ELSEWHERE = (errno.EACCES, errno.EDEADLK)
+# Where msvcrt.locking locks: past any record, which stays readable to a refused process.
+_MSVCRT_OFFSET = 1 << 30
 
 
 class SweepLocked(RuntimeError):
@@ -66,6 +82,9 @@ class Lock:
             if self.depth > 0 or self.pid != os.getpid():
                 return
             _held.pop(self.lock_path, None)
+            if self.fd is not None and fcntl is None:  # Windows removes no open file
+                os.close(self.fd)
+                self.fd = None
             try:  # remove it while holding it: see the module's docstring
                 if self.fd is None or _same_file(self.fd, self.lock_path):
                     os.remove(self.lock_path)
@@ -105,12 +124,12 @@ def acquire(path: str) -> Lock:
             return held
         while True:
             try:
-                fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+                fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | _O_FLAGS, 0o644)
             except OSError as err:
                 raise commits.write_error(f"making the lock file {lock_path!r} of {path!r} failed: "
                                           f"{commits.describe(err)}", err, lock_path) from err
             try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                _lock(fd)
             except BlockingIOError:
                 holder = _read_holder(fd)
                 os.close(fd)
@@ -146,6 +165,31 @@ def hold(path: str):
         held.release()
 
 
+# Not inherited by a child process (os.open's fds aren't on Windows); binary on Windows.
+_O_FLAGS = getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
+
+
+def _lock(fd: int) -> None:
+    """Lock the open file `fd` at once.
+
+    Raises:
+      BlockingIOError: another process holds it.
+      OSError: it can't be locked (ENOSYS: this platform has no file locks).
+    """
+    if fcntl is not None:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return
+    if msvcrt is None:
+        raise OSError(errno.ENOSYS, "this platform has neither fcntl nor msvcrt file locks")
+    os.lseek(fd, _MSVCRT_OFFSET, os.SEEK_SET)
+    try:
+        msvcrt.locking(fd, msvcrt.LK_NBLCK, 1)
+    except OSError as err:
+        if err.errno in _HELD_ELSEWHERE:
+            raise BlockingIOError(err.errno, err.strerror) from None
+        raise
+
+
 def _same_file(fd: int, path: str) -> bool:
     """Whether the open file `fd` is the file at `path` (not one removed or replaced)."""
     try:
@@ -165,7 +209,8 @@ def _holder_record() -> dict:
 def _write_holder(fd: int) -> dict:
     record = _holder_record()
     os.ftruncate(fd, 0)
-    os.pwrite(fd, json.dumps(record).encode() + b"\n", 0)
+    os.lseek(fd, 0, os.SEEK_SET)  # (no os.pwrite on Windows)
+    os.write(fd, json.dumps(record).encode() + b"\n")
     return record
 
 
@@ -173,7 +218,8 @@ def _read_holder(fd: int) -> dict | None:
     """What the holder wrote, waiting a moment for a holder that just took the lock."""
     for _ in range(20):
         try:
-            return json.loads(os.pread(fd, 4096, 0).decode())
+            os.lseek(fd, 0, os.SEEK_SET)
+            return json.loads(os.read(fd, 4096).decode())
         except (OSError, ValueError):
             time.sleep(0.01)
     return None
