@@ -107,7 +107,7 @@ def default_cache_folder() -> str:
 
 def enable_compilation_cache(path: str | os.PathLike | None = None) -> str | None:
     """Turn on jax's persistent compilation cache, so that a new process reuses what an
-    earlier one compiled (a warm DEM sweep compiles in ~2.7 s instead of ~7 s).
+    earlier one compiled.
 
     This sets jax's global `jax_compilation_cache_dir` (and, where it is jax's default,
     `jax_persistent_cache_min_compile_time_secs` to 0, so that the many small programs

@@ -104,8 +104,7 @@ def pair_force(law: ContactLaw, dx, dz, dvx, dvz, omega_i, omega_j, radius_i, ra
                meff, xi_x, xi_z, dt, mask=None, friction: bool = True):
     """Contact force on i from j, new history and torque lever, for arrays of pairs.
 
-    Components are separate arrays (structure of arrays): XLA fuses the whole law into
-    one pass, about 8x faster on a CPU than the same arithmetic on `[..., 2]` vectors.
+    Components are separate arrays (structure of arrays), which XLA fuses into one pass.
 
     Args:
       law: ContactLaw.

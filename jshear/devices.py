@@ -184,10 +184,8 @@ def _axes(axes, n: int) -> tuple:
 def in_groups(fn, group: int | None, n_members: int, in_axes, out_axes):
     """`fn` for `n_members` members run on groups of `group` members one after another
     (`lax.map`), inside one program; axes as for `across`. On a CPU a small group keeps a
-    member's working set in cache: vmapped over 8 members of 800 grains, each step
-    streams 8x the arrays through the same fusions and runs 2x slower per member than one
-    member alone (benchmarks/RESULTS.md). The last group is padded with copies of the
-    last member, whose results are dropped."""
+    member's working set in cache. The last group is padded with copies of the last
+    member, whose results are dropped."""
     if group is None or group >= n_members:
         return fn
     n_groups = -(-n_members // group)

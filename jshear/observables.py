@@ -159,18 +159,20 @@ def crossing_indices(series, level: float) -> np.ndarray:
     return np.flatnonzero(above[1:] != above[:-1]) + 1
 
 
-def avalanche_sizes(series, level: float, *, kind: str = "both", dt: float = 1.0):
+def avalanche_sizes(series, level: float, *, kind: str = "below", dt: float = 1.0):
     """Avalanche sizes: durations between successive passes of a series through a level.
 
     Paper section 2.2: "the length of an avalanche [is] the time interval between
-    successive passes of the shear stress through a given level". The excursions before
+    successive passes of the shear stress through a given level". By default an
+    avalanche is an excursion below the level (the stress falls through it and comes
+    back), as `Result.avalanche_sizes` and the figures count it. The excursions before
     the first and after the last pass are cut by the window and are dropped.
 
     Args:
       series: array `[t]`, one time series (e.g. the stress of one member).
       level: the level, in the units of the series.
-      kind: "below" (excursions under the level, the stress-drop side), "above", or
-        "both".
+      kind: "below" (default: the excursions under the level, the stress-drop side),
+        "above" (those over it), or "both" (every interval between successive passes).
       dt: time between samples; sizes come out in these time units.
 
     Returns:

@@ -26,7 +26,8 @@ class Result:
       data: dict name -> array: full series `[P, S, T, ...]` for the names stored as
         series, "time" `[T]` (model time at the end of each record interval), and, where
         the observables include it, "avalanche_sizes": a list of `P` arrays of sizes
-        (time units) pooled over seeds (level: each member's mean stress).
+        (time units) pooled over seeds (the excursions below each member's mean
+        stress).
       blocks: dict name -> `[P, S, B, ...]` block sums over the records of each time
         block.
       block_count: `[B]` records in each block (0 for a block not yet run).
@@ -85,7 +86,7 @@ class Result:
         self.warmup_time = float(warmup_time)
         self.phases = tuple(phases or _model_phases(model))
         if "avalanche_sizes" in params.get("observables", ()) and "stress" in data:
-            # Pooled over seeds, level = each member's mean (`avalanche_sizes` for others).
+            # Pooled over seeds, below each member's mean (`avalanche_sizes` for others).
             data["avalanche_sizes"] = self.avalanche_sizes()
 
     def __getattr__(self, name: str) -> np.ndarray:
@@ -194,7 +195,8 @@ class Result:
         Args:
           name: the series (must be stored as a series).
           level: the level; None takes each member's own time-mean.
-          kind: "below", "above" or "both" (see `observables.avalanche_sizes`).
+          kind: "below" (default: the excursions under the level), "above" or "both"
+            (see `observables.avalanche_sizes`).
           discard: drop times <= discard first.
           pooled: pool the seeds (else one array per seed).
 

@@ -27,7 +27,7 @@ ADAPTIVE_DISCARD = ("dem40", "dem20", "long20", "long40", "h20", "h80", "h160")
 # v_w = 3 and 10, 2 devices: 0.3 -> 9.1e6, 0.6 -> 1.33e7 particle-steps/s) and kept by
 # the compiled steps' measure of 2026-12-24 (one core, the near list, 3200 grains x 2:
 # 1-6 % faster than the default 0.3 at v_w = 1 and 10, with the wall fixed and as the
-# sweep runs; docs/performance-work.md, issue 35). The trajectory doesn't depend on it.
+# sweep runs; docs/performance-work.md, "The near list, and the two measures against LAMMPS"). The trajectory doesn't depend on it.
 # One member at a time (the CPU default): 1.6-1.8e7 against 1.4e7 for vmapped pairs at
 # 3200 grains.
 DEM = dict(seeds=4, mu=0.3, sample_every=0.1, skin=0.6, max_neighbors=12)
@@ -43,7 +43,7 @@ SPLIT = ("dem40", "long20", "long40", "h20", "h80", "h160")
 # start from those, and it prepares none of its own.
 PACKINGS_OF = {"long40": "dem40"}
 
-# The open questions (issue 36, `open_questions.ipynb`): the default skin and neighbour
+# The open questions (`open_questions.ipynb`): the default skin and neighbour
 # slots, as a user runs the faster DEM.
 OPEN = dict(seeds=4, mu=0.3, sample_every=0.1)
 # The long runs also keep the grains per profile bin (profile_count), for E_kin's split
@@ -95,7 +95,7 @@ def parts() -> dict:
 
 
 def open_parts() -> dict:
-    """The open questions' DEM parts (issue 36): long runs for Fig. 6, and the height H
+    """The open questions' DEM parts: long runs for Fig. 6, and the height H
     at a fixed width."""
     runs = {
         # E_kin / v_w^2 at large v_w over 10^4 t.u. (lx = 20) and 5000 (lx = 40, 2 seeds).

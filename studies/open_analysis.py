@@ -1,4 +1,4 @@
-"""The open questions' figures and verdicts (issue 36, `open_questions.ipynb`) from the
+"""The open questions' figures and verdicts (`open_questions.ipynb`) from the
 study's summary: whether E_kin / v_w^2 flattens at large v_w (Fig. 6), and what the
 height H does to the n_sb maximum and the stress minimum at a fixed width.
 

@@ -37,7 +37,7 @@ def groups() -> dict:
     for name in layout.SPLIT:
         if name in names:
             out[name] = [f"{layout.packings_part(name)}/packings"] + layout.units(name)
-    # The open questions' parts (issue 36).
+    # The open questions' parts.
     out["sizes"] = [n for name in layout.SIZES for n in out.get(name, [])]
     out["long"] = out.get("long20", []) + out.get("long40", [])
     out["meso_sizes"] = [f"meso{L}_gap{gap}" for L in layout.MESO_L for gap in (2, 0)

@@ -17,6 +17,10 @@ One module per concept:
 * `pairs`: neighbour rows, the pair list, history remap, capacity growth;
 * `step`: kick, drift, the contact step, status, `batched_steps`;
 * `kernel`: the compiled contact step (C++ through XLA's FFI, CPU) and the choice of path;
+* `compiled_rebuild`: the neighbour-list rebuild as compiled C++ (csrc/dem_rebuild.cc),
+  where the contact step takes the kernel;
+* `compiled_steps`: a sweep's steps between two rebuilds as one compiled call
+  (csrc/dem_steps.cc);
 * `scene`: deposition, walls, compression and relaxation;
 * `records`: what a record interval measures (window averages, profile, bands), frames;
 * `packings`: prepared packings and saved states read back;
@@ -24,6 +28,9 @@ One module per concept:
 * `setup`: the forces before the first step, as LAMMPS's setup computes them;
 * `free`: free grains (no walls), for collision tests and LAMMPS checks;
 * `system`: `system(cfg)`, the functions of one system with the config bound.
+
+The compiled code is one shared object, `_contact_kernel*.so` (csrc/, built by setup.py),
+holding the three handlers.
 """
 
 # The public names, each imported from its module when first asked for (PEP 562), so

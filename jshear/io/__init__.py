@@ -3,8 +3,12 @@
 Everything that reads or writes the layout is in this package: `jshear.io.layout` (the
 names and shapes), `jshear.io.store` (a running sweep's file), `jshear.io.read`
 (`load`), `jshear.io.merging` (parts into one file), `jshear.io.legacy` (formats 1 and
-2) and `jshear.io.lock` (one writer per file). Layout of a sweep file (arrays indexed
-[parameter, seed, ...])::
+2) and `jshear.io.lock` (one writer per file). The package exports `load`, `merge` and
+`SweepLocked` (also `jshear.load`, `jshear.merge`, `jshear.SweepLocked`), `is_sweep_file`,
+`FilePath` (a path, as `open` takes it), and `FORMAT_VERSION` (the format written) and
+`READABLE_VERSIONS` (the formats read); the rest is in the submodules.
+
+Layout of a sweep file (arrays indexed [parameter, seed, ...])::
 
     /                      attrs: format, format_version, jshear_version, model,
                            param_name, identity (JSON of everything that defines the
@@ -40,17 +44,35 @@ and an unfinished file of format 1 or 2 is taken over as commits when it is resu
 file of a newer format is refused with its version.
 """
 
-from jshear.io.layout import (COMMITS_ATTR, COMMITS_SUFFIX, COUNTS, FORMAT, FORMAT_VERSION,
-                              READABLE_VERSIONS, FilePath, read_leaves, record_bytes)
-from jshear.io.layout import listing as _listing  # noqa: F401 (tests, benchmarks)
-from jshear.io.legacy import NEW_CHECKPOINT
-from jshear.io.lock import SweepLocked
-from jshear.io.read import (as_result, holds_finished, is_sweep_file, load, read_packings,
-                            read_result)
-from jshear.io.store import SweepStore, check_out
-from jshear.io.merging import merge
+import importlib
+import warnings
 
-__all__ = ["COMMITS_ATTR", "COMMITS_SUFFIX", "COUNTS", "FORMAT", "FORMAT_VERSION",
-           "NEW_CHECKPOINT", "READABLE_VERSIONS", "FilePath", "SweepLocked", "SweepStore",
-           "as_result", "check_out", "holds_finished", "is_sweep_file", "load", "merge",
-           "read_leaves", "read_packings", "read_result", "record_bytes"]
+from jshear.io.layout import FORMAT_VERSION, READABLE_VERSIONS, FilePath
+from jshear.io.lock import SweepLocked
+from jshear.io.merging import merge
+from jshear.io.read import is_sweep_file, load
+
+# Not part of the interface: jshear's own modules, tests and benchmarks still reach these
+# through the package; new code imports them from their submodule.
+from jshear.io.layout import listing as _listing  # noqa: F401
+from jshear.io.layout import record_bytes  # noqa: F401
+from jshear.io.read import as_result, holds_finished, read_packings  # noqa: F401
+from jshear.io.store import SweepStore, check_out  # noqa: F401
+
+__all__ = ["FORMAT_VERSION", "READABLE_VERSIONS", "FilePath", "SweepLocked",
+           "is_sweep_file", "load", "merge"]
+
+# Names this package exported before; still importable from it, with a warning, for
+# one release.
+_MOVED = {"FORMAT": "layout", "COMMITS_ATTR": "layout", "COMMITS_SUFFIX": "layout",
+          "COUNTS": "layout", "read_leaves": "layout", "NEW_CHECKPOINT": "legacy",
+          "read_result": "read"}
+
+
+def __getattr__(name):
+    if name in _MOVED:
+        module = f"jshear.io.{_MOVED[name]}"
+        warnings.warn(f"jshear.io.{name} is deprecated; import it from {module}",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(importlib.import_module(module), name)
+    raise AttributeError(f"module 'jshear.io' has no attribute {name!r}")

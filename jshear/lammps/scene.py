@@ -47,7 +47,7 @@ The scene in LAMMPS, and why:
   `fix rigid` for the top wall does not fit: the pair style would take m_eff =
   m_i M / (m_i + M) with the body's mass M (whatever the grains' own masses), 2.6 %
   below m_i by default. `fix aveforce` + `fix setforce` on grains of their own mass
-  (the issue's bridge) has the same problem with the grain mass.
+  (the bridge's first design) has the same problem with the grain mass.
 * Tangential history: a data file can't carry it, so it starts at zero on both sides
   (`jshear.lammps.compare.start_state` zeroes the state's history; LAMMPS starts every
   contact at zero). The forces before the first step are those of the initial
