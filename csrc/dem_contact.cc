@@ -171,11 +171,16 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
 // What this object was built against, read by jshear.dem.kernel before it registers the
 // handler, so that a runtime whose XLA can't serve it is never handed it: the XLA FFI API
 // version of the headers compiled in (XLA registers a handler of FFI API 0.1 up to its own
-// version: xla/ffi/ffi_api.cc; jaxlib 0.6.1-0.8.0 ship 0.1, 0.8.1-0.9.0 0.2, 0.9.1-0.10.2
-// 0.3), and the jaxlib those headers came from (setup.py defines it; "unknown" in a build
+// version: xla/ffi/ffi_api.cc; which jaxlib ships which version: docs/getting-started.md),
+// and the jaxlib those headers came from (setup.py defines it; "unknown" in a build
 // by hand).
 #ifndef JSHEAR_JAXLIB_VERSION
 #define JSHEAR_JAXLIB_VERSION "unknown"
+#endif
+// The hash of csrc/'s sources this object was built from (setup.py: jshear._sources);
+// "unknown" in a build by hand.
+#ifndef JSHEAR_SOURCE_HASH
+#define JSHEAR_SOURCE_HASH "unknown"
 #endif
 
 extern "C" {
@@ -183,5 +188,8 @@ __attribute__((visibility("default"))) int JshearFfiApiMajor() { return XLA_FFI_
 __attribute__((visibility("default"))) int JshearFfiApiMinor() { return XLA_FFI_API_MINOR; }
 __attribute__((visibility("default"))) const char* JshearBuiltWithJaxlib() {
   return JSHEAR_JAXLIB_VERSION;
+}
+__attribute__((visibility("default"))) const char* JshearSourceHash() {
+  return JSHEAR_SOURCE_HASH;
 }
 }

@@ -103,10 +103,13 @@ JSHEAR_NEAR_GATHER(float)
 // step 2). The history of every listed pair outside it is set to zero (it doesn't touch
 // now, so the law would give it zero), so that only the near pairs' history is kept up
 // to date from here on. m.xi_out must be m.xi (dem_steps updates it in place), and the
-// scratch must hold the last refresh's list unless `whole`.
+// scratch must hold the last refresh's list unless `whole`. `walls`: every listed
+// grain-wall pair is kept whatever its distance (the walls then leave the near list's
+// clock: dem_steps's Flow).
 template <typename T>
 void near_refresh(const Law<T>& law, int64_t n, int64_t n_total, int64_t P, int64_t W,
-                  T margin, const Member<T>& m, Scratch<T>& sc, Near& near, bool whole) {
+                  T margin, const Member<T>& m, Scratch<T>& sc, Near& near, bool whole,
+                  bool walls) {
   const int64_t wn = W * n;
   sc.size(P, n);
   int64_t listed = P;
@@ -122,7 +125,7 @@ void near_refresh(const Law<T>& law, int64_t n, int64_t n_total, int64_t P, int6
     for (int64_t b = 0; b < len; ++b) {
       const int32_t p = int32_t(p0 + b), i = m.pair_i[p], j = m.pair_j[p];
       found[k] = p;
-      k += sc.touch[b] & (i >= 0) & (i < nb) & (j > i) & (j < nt);
+      k += (sc.touch[b] | (walls & (j >= nb))) & (i >= 0) & (i < nb) & (j > i) & (j < nt);
     }
   }
   // The history: the new near pairs' kept (in found's order), every other pair's zero.

@@ -40,6 +40,7 @@
 // mismatch is an invalid-argument error naming the buffer and both shapes.
 
 #include <cmath>
+#include <algorithm>
 #include <cstdint>
 #include <string>
 #include <vector>
@@ -47,14 +48,23 @@
 #include "dem_contact_core.h"
 #include "dem_near.h"
 
-#ifdef JSHEAR_PROFILE
+#if defined(JSHEAR_PROFILE) || defined(JSHEAR_AUDIT)
 #include <chrono>
 #include <cstdio>
+#endif
+#ifdef JSHEAR_PROFILE
 namespace {
 struct NearProf {
-  long steps = 0, refreshes = 0, pairs = 0;
+  long steps = 0, refreshes = 0, pairs = 0, flows = 0;
   double t[5] = {0, 0, 0, 0, 0};
+  double wall = 0, bulk = 0, bulk_rel = 0, reach = 0, reach_wall = 0;  // summed over flows
+  long calls = 0, member_calls = 0;
   ~NearProf() {
+    if (flows)
+      std::fprintf(stderr, "FLOW made %ld times; mean of: wall speed %.3f, fastest bulk grain"
+                   " %.3f, fastest relative to the flow %.3f, reach bulk %.3f wall %.3f;"
+                   " calls %ld member-calls %ld\n", flows, wall / flows, bulk / flows,
+                   bulk_rel / flows, reach / flows, reach_wall / flows, calls, member_calls);
     if (steps)
       std::fprintf(stderr, "NEAR steps %ld refreshes %ld (every %.1f steps) pairs/step %.1f"
                    " us/step: fill %.2f refresh %.2f contact %.2f finish %.2f drift %.2f\n",
@@ -84,7 +94,7 @@ template <typename T>
 struct Scene {
   Law<T> law;
   int64_t n, n_wall, n_total, P, W, n_steps, n_bins;
-  T pressure, wall_mass, z_bottom, wall_radius, half_skin_sq, drag;
+  T pressure, wall_mass, z_bottom, wall_radius, skin, half_skin_sq, drag;
   T margin;  // the near list's (dem_contact_core.h); 0: every step tests the whole list
   bool moves_top, with_profile;
   int32_t bit_non_finite, bit_escaped, bit_excess;
@@ -117,16 +127,17 @@ template <typename T>
 struct Tables {
   std::vector<T> buf;
   std::vector<int32_t> ibuf;
-  T *x, *z, *vx, *vz, *radius, *omega, *mass2, *side2, *sq, *sq_rot, *part;
+  T *x, *z, *vx, *vz, *radius, *omega, *mass2, *side2, *sq, *sq_rot, *flow2, *part;
   int32_t* bin;
+  std::vector<T> knot_z, knot_u;  // the reference flow's knots (Flow)
   void size(int64_t nt, int64_t n) {
     const int64_t s = staggered(nt, sizeof(T)), s2 = staggered(2 * n, sizeof(T));
-    const size_t need = size_t(7 * s + 3 * s2 + kPart * nt + 64 / sizeof(T));
+    const size_t need = size_t(7 * s + 4 * s2 + kPart * nt + 64 / sizeof(T));
     if (buf.size() < need) buf.resize(need);
     if (ibuf.size() < size_t(n)) ibuf.resize(n);
     x = buf.data(); z = x + s; vx = z + s; vz = vx + s; radius = vz + s; omega = radius + s;
     sq_rot = omega + s; mass2 = sq_rot + s; side2 = mass2 + s2; sq = side2 + s2;
-    part = sq + s2;  // on a 64-byte boundary: a particle's 8 entries, one cache line
+    flow2 = sq + s2; part = flow2 + s2;  // on a 64-byte boundary: a particle's 8 entries, one cache line
     part += ((64 - reinterpret_cast<uintptr_t>(part) % 64) % 64) / sizeof(T);
     bin = ibuf.data();
   }
@@ -147,14 +158,17 @@ __attribute__((always_inline)) inline void kick_drift_impl(
   }
 }
 
+// The squared displacement from the list's position carried by the flow (c tau; 0 with
+// the absolute clocks, the same bits as pos - ref).
 template <typename T>
-__attribute__((always_inline)) inline void moved_impl(int64_t n2, const T* __restrict pos,
+__attribute__((always_inline)) inline void moved_impl(int64_t n2, T tau, const T* __restrict pos,
                                                       const T* __restrict ref,
+                                                      const T* __restrict flow2,
                                                       const T* __restrict side2,
                                                       T* __restrict sq) {
 #pragma omp simd
   for (int64_t k = 0; k < n2; ++k) {
-    const T d = min_image(pos[k] - ref[k], side2[k]);
+    const T d = min_image((pos[k] - ref[k]) - flow2[k] * tau, side2[k]);
     sq[k] = d * d;
   }
 }
@@ -204,9 +218,9 @@ __attribute__((always_inline)) inline void bins_impl(int64_t n, const T* __restr
                                      const T* mass2, T* pos, const T* side2) {              \
     kick_drift_impl<T>(n2, half, dt, vel, force, mass2, pos, side2);                        \
   }                                                                                         \
-  JSHEAR_CLONES void moved_pass(int64_t n2, const T* pos, const T* ref, const T* side2,     \
-                                T* sq) {                                                    \
-    moved_impl<T>(n2, pos, ref, side2, sq);                                                 \
+  JSHEAR_CLONES void moved_pass(int64_t n2, T tau, const T* pos, const T* ref,              \
+                                const T* flow2, const T* side2, T* sq) {                    \
+    moved_impl<T>(n2, tau, pos, ref, flow2, side2, sq);                                     \
   }                                                                                         \
   JSHEAR_CLONES void drag_kick_pass(int64_t n2, T half, T drag, T* vel, T* force,           \
                                     const T* mass2, T* sq) {                                \
@@ -319,23 +333,150 @@ inline T top_accel(const Scene<T>& sc, const State<T>& s) {
   return f / sc.wall_mass;
 }
 
-// jshear.dem.step.kick_drift, then drift's rebuild test (any particle, walls included,
-// moved more than skin / 2 from the list's positions, at the minimum image).
-// `travel` grows by the drift's largest distance, dt times the largest speed of a grain
-// or a wall (the near list's bound on any particle's move since its refresh).
+// The lists' clocks in the flow's frame (docs/design.md, "Lists in the flow's frame").
+// From a rebuild on, each particle q has a reference velocity c_q along x: a bulk grain
+// the reference flow u(z) at its height then (piecewise linear through the mean v_x of
+// bins of about kFlowBin d, constant beyond the outer bins' centres), a wall grain its
+// wall's exact +-v_w; its displacement delta_q is measured from c_q tau (tau: the time
+// since the rebuild). Two particles that can touch before the next rebuild had heights
+// within r_list = 2 max(r_max, r_wall) + skin at the rebuild (while every |delta| <
+// skin / 2), so |c_i - c_j| <= reach_bulk for two grains (u's range over any window of
+// r_list) and <= reach_wall for a grain and a wall grain (|+-v_w - c_i| over the grains
+// within r_list of that wall), and their relative move since the rebuild is at most
+// reach tau + |delta_i| + |delta_j|. The list holds every touching pair while
+// 2 D_bulk + reach_bulk tau <= skin and D_bulk + D_wall + reach_wall tau <= skin
+// (D: the largest |delta| of the grains, of the wall grains); the near list while the
+// same holds with margin, the steps' bounds on |delta| since its refresh (travel) and the
+// time since it. `on` false (a call's first interval, whose rebuild came before the call;
+// no walls; a non-finite flow): c = 0, reach = 0 and the absolute clocks.
+constexpr double kFlowBin = 1.0;
+constexpr int64_t kFlowBinsMax = 4096;
+
 template <typename T>
-bool drift(const Scene<T>& sc, const State<T>& s, bool friction, Tables<T>& tb, T& travel) {
+struct Flow {
+  bool on = false;
+  T reach_bulk = T(0), reach_wall = T(0), tau = T(0), tau_near = T(0);
+};
+
+// Whether a list is still safe by the bound above: D_bulk, D_wall and the time since the
+// list was made, against its budget (the skin, or the near list's margin).
+template <typename T>
+inline bool within(const Flow<T>& fl, T d_bulk, T d_wall, T tau, T budget) {
+  return T(2) * d_bulk + fl.reach_bulk * tau < budget &&
+         d_bulk + d_wall + fl.reach_wall * tau < budget;
+}
+
+// The flow of a member whose list was just rebuilt at its positions (tb.flow2: c at the x
+// entries of the [n, 2] layout, 0 at the z ones).
+template <typename T>
+void make_flow(const Scene<T>& sc, const State<T>& s, Tables<T>& tb, Flow<T>& fl) {
+  const int64_t n = sc.n;
+  fl = Flow<T>();
+  for (int64_t k = 0; k < 2 * n; ++k) tb.flow2[k] = T(0);
+  const T z0 = sc.z_bottom, z1 = *s.top_z, vw = *s.vw, height = z1 - z0;
+  if (!sc.n_wall || n == 0 || !(height > T(0)) || !std::isfinite(height) ||
+      !std::isfinite(vw))
+    return;
+  const int64_t nb = std::max<int64_t>(
+      1, std::min<int64_t>(kFlowBinsMax, int64_t(double(height) / kFlowBin)));
+  const T w = height / T(nb);
+  std::vector<T>& sum = tb.knot_z;
+  std::vector<T>& u = tb.knot_u;  // u at the bins' centres z0 + (b + 1/2) w
+  sum.assign(2 * nb, T(0));
+  T* count = sum.data() + nb;
+  for (int64_t i = 0; i < n; ++i) {
+    const T f = std::floor((s.pos[2 * i + 1] - z0) / w);
+    const int64_t b = f >= T(0) ? (f < T(nb) ? int64_t(f) : nb - 1) : 0;  // NaN to 0
+    sum[b] = sum[b] + s.vel[2 * i];
+    count[b] = count[b] + T(1);
+  }
+  u.assign(nb, T(0));
+  int64_t first = -1;
+  for (int64_t b = 0; b < nb; ++b)
+    if (count[b] > T(0)) {
+      u[b] = sum[b] / count[b];
+      if (first < 0) first = b;
+    } else if (b > 0) {
+      u[b] = u[b - 1];  // an empty bin: its lower neighbour's value
+    }
+  for (int64_t b = 0; b < first; ++b) u[b] = u[first];
+  T r_max = sc.wall_radius;
+  for (int64_t i = 0; i < n; ++i) r_max = std::max(r_max, s.radius[i]);
+  const T r_list = T(2) * r_max + sc.skin;
+  // u's range over a window of r_list starting in the segment [b, b + 1]: within the
+  // knots b .. l, l the first knot at or above the segment's end + r_list.
+  T reach = T(0);
+  for (int64_t b = 0; b + 1 < nb; ++b) {
+    T lo = std::min(u[b], u[b + 1]), hi = std::max(u[b], u[b + 1]);
+    const T end = (T(b) + T(1.5)) * w + r_list;
+    for (int64_t l = b + 1; l + 1 < nb && (T(l) + T(0.5)) * w < end; ++l) {
+      lo = std::min(lo, u[l + 1]);
+      hi = std::max(hi, u[l + 1]);
+    }
+    reach = std::max(reach, hi - lo);
+  }
+  T reach_wall = T(0);
+  for (int64_t i = 0; i < n; ++i) {
+    const T g = (s.pos[2 * i + 1] - z0) / w - T(0.5);  // in bin centres
+    const int64_t k = g >= T(0) ? (g < T(nb - 1) ? int64_t(std::floor(g)) : nb - 1) : 0;
+    T c;
+    if (!(g > T(0))) {
+      c = u[0];
+    } else if (k + 1 >= nb) {
+      c = u[nb - 1];
+    } else {
+      const T f = g - T(k);
+      c = u[k] + (u[k + 1] - u[k]) * (f > T(0) ? (f < T(1) ? f : T(1)) : T(0));
+    }
+    tb.flow2[2 * i] = c;
+    const T z = s.pos[2 * i + 1];
+    if (z - z0 <= r_list) reach_wall = std::max(reach_wall, std::fabs(vw - c));
+    if (z1 - z <= r_list) reach_wall = std::max(reach_wall, std::fabs(-vw - c));
+  }
+  if (!std::isfinite(reach) || !std::isfinite(reach_wall)) {  // the absolute clocks
+    for (int64_t k = 0; k < 2 * n; ++k) tb.flow2[k] = T(0);
+    return;
+  }
+  fl.on = true;
+  fl.reach_bulk = reach;
+  fl.reach_wall = reach_wall;
+#ifdef JSHEAR_PROFILE
+  near_prof.flows++;
+  near_prof.wall += double(std::fabs(vw));
+  near_prof.reach += double(reach);
+  near_prof.reach_wall += double(reach_wall);
+  double bulk = 0, rel = 0;
+  for (int64_t i = 0; i < n; ++i) {
+    const double vx = s.vel[2 * i], vz = s.vel[2 * i + 1], dx = vx - tb.flow2[2 * i];
+    bulk = std::max(bulk, vx * vx + vz * vz);
+    rel = std::max(rel, dx * dx + vz * vz);
+  }
+  near_prof.bulk += std::sqrt(bulk);
+  near_prof.bulk_rel += std::sqrt(rel);
+#endif
+}
+
+// jshear.dem.step.kick_drift, then drift's rebuild test (Flow: a particle, walls
+// included, moved more than skin / 2 from the list's positions, at the minimum image,
+// with the absolute clocks; the bound `within` in the flow's frame). `travel` grows by
+// the drift's bound on a grain's move relative to its flow: dt times the largest such
+// speed (with the absolute clocks, the walls' speed too).
+template <typename T>
+bool drift(const Scene<T>& sc, const State<T>& s, bool friction, Tables<T>& tb, Flow<T>& fl,
+           T& travel) {
   const int64_t n = sc.n, nw = sc.n_wall;
   const T dt = sc.law.dt, half = T(0.5) * dt, lx = sc.law.lx, lz = sc.law.lz;
   kick_drift_pass(2 * n, half, dt, s.vel, s.force, tb.mass2, s.pos, tb.side2);
   if (friction) spin_kick_pass(n, half, s.omega, s.torque, s.inertia, tb.sq_rot);
   if (sc.moves_top) *s.top_vz = *s.top_vz + T(0.5) * dt * top_accel(sc, s);
   if (sc.margin > T(0)) {
-    T v2 = nw ? *s.vw * *s.vw + *s.top_vz * *s.top_vz : T(0);
+    T v2 = nw && !fl.on ? *s.vw * *s.vw + *s.top_vz * *s.top_vz : T(0);
     const T* __restrict vel = s.vel;
+    const T* __restrict flow2 = tb.flow2;
 #pragma omp simd reduction(max : v2)
     for (int64_t i = 0; i < n; ++i) {
-      const T g = vel[2 * i] * vel[2 * i] + vel[2 * i + 1] * vel[2 * i + 1];
+      const T gx = vel[2 * i] - flow2[2 * i];
+      const T g = gx * gx + vel[2 * i + 1] * vel[2 * i + 1];
       v2 = g > v2 ? g : v2;
     }
     travel = travel + dt * std::sqrt(v2);
@@ -343,20 +484,27 @@ bool drift(const Scene<T>& sc, const State<T>& s, bool friction, Tables<T>& tb, 
   *s.top_z = *s.top_z + dt * *s.top_vz;
   s.wall_offset[0] = s.wall_offset[0] + dt * *s.vw;
   s.wall_offset[1] = s.wall_offset[1] + dt * -*s.vw;
-  moved_pass(2 * n, s.pos, s.reference, tb.side2, tb.sq);
-  bool moved = false;
-  for (int64_t i = 0; i < n; ++i) moved |= tb.sq[2 * i] + tb.sq[2 * i + 1] > sc.half_skin_sq;
+  if (fl.on) {
+    fl.tau = fl.tau + dt;
+    fl.tau_near = fl.tau_near + dt;
+  }
+  moved_pass(2 * n, fl.tau, s.pos, s.reference, tb.flow2, tb.side2, tb.sq);
+  T d2_bulk = T(0), d2_wall = T(0);
+  for (int64_t i = 0; i < n; ++i) d2_bulk = std::max(d2_bulk, tb.sq[2 * i] + tb.sq[2 * i + 1]);
   for (int64_t w = 0; w < 2 && nw; ++w) {
     const T zw = w == 0 ? sc.z_bottom : *s.top_z;
+    const T shift = fl.on ? (w == 0 ? *s.vw : -*s.vw) * fl.tau : T(0);
     for (int64_t k = 0; k < nw; ++k) {
       const int64_t q = n + w * nw + k;
-      const T dx = min_image(floored_mod(s.wall_x0[w * nw + k] + s.wall_offset[w], lx) -
-                             s.reference[2 * q], lx);
+      const T dx = min_image((floored_mod(s.wall_x0[w * nw + k] + s.wall_offset[w], lx) -
+                              s.reference[2 * q]) - shift, lx);
       const T dz = min_image(zw - s.reference[2 * q + 1], lz);
-      moved |= dx * dx + dz * dz > sc.half_skin_sq;
+      d2_wall = std::max(d2_wall, dx * dx + dz * dz);
     }
   }
-  return moved;
+  // (a NaN displacement fails every test below: a rebuild, whose status says why)
+  if (!fl.on) return !(d2_bulk <= sc.half_skin_sq && d2_wall <= sc.half_skin_sq);
+  return !within(fl, std::sqrt(d2_bulk), std::sqrt(d2_wall), fl.tau, sc.skin * T(0.999));
 }
 
 // jshear.dem.step.force_kick at step t (after the contact step), its record row and
@@ -408,6 +556,38 @@ void finish(const Scene<T>& sc, const State<T>& s, bool friction, bool excess, i
   }
 }
 
+#ifdef JSHEAR_AUDIT
+// A check for tests of the lists' clocks (built with -DJSHEAR_AUDIT): every touching pair
+// of the step, found by testing all pairs, must be in the near list; the misses are
+// counted and printed at exit.
+struct Audit {
+  long steps = 0, touching = 0, missed = 0;
+  ~Audit() {
+    std::fprintf(stderr, "AUDIT steps %ld touching %ld missed %ld\n", steps, touching, missed);
+  }
+} audit;
+
+template <typename T>
+void audit_near(const Scene<T>& sc, const Tables<T>& tb, const Scratch<T>& scratch,
+                const Near& near) {
+  const int64_t n = sc.n, nt = sc.n_total;
+  std::vector<char> in(size_t(n * nt), 0);
+  for (int64_t c = 0; c < near.k; ++c) in[size_t(scratch.ci[c] * nt + scratch.cj[c])] = 1;
+  const T lx = sc.law.lx, lz = sc.law.lz;
+  audit.steps++;
+  for (int64_t i = 0; i < n; ++i)
+    for (int64_t j = i + 1; j < nt; ++j) {
+      const T* a = tb.part + kPart * i;
+      const T* b = tb.part + kPart * j;
+      const T r = a[4] + b[4];
+      if (image_sq(a[0] - b[0], a[1] - b[1], lx, lz, T(1) / lx, T(1) / lz) < r * r) {
+        audit.touching++;
+        audit.missed += !in[size_t(i * nt + j)];
+      }
+    }
+}
+#endif
+
 // One member: from its step t until a rebuild is due or the chunk is done.
 template <typename T>
 void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Tables<T>& tb,
@@ -420,10 +600,17 @@ void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Ta
   }
   tb.size(sc.n_total, sc.n);
   fill_constants(sc, s, tb);
-  T travel = T(0);  // (the near list is made anew below: this drift is before it)
-  if (!*s.need && drift(sc, s, friction, tb, travel)) {  // after a whole step: drift first
-    *s.need = true;
-    return;
+  // (the near list is made anew below: this drift is before it)
+  T travel = T(0);
+  Flow<T> fl;
+  if (*s.need) {  // the list was just rebuilt here: its clocks in the flow's frame
+    make_flow(sc, s, tb, fl);
+  } else {  // after a whole step, a list made before this call: the absolute clocks
+    for (int64_t k = 0; k < 2 * sc.n; ++k) tb.flow2[k] = T(0);
+    if (drift(sc, s, friction, tb, fl, travel)) {  // drift first
+      *s.need = true;
+      return;
+    }
   }
   *s.need = false;
   Member<T> m;
@@ -435,9 +622,9 @@ void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Ta
   m.xi_out = friction ? s.xi : nullptr; m.wall = s.wall_force;
   bool excess = false;
   m.excess = &excess;
-  // Below margin / 2 of travel no particle can have moved far enough for a pair outside
-  // the near list to touch; the factor keeps the test clear of the bound's rounding.
-  const T refresh_at = T(0.5) * sc.margin * T(0.999);
+  // Below this bound no pair outside the near list can have come to touch (Flow); the
+  // factor keeps the test clear of the bound's rounding.
+  const T refresh_at = sc.margin * T(0.999);
   bool fresh = false;
   NEAR_T0;
   for (;;) {
@@ -446,23 +633,29 @@ void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Ta
     if (sc.margin <= T(0)) {
       member_step<T>(sc.law, sc.n, sc.n_wall, sc.n_total, sc.P, sc.W, m, scratch);
     } else {
-      if (!fresh || travel >= refresh_at) {
+      // (with the flow's clocks every listed wall pair is in the near list: the bulk's
+      // bound alone; with the absolute ones, the walls' speed is in the travel)
+      if (!fresh || !(T(2) * travel + fl.reach_bulk * fl.tau_near < refresh_at)) {
         near_refresh<T>(sc.law, sc.n, sc.n_total, sc.P, sc.W, sc.margin, m, scratch, near,
-                        !fresh);
+                        !fresh, fl.on);
         NEAR_PROF_REFRESH();
         travel = T(0);
+        fl.tau_near = T(0);
         fresh = true;
       }
       NEAR_T(1);
       near_step<T>(sc.law, sc.n, sc.n_wall, sc.P, sc.W, m, scratch, near);
     }
+#ifdef JSHEAR_AUDIT
+    if (sc.margin > T(0)) audit_near(sc, tb, scratch, near);
+#endif
     NEAR_PROF_STEP(near.k);
     NEAR_T(2);
     finish(sc, s, friction, excess, t, tb);
     NEAR_T(3);
     ++t;
     if (t >= sc.n_steps) break;
-    const bool moved = drift(sc, s, friction, tb, travel);
+    const bool moved = drift(sc, s, friction, tb, fl, travel);
     NEAR_T(4);
     if (moved) {
       *s.need = true;
@@ -552,6 +745,10 @@ ffi::Error run(const Scene<T>& scene_in, const Buffers& in, ffi::Result<ffi::Any
   };
   const int64_t n = sc.n, nw = sc.n_wall, P = sc.P;
   const int64_t n_rot = sc.law.friction ? n : 0, n_xi = sc.law.friction ? 2 * P : 0;
+#ifdef JSHEAR_PROFILE
+  near_prof.calls++;
+  near_prof.member_calls += M;
+#endif
   for (int64_t k = 0; k < M; ++k) {
     State<T> s;
     s.pos = f(0, k * 2 * n); s.vel = f(1, k * 2 * n); s.omega = f(2, k * n_rot);
@@ -617,6 +814,7 @@ ffi::Error dem_steps_impl(
     sc.wall_radius = T(wall_radius);
     const T half_skin = T(skin) / T(2);
     sc.half_skin_sq = half_skin * half_skin;
+    sc.skin = T(skin);
     sc.drag = T(drag); sc.moves_top = moves_top; sc.with_profile = with_profile;
     sc.margin = T(margin);
     sc.bit_non_finite = int32_t(bit_non_finite); sc.bit_escaped = int32_t(bit_escaped);

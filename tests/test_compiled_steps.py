@@ -58,6 +58,7 @@ def leaves(state):
     return [np.asarray(getattr(state, name)) for name in PHYSICAL]
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("vw", [0.1, 10.0])
 def test_matches_the_reference(start, vw):
     """2000 steps (with rebuilds: more at v_w = 10) on the compiled call and on the
@@ -113,6 +114,43 @@ def test_near_list_gives_the_whole_lists_bits(start, margin):
     assert np.asarray(whole[2]).tobytes() == np.asarray(near[2]).tobytes()
 
 
+def _gas(carry, speed, seed=0):
+    """The packing with random velocities of about `speed` added to every grain: a fast,
+    dilating case (grains far from the mean flow)."""
+    state = carry.state
+    kick = speed * jax.random.normal(jax.random.PRNGKey(seed), state.vel.shape, state.vel.dtype)
+    return dataclasses.replace(carry, state=dataclasses.replace(state, vel=state.vel + kick))
+
+
+@pytest.mark.parametrize("budget", ["default", "small"])
+@pytest.mark.parametrize("case", ["dense", "fast", "dilute"])
+def test_lists_in_the_flow_frame_miss_no_touching_pair(start, case, budget):
+    """The lists' clocks in the flow's frame (csrc/dem_steps.cc, Flow) against lists made
+    anew at every step (a skin of 1e-9: a rebuild and a near-list refresh each step):
+    the same bits, so no touching pair was ever missing from the list or the near list.
+    dense: the packing at slow shear; fast: v_w = 10, the walls far faster than the
+    grains beside them; dilute: v_w = 10 with every grain kicked at ~3 (a gas that
+    spreads, the grains far from the mean flow). The small budget (skin 0.02, margin
+    0.005: a few steps of the walls' travel) leaves the bound no slack: a clock that
+    left out a term of it misses touching pairs there."""
+    cfg, carry = start
+    vws = {"dense": [0.3, 0.3], "fast": [10.0, 10.0], "dilute": [10.0, 3.0]}[case]
+    if case == "dilute":
+        carry = _gas(carry, 3.0)
+    width = carry.state.partner.shape[-2]
+    if budget == "small":
+        cfg = cfg._replace(skin=0.02, near_margin=0.005)
+        carry = dem.pairs.attach_list(cfg, carry.state, width)
+    tight = cfg._replace(skin=1e-9)
+    every = run(tight, dem.pairs.attach_list(tight, carry.state, width), vws, 600)
+    flow = run(cfg, carry, vws, 600)
+    for a, b in zip(leaves(every[0].state), leaves(flow[0].state)):
+        assert a.tobytes() == b.tobytes()
+    assert np.asarray(every[1]).tobytes() == np.asarray(flow[1]).tobytes()
+    assert np.asarray(every[2]).tobytes() == np.asarray(flow[2]).tobytes()
+    assert not np.any(np.asarray(flow[0].state.status))
+
+
 def test_chunks_bitwise(start):
     """1200 steps in one call or as 700 then 500 (a fresh list at the split, as a
     resume makes): the same bits."""
@@ -139,6 +177,7 @@ def test_status_flags(start):
     assert out[1] & jstatus.NON_FINITE
 
 
+@pytest.mark.heavy
 def test_derivatives_are_the_references(start):
     """Forward-mode derivatives of the records with respect to the velocities: the
     custom JVP differentiates the reference."""

@@ -188,6 +188,7 @@ def _assert_fell_back(out: dict, reason: str):
     assert out["jax_works"]
 
 
+@pytest.mark.heavy
 def test_kernel_of_a_newer_jaxlib_falls_back(tmp_path):
     """A kernel built against headers one FFI API minor version newer than this jaxlib's
     (as one built against a newer jaxlib): the warning, the pure-JAX path (the same
@@ -215,6 +216,7 @@ def test_kernel_without_version_falls_back(tmp_path):
     assert "pip install -e . --no-build-isolation" in out["reason"]
 
 
+@pytest.mark.heavy
 def test_not_a_kernel_falls_back(tmp_path):
     """A shared object without the handler (the C maths library), a file that is no
     shared object, and no file."""
@@ -229,19 +231,40 @@ def test_not_a_kernel_falls_back(tmp_path):
     _assert_fell_back(_load_in_subprocess(str(tmp_path / "missing.so")), "OSError: ")
 
 
-def test_kernel_object_is_newer_than_its_sources():
-    """In a checkout, the built kernel is at least as new as every file of csrc/: the build
-    is optional, so an edit that fails to compile leaves the old object in place, and the
-    tests would test that object; here they fail instead, naming the rebuild."""
-    from jshear.dem import kernel
+def test_kernel_object_is_built_from_the_sources_beside_it():
+    """In a checkout, the built kernel records the hash of csrc/'s sources as they are now
+    (setup.py, jshear._sources): the build is optional, so an edit that fails to compile
+    leaves the old object in place; the kernel then refuses it (the next test), and here
+    the suite fails, naming the rebuild."""
+    from jshear._sources import source_hash
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    csrc = os.path.join(root, "csrc")
     lib = kernel.library_path()
-    if (not os.path.isdir(csrc) or lib is None or os.environ.get("JSHEAR_KERNEL_LIB")
+    if (kernel.source_dir() is None or lib is None or os.environ.get("JSHEAR_KERNEL_LIB")
             or not os.path.abspath(lib).startswith(os.path.join(root, "jshear") + os.sep)):
         pytest.skip("no kernel built in this checkout")
-    sources = [os.path.join(csrc, name) for name in os.listdir(csrc)]
-    newest = max(sources, key=os.path.getmtime)
-    assert os.path.getmtime(lib) >= os.path.getmtime(newest), (
-        f"{lib} is older than {newest}: its last build failed or was not run "
-        "(`pip install -e . --no-deps` rebuilds it and shows the compiler's errors)")
+    info = kernel.build_info()
+    assert info is not None, kernel.unavailable_reason()
+    assert info["sources"] == source_hash(kernel.source_dir()), (
+        f"{lib} was built from other sources than csrc/: its last build failed or was not "
+        "run (`pip install -e . --no-deps` rebuilds it and shows the compiler's errors)")
+
+
+@needs_kernel
+def test_stale_kernel_falls_back(reloaded, tmp_path):
+    """Sources that differ from the object's (a copy of csrc/ with one line added): the
+    object is refused before registration, the reason naming both hashes and the
+    rebuild; an object named by $JSHEAR_KERNEL_LIB is not checked."""
+    if os.environ.get("JSHEAR_KERNEL_LIB") or kernel.source_dir() is None:
+        pytest.skip("the package's own kernel in a checkout only")
+    edited = tmp_path / "csrc"
+    shutil.copytree(kernel.source_dir(), edited)
+    with open(edited / "dem_steps.cc", "a") as f:
+        f.write("// an edit\n")
+    reloaded.setattr(kernel, "source_dir", lambda: str(edited))
+    assert not kernel.available()
+    reason = kernel.unavailable_reason()
+    assert reason.startswith("RuntimeError: stale kernel: ")
+    assert "pip install -e . --no-build-isolation" in reason
+    kernel._state.clear()
+    reloaded.setenv("JSHEAR_KERNEL_LIB", kernel.library_path() or "")
+    assert kernel.available(), kernel.unavailable_reason()

@@ -52,9 +52,9 @@ CONTACT_KERNELS = ("auto", "compiled", "jax")
 TARGET = "jshear_dem_contact"
 _SYMBOL = "JshearDemContact"
 # XLA registers a handler built against an XLA FFI API version from MIN_FFI_API up to its
-# own, and refuses a newer one (xla/ffi/ffi_api.cc). Every jaxlib from 0.6.1 to 0.10.2
-# registers 0.1; they ship FFI API 0.1 (0.6.1-0.8.0), 0.2 (0.8.1-0.9.0) and 0.3
-# (0.9.1-0.10.2). A different major version is a different ABI.
+# own, and refuses a newer one (xla/ffi/ffi_api.cc). Every jaxlib of the supported range
+# registers 0.1 (which jaxlib ships which version: docs/getting-started.md, "The compiled
+# kernel and jaxlib's FFI API versions"). A different major version is a different ABI.
 MIN_FFI_API = (0, 1)
 REBUILD = ("rebuild it against the installed jaxlib: `pip install -e . --no-build-isolation` "
            "in a jshear checkout (needs setuptools>=77 and a C++17 compiler), or reinstall jshear")
@@ -94,7 +94,9 @@ def _version(v) -> str:
 
 def _build_of(lib) -> dict:
     """What a loaded kernel object was built against (csrc/dem_contact.cc exports it):
-    {"ffi_api": (major, minor), "jaxlib": version}; a RuntimeError where it doesn't say."""
+    {"ffi_api": (major, minor), "jaxlib": version, "sources": the hash of the C++ sources
+    (`jshear._sources`; None from an object that doesn't say)}; a RuntimeError where it
+    doesn't say its FFI API."""
     try:
         major, minor = lib.JshearFfiApiMajor, lib.JshearFfiApiMinor
         built_with = lib.JshearBuiltWithJaxlib
@@ -104,8 +106,36 @@ def _build_of(lib) -> dict:
     major.restype = minor.restype = ctypes.c_int
     major.argtypes = minor.argtypes = built_with.argtypes = []
     built_with.restype = ctypes.c_char_p
+    sources = getattr(lib, "JshearSourceHash", None)
+    if sources is not None:
+        sources.argtypes, sources.restype = [], ctypes.c_char_p
+        sources = (sources() or b"unknown").decode("ascii", "replace")
     return {"ffi_api": (int(major()), int(minor())),
-            "jaxlib": (built_with() or b"unknown").decode("ascii", "replace")}
+            "jaxlib": (built_with() or b"unknown").decode("ascii", "replace"),
+            "sources": sources}
+
+
+def source_dir() -> str | None:
+    """The C++ sources beside the package (a source checkout: <root>/csrc), else None."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    csrc = os.path.join(os.path.dirname(os.path.dirname(here)), "csrc")
+    return csrc if os.path.isfile(os.path.join(csrc, "dem_contact.cc")) else None
+
+
+def _check_sources(path: str, build: dict):
+    """A RuntimeError where the package's own object, in a source checkout, was built
+    from other sources than csrc/ holds now (an edit whose rebuild failed, or was never
+    run, leaves the old object in place). An object named by $JSHEAR_KERNEL_LIB is the
+    user's choice and is not checked."""
+    csrc = source_dir()
+    if csrc is None or os.environ.get("JSHEAR_KERNEL_LIB"):
+        return
+    from jshear._sources import source_hash
+    now = source_hash(csrc)
+    if build["sources"] != now:
+        raise RuntimeError(
+            f"stale kernel: {os.path.basename(path)} was built from other C++ sources "
+            f"(hash {build['sources']}) than {csrc} holds now ({now}); {REBUILD}")
 
 
 def _check_ffi_api(build: dict):
@@ -136,6 +166,7 @@ def _load() -> bool:
         fn = getattr(lib, _SYMBOL)
         build = _build_of(lib)
         _check_ffi_api(build)  # before XLA sees the handler
+        _check_sources(path, build)
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(fn), platform="cpu")
     except Exception as e:  # noqa: BLE001 -- any load failure means: fall back to JAX
         _state.update(ok=False, reason=f"{type(e).__name__}: {e}")
