@@ -225,12 +225,38 @@ def stamped(lines) -> list:
     return lines[:at + 1] + ["", stamp()] + lines[at + 1:]
 
 
+def unpublishable() -> str | None:
+    """Why a result may not go into RESULTS.md (None where it may): the tree has changes
+    not committed (RESULTS.md itself aside), so no commit names the code that ran; or the
+    package's compiled kernel was built from other sources than csrc/ holds (it is then
+    refused, and the run measured the pure-JAX fallback)."""
+    out = subprocess.run(["git", "status", "--porcelain", "--", ".."], cwd=HERE,
+                         capture_output=True, text=True)
+    dirty = [line for line in out.stdout.splitlines()
+             if not line.endswith("benchmarks/RESULTS.md")]
+    if out.returncode == 0 and dirty:
+        return f"uncommitted changes ({dirty[0].strip()}, ...): commit first"
+    from jshear.dem import kernel
+    reason = kernel.unavailable_reason()
+    if reason and "stale kernel" in reason:
+        return reason
+    return None
+
+
 def publish(name, lines):
     """Print a section (a list of markdown lines, markers included), stamped with its
     date, commit and machine, and write it into benchmarks/RESULTS.md between its
-    markers."""
+    markers, unless `unpublishable()` says why not (then it is only printed, and the
+    environment variable JSHEAR_BENCH_DRAFT=1 is what asked for that)."""
     text = "\n".join(stamped(lines))
     print(text)
+    problem = unpublishable()
+    if problem and os.environ.get("JSHEAR_BENCH_DRAFT") != "1":
+        raise SystemExit(f"not written into RESULTS.md: {problem} (JSHEAR_BENCH_DRAFT=1 "
+                         "prints a draft without writing it)")
+    if problem:
+        print(f"(a draft, not written into RESULTS.md: {problem})")
+        return
     write_section(os.path.join(HERE, "RESULTS.md"), name, text)
 
 

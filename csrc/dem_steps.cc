@@ -158,19 +158,24 @@ __attribute__((always_inline)) inline void kick_drift_impl(
   }
 }
 
-// The squared displacement from the list's position carried by the flow (c tau; 0 with
-// the absolute clocks, the same bits as pos - ref).
+// The largest squared displacement of a grain from its list's position carried by the
+// flow (c tau along x; 0 with the absolute clocks, the same bits as pos - ref), at the
+// minimum image. A NaN displacement is passed over (as the absolute test's comparison
+// did); the step's status flags it.
 template <typename T>
-__attribute__((always_inline)) inline void moved_impl(int64_t n2, T tau, const T* __restrict pos,
-                                                      const T* __restrict ref,
-                                                      const T* __restrict flow2,
-                                                      const T* __restrict side2,
-                                                      T* __restrict sq) {
-#pragma omp simd
-  for (int64_t k = 0; k < n2; ++k) {
-    const T d = min_image((pos[k] - ref[k]) - flow2[k] * tau, side2[k]);
-    sq[k] = d * d;
+__attribute__((always_inline)) inline T moved_impl(int64_t n, T tau, T lx, T lz,
+                                                   const T* __restrict pos,
+                                                   const T* __restrict ref,
+                                                   const T* __restrict flow2) {
+  T most = T(0);
+#pragma omp simd reduction(max : most)
+  for (int64_t i = 0; i < n; ++i) {
+    const T dx = min_image((pos[2 * i] - ref[2 * i]) - flow2[2 * i] * tau, lx);
+    const T dz = min_image(pos[2 * i + 1] - ref[2 * i + 1], lz);
+    const T d = dx * dx + dz * dz;
+    most = d > most ? d : most;
   }
+  return most;
 }
 
 template <typename T>
@@ -218,9 +223,9 @@ __attribute__((always_inline)) inline void bins_impl(int64_t n, const T* __restr
                                      const T* mass2, T* pos, const T* side2) {              \
     kick_drift_impl<T>(n2, half, dt, vel, force, mass2, pos, side2);                        \
   }                                                                                         \
-  JSHEAR_CLONES void moved_pass(int64_t n2, T tau, const T* pos, const T* ref,              \
-                                const T* flow2, const T* side2, T* sq) {                    \
-    moved_impl<T>(n2, tau, pos, ref, flow2, side2, sq);                                     \
+  JSHEAR_CLONES T moved_pass(int64_t n, T tau, T lx, T lz, const T* pos, const T* ref,     \
+                             const T* flow2) {                                              \
+    return moved_impl<T>(n, tau, lx, lz, pos, ref, flow2);                                  \
   }                                                                                         \
   JSHEAR_CLONES void drag_kick_pass(int64_t n2, T half, T drag, T* vel, T* force,           \
                                     const T* mass2, T* sq) {                                \
@@ -488,9 +493,8 @@ bool drift(const Scene<T>& sc, const State<T>& s, bool friction, Tables<T>& tb, 
     fl.tau = fl.tau + dt;
     fl.tau_near = fl.tau_near + dt;
   }
-  moved_pass(2 * n, fl.tau, s.pos, s.reference, tb.flow2, tb.side2, tb.sq);
-  T d2_bulk = T(0), d2_wall = T(0);
-  for (int64_t i = 0; i < n; ++i) d2_bulk = std::max(d2_bulk, tb.sq[2 * i] + tb.sq[2 * i + 1]);
+  const T d2_bulk = moved_pass(n, fl.tau, lx, lz, s.pos, s.reference, tb.flow2);
+  T d2_wall = T(0);
   for (int64_t w = 0; w < 2 && nw; ++w) {
     const T zw = w == 0 ? sc.z_bottom : *s.top_z;
     const T shift = fl.on ? (w == 0 ? *s.vw : -*s.vw) * fl.tau : T(0);
