@@ -38,7 +38,7 @@ DURATIONS = (2.0, 8.0)  # time units; the rate from their difference (the later 
 CHUNK = 0.5             # time units per chunk (the same program for both durations)
 EVERY_TARGET = 20       # LAMMPS samples about every this many steps (a divisor of a window)
 SKINS = (0.2, 0.3, 0.5)
-ROUNDS = 3
+ROUNDS = 5
 
 
 def packings(n_grains, lx, seeds):
