@@ -57,7 +57,7 @@ def prepare(n_grains, lx, dtype, contact_kernel="auto", skin=None, paths=None):
     import numpy as np
 
     from jshear import dem
-    from jshear.program import member_keys, member_params
+    from jshear.run.program import member_keys, member_params
     extra = {} if skin is None else {"skin": skin}
     walls = os.environ.get("DEM_BENCH_WALLS", "pressure")  # goal(): "fixed", as LAMMPS's
     if walls != "pressure":
@@ -117,7 +117,7 @@ def jshear_case(n_grains, lx, members, group, steps, dtype, path, vw=1.0):
     import jax.numpy as jnp
     import numpy as np
 
-    from jshear.devices import in_groups
+    from jshear.run.devices import in_groups
     name, _, skin = path.partition("@")  # "compiled@0.2": the path at skin 0.2
     name, _, margin = name.partition("#")  # "compiled#0.02": at near-list margin 0.02
     contact_kernel, paths = PATH_KERNEL[name]
@@ -239,7 +239,7 @@ def lammps_case(n_grains, lx, steps, vw=1.0, skin=0.3):
 
 
 def prog_law(prog):
-    from jshear.contact import ContactLaw
+    from jshear.dem.contact import ContactLaw
     c = prog.config
     return ContactLaw(c["kn"], c["kt"], c["gamma_n"], c["gamma_t"], c["mu"], c["limit_damping"])
 

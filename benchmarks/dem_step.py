@@ -35,7 +35,7 @@ def measure(n_grains, lx):
 
     from dem import prepare
     from jshear import dem
-    from jshear.contact import pair_force
+    from jshear.dem.contact import pair_force
     prog, carry, _ = prepare(n_grains, lx, "float64")
     # The pure-JAX step (benchmarks/dem_kernel.py times the compiled kernel against it)
     cfg = dem.DemParams(n_grains=n_grains, lx=lx, duration=1.0, dtype="float64",

@@ -50,7 +50,7 @@ def chunk(n_grains, lx, members, dtype, kernel, steps, device):
     import jax.numpy as jnp
 
     from jshear import dem
-    from jshear.program import member_keys, member_params
+    from jshear.run.program import member_keys, member_params
     prog = dem.program(vw=[1.0], seeds=1, n_grains=n_grains, lx=lx, duration=1.0,
                        n_blocks=1, dtype=dtype, contact_kernel=kernel,
                        packings=packings(n_grains, lx))

@@ -71,7 +71,7 @@ def main():
 
     p = pk.params
     gamma_n, t_c = p.collision()
-    textbook, _ = jshear.contact.collision(p.kn, math.pi / 8, p.restitution,
+    textbook, _ = jshear.dem.contact.collision(p.kn, math.pi / 8, p.restitution,
                                            limit_damping=False)
     within = times[err < 1e-8]
     lines = [

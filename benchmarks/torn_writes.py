@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 from helpers import assert_same_result  # noqa: E402
 
 import jshear  # noqa: E402
-import jshear.driver as jdriver  # noqa: E402
+import jshear.run.driver as jdriver  # noqa: E402
 
 ARGS = dict(delta=[0.05, 0.3, 0.7], seeds=3, L=24, steps=1200, burn_in=150, n_blocks=8,
             series=("stress", "n_sb"), progress=False)
@@ -298,7 +298,7 @@ def short(err: BaseException) -> str:
 @contextlib.contextmanager
 def resume_starts():
     """A list that notes, for each resumed run, the commits done (warm-up + recorded
-    chunks) it starts from (`jshear.driver._drive`'s store)."""
+    chunks) it starts from (`jshear.run.driver._drive`'s store)."""
     seen, real = [], jdriver._drive
 
     def spy(program, store, **kwargs):

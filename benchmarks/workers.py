@@ -1,6 +1,6 @@
 """The default sweeps (`python -m jshear sweep dem|meso`, their CLI defaults) three ways:
 one process on one CPU device, one process on two CPU devices (`JSHEAR_CPU_DEVICES=2`,
-members sharded by `jshear.devices`) and 2 worker processes (`workers=2`), each call in
+members sharded by `jshear.run.devices`) and 2 worker processes (`workers=2`), each call in
 a fresh process with jax's persistent compilation cache off (all pay their compilation)
 and warm, in the same run; then a longer DEM sweep (100 time units), cache off. Writes a
 section to benchmarks/RESULTS.md.

@@ -26,7 +26,8 @@
 //   pair_meff             [M, P]
 //   pair_slot             [M, P] int32   valid where < W n
 //   xi                    [M, 2, P]      history ([M, 0, P] without friction)
-// Attributes give the law, n_wall, friction and width W (the rows' slots); n is the
+// The attribute "law" (LawAttrs: dem_contact_core.h) gives the law, n_wall, friction and
+// width W (the rows' slots); n is the
 // results', P pair_i's. Every buffer's type and shape is checked first
 // (csrc/ffi_batch.h): a mismatch is an invalid-argument error naming it.
 // Results:
@@ -70,6 +71,7 @@ ffi::Error run(const Law<T>& law, int64_t n_wall, int64_t W, ffi::AnyBuffer x,
     Dims member;
     int64_t stride;
   };
+  enum { kX, kZ, kVx, kVz, kRadius, kOmega, kPairI, kPairJ, kMeff, kPairSlot, kXi };
   In ins[] = {{"x", &x, F, {n_total}, 0},           {"z", &z, F, {n_total}, 0},
               {"vx", &vx, F, {n_total}, 0},         {"vz", &vz, F, {n_total}, 0},
               {"radius", &radius, F, {n_total}, 0},
@@ -90,8 +92,9 @@ ffi::Error run(const Law<T>& law, int64_t n_wall, int64_t W, ffi::AnyBuffer x,
     auto g = [&](int idx) {
       return ins[idx].b->template reinterpret_data<int32_t>() + k * ins[idx].stride;
     };
-    m.x = f(0); m.z = f(1); m.vx = f(2); m.vz = f(3); m.radius = f(4); m.omega = f(5);
-    m.pair_i = g(6); m.pair_j = g(7); m.meff = f(8); m.pair_slot = g(9); m.xi = f(10);
+    m.x = f(kX); m.z = f(kZ); m.vx = f(kVx); m.vz = f(kVz); m.radius = f(kRadius);
+    m.omega = f(kOmega); m.pair_i = g(kPairI); m.pair_j = g(kPairJ); m.meff = f(kMeff);
+    m.pair_slot = g(kPairSlot); m.xi = f(kXi);
     m.force = force.reinterpret_data<T>() + k * 2 * n;
     m.torque = law.friction ? torque.reinterpret_data<T>() + k * n : nullptr;
     m.xi_out = law.friction ? xi_out.reinterpret_data<T>() + k * 2 * P : nullptr;
@@ -102,10 +105,7 @@ ffi::Error run(const Law<T>& law, int64_t n_wall, int64_t W, ffi::AnyBuffer x,
   return ffi::Error::Success();
 }
 
-ffi::Error dem_contact_impl(double kn, double kt, double gamma_n, double gamma_t, double mu,
-                            bool limit_damping, double dt, double lx, double lz,
-                            double max_overlap, int64_t n_wall, bool friction, int64_t width,
-                            ffi::AnyBuffer x, ffi::AnyBuffer z, ffi::AnyBuffer vx,
+ffi::Error dem_contact_impl(const LawAttrs& attrs, ffi::AnyBuffer x, ffi::AnyBuffer z, ffi::AnyBuffer vx,
                             ffi::AnyBuffer vz, ffi::AnyBuffer radius, ffi::AnyBuffer omega,
                             ffi::AnyBuffer pair_i, ffi::AnyBuffer pair_j,
                             ffi::AnyBuffer pair_meff, ffi::AnyBuffer pair_slot,
@@ -115,20 +115,15 @@ ffi::Error dem_contact_impl(double kn, double kt, double gamma_n, double gamma_t
                             ffi::Result<ffi::AnyBuffer> wall,
                             ffi::Result<ffi::AnyBuffer> excess) {
   const auto dtype = x.element_type();
-  if (dtype == ffi::DataType::F64) {
-    Law<double> law{kn, kt, gamma_n, gamma_t, mu, dt, lx, lz, max_overlap, limit_damping,
-                    friction};
-    return run<double>(law, n_wall, width, x, z, vx, vz, radius, omega, pair_i, pair_j,
-                       pair_meff, pair_slot, xi, *force, *torque, *xi_out, *wall, *excess);
-  }
-  if (dtype == ffi::DataType::F32) {
-    // The JAX law's Python constants are weakly typed: they act in the arrays' dtype.
-    Law<float> law{float(kn), float(kt), float(gamma_n), float(gamma_t), float(mu),
-                   float(dt), float(lx), float(lz), float(max_overlap), limit_damping,
-                   friction};
-    return run<float>(law, n_wall, width, x, z, vx, vz, radius, omega, pair_i, pair_j,
-                      pair_meff, pair_slot, xi, *force, *torque, *xi_out, *wall, *excess);
-  }
+  const int64_t n_wall = attrs.n_wall, W = attrs.width;
+  if (dtype == ffi::DataType::F64)
+    return run<double>(law_of<double>(attrs), n_wall, W, x, z, vx, vz, radius, omega, pair_i,
+                       pair_j, pair_meff, pair_slot, xi, *force, *torque, *xi_out, *wall,
+                       *excess);
+  if (dtype == ffi::DataType::F32)
+    return run<float>(law_of<float>(attrs), n_wall, W, x, z, vx, vz, radius, omega, pair_i,
+                      pair_j, pair_meff, pair_slot, xi, *force, *torque, *xi_out, *wall,
+                      *excess);
   return ffi::Error::InvalidArgument(std::string("dem_contact: x is ") + type_name(dtype) +
                                      ", expected float32 or float64");
 }
@@ -138,19 +133,7 @@ ffi::Error dem_contact_impl(double kn, double kt, double gamma_n, double gamma_t
 XLA_FFI_DEFINE_HANDLER_SYMBOL(
     JshearDemContact, dem_contact_impl,
     ffi::Ffi::Bind()
-        .Attr<double>("kn")
-        .Attr<double>("kt")
-        .Attr<double>("gamma_n")
-        .Attr<double>("gamma_t")
-        .Attr<double>("mu")
-        .Attr<bool>("limit_damping")
-        .Attr<double>("dt")
-        .Attr<double>("lx")
-        .Attr<double>("lz")
-        .Attr<double>("max_overlap")
-        .Attr<int64_t>("n_wall")
-        .Attr<bool>("friction")
-        .Attr<int64_t>("width")
+        .Attr<LawAttrs>("law")
         .Arg<ffi::AnyBuffer>()  // x
         .Arg<ffi::AnyBuffer>()  // z
         .Arg<ffi::AnyBuffer>()  // vx

@@ -44,6 +44,27 @@ inline double now() {
 
 namespace ffi = xla::ffi;
 
+// The contact law's attributes, one dictionary attribute "law" of every handler that runs
+// the law (dem_contact, dem_steps), built by one Python function
+// (jshear.dem.kernel.law_attributes) and decoded by XLA FFI's struct decoding.
+struct LawAttrs {
+  double kn, kt, gamma_n, gamma_t, mu;
+  bool limit_damping;
+  double dt, lx, lz, max_overlap;
+  int64_t n_wall;
+  bool friction;
+  int64_t width;
+};
+
+XLA_FFI_REGISTER_STRUCT_ATTR_DECODING(
+    LawAttrs, ::xla::ffi::StructMember<double>("kn"), ::xla::ffi::StructMember<double>("kt"),
+    ::xla::ffi::StructMember<double>("gamma_n"), ::xla::ffi::StructMember<double>("gamma_t"),
+    ::xla::ffi::StructMember<double>("mu"), ::xla::ffi::StructMember<bool>("limit_damping"),
+    ::xla::ffi::StructMember<double>("dt"), ::xla::ffi::StructMember<double>("lx"),
+    ::xla::ffi::StructMember<double>("lz"), ::xla::ffi::StructMember<double>("max_overlap"),
+    ::xla::ffi::StructMember<int64_t>("n_wall"), ::xla::ffi::StructMember<bool>("friction"),
+    ::xla::ffi::StructMember<int64_t>("width"));
+
 namespace {
 
 constexpr int64_t kPart = 8;  // a particle's entries in the interleaved tables (64 bytes)
@@ -53,6 +74,14 @@ struct Law {
   T kn, kt, gamma_n, gamma_t, mu, dt, lx, lz, max_overlap;
   bool limit_damping, friction;
 };
+
+// The law in the arrays' dtype (the JAX law's Python constants are weakly typed: they act
+// in that dtype).
+template <typename T>
+Law<T> law_of(const LawAttrs& a) {
+  return Law<T>{T(a.kn), T(a.kt), T(a.gamma_n), T(a.gamma_t), T(a.mu), T(a.dt), T(a.lx),
+                T(a.lz), T(a.max_overlap), a.limit_damping, a.friction};
+}
 
 // Per-member views.
 template <typename T>

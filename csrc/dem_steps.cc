@@ -669,6 +669,13 @@ void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Ta
   *s.t = int32_t(t);
 }
 
+// The updated buffers, in the order of the outputs that alias them (jshear.dem.
+// compiled_steps.UPDATED, then t, need, rows and profile).
+enum Updated : int {
+  kPos, kVel, kOmega, kForce, kTorque, kWallOffset, kTopZ, kTopVz, kTime, kWallForce, kXi,
+  kStatus, kT, kNeed, kRows, kProfile, kUpdated
+};
+
 struct Buffers {
   ffi::AnyBuffer pos, vel, omega, force, torque, radius, mass, inertia, wall_x0, wall_offset,
       top_z, top_vz, time, wall_force, xi, status, pair_i, pair_j, pair_slot, meff, reference,
@@ -716,7 +723,6 @@ ffi::Error check(Scene<T>& sc, const Buffers& in, ffi::Result<ffi::AnyBuffer>* o
       {"pair_i", in.pair_i, I, {P}},       {"pair_j", in.pair_j, I, {P}},
       {"pair_slot", in.pair_slot, I, {P}}, {"pair_meff", in.meff, F, {P}},
       {"reference", in.reference, F, {sc.n_total, 2}}, {"vw", in.vw, F, {}}};
-  constexpr int kUpdated = 16;
   JSHEAR_CHECK(check_buffer(who, "pair_i", in.pair_i, I, batch, {P}));  // P's, first
   for (const auto& w : wants) JSHEAR_CHECK(check_buffer(who, w.name, w.b, w.type, batch, w.member));
   for (int k = 0; k < kUpdated; ++k) {
@@ -755,11 +761,12 @@ ffi::Error run(const Scene<T>& scene_in, const Buffers& in, ffi::Result<ffi::Any
 #endif
   for (int64_t k = 0; k < M; ++k) {
     State<T> s;
-    s.pos = f(0, k * 2 * n); s.vel = f(1, k * 2 * n); s.omega = f(2, k * n_rot);
-    s.force = f(3, k * 2 * n); s.torque = f(4, k * n_rot); s.wall_offset = f(5, k * 2);
-    s.top_z = f(6, k); s.top_vz = f(7, k); s.time = f(8, k); s.wall_force = f(9, k * 4);
-    s.xi = f(10, k * n_xi); s.status = g(11, k); s.t = g(12, k);
-    s.rows = f(14, k * 7 * sc.n_steps); s.profile = f(15, k * 2 * sc.n_steps * sc.n_bins);
+    s.pos = f(kPos, k * 2 * n); s.vel = f(kVel, k * 2 * n); s.omega = f(kOmega, k * n_rot);
+    s.force = f(kForce, k * 2 * n); s.torque = f(kTorque, k * n_rot);
+    s.wall_offset = f(kWallOffset, k * 2); s.top_z = f(kTopZ, k); s.top_vz = f(kTopVz, k);
+    s.time = f(kTime, k); s.wall_force = f(kWallForce, k * 4); s.xi = f(kXi, k * n_xi);
+    s.status = g(kStatus, k); s.t = g(kT, k); s.rows = f(kRows, k * 7 * sc.n_steps);
+    s.profile = f(kProfile, k * 2 * sc.n_steps * sc.n_bins);
     s.radius = in.radius.reinterpret_data<T>() + k * n;
     s.mass = in.mass.reinterpret_data<T>() + k * n;
     s.inertia = in.inertia.reinterpret_data<T>() + k * n_rot;
@@ -770,16 +777,14 @@ ffi::Error run(const Scene<T>& scene_in, const Buffers& in, ffi::Result<ffi::Any
     s.pair_i = in.pair_i.reinterpret_data<int32_t>() + k * P;
     s.pair_j = in.pair_j.reinterpret_data<int32_t>() + k * P;
     s.pair_slot = in.pair_slot.reinterpret_data<int32_t>() + k * P;
-    s.need = out[13]->template reinterpret_data<bool>() + k;
+    s.need = out[kNeed]->template reinterpret_data<bool>() + k;
     member_steps<T>(sc, s, scratch, tables, near);
   }
   return ffi::Error::Success();
 }
 
 ffi::Error dem_steps_impl(
-    double kn, double kt, double gamma_n, double gamma_t, double mu, bool limit_damping,
-    double dt, double lx, double lz, double max_overlap, int64_t n_wall, bool friction,
-    int64_t width, int64_t n_steps, int64_t n_bins, bool with_profile, double pressure,
+    const LawAttrs& law, int64_t n_steps, int64_t n_bins, bool with_profile, double pressure,
     double wall_mass, double z_bottom, double wall_radius, double skin, double drag,
     bool moves_top, double margin, int64_t bit_non_finite, int64_t bit_escaped, int64_t bit_excess,
     ffi::AnyBuffer pos, ffi::AnyBuffer vel, ffi::AnyBuffer omega, ffi::AnyBuffer force,
@@ -799,8 +804,8 @@ ffi::Error dem_steps_impl(
     ffi::Result<ffi::AnyBuffer> o_need, ffi::Result<ffi::AnyBuffer> o_rows,
     ffi::Result<ffi::AnyBuffer> o_profile) {
   const auto dtype = pos.element_type();
-  // The outputs alias these inputs, in this order (jshear.dem.compiled_steps).
-  ffi::Result<ffi::AnyBuffer> outs[] = {o_pos,    o_vel,        o_omega,  o_force,
+  // The outputs alias these inputs, in this order (Updated; jshear.dem.compiled_steps).
+  ffi::Result<ffi::AnyBuffer> outs[kUpdated] = {o_pos,    o_vel,        o_omega,  o_force,
                                         o_torque, o_wall_offset, o_top_z, o_top_vz,
                                         o_time,   o_wall_force, o_xi,     o_status,
                                         o_t,      o_need,       o_rows,   o_profile};
@@ -811,9 +816,8 @@ ffi::Error dem_steps_impl(
   auto scene = [&](auto zero) {
     using T = decltype(zero);
     Scene<T> sc;
-    sc.law = Law<T>{T(kn), T(kt), T(gamma_n), T(gamma_t), T(mu), T(dt), T(lx), T(lz),
-                    T(max_overlap), limit_damping, friction};
-    sc.n_wall = n_wall; sc.W = width; sc.n_steps = n_steps; sc.n_bins = n_bins;
+    sc.law = law_of<T>(law);
+    sc.n_wall = law.n_wall; sc.W = law.width; sc.n_steps = n_steps; sc.n_bins = n_bins;
     sc.pressure = T(pressure); sc.wall_mass = T(wall_mass); sc.z_bottom = T(z_bottom);
     sc.wall_radius = T(wall_radius);
     const T half_skin = T(skin) / T(2);
@@ -836,19 +840,7 @@ ffi::Error dem_steps_impl(
 XLA_FFI_DEFINE_HANDLER_SYMBOL(
     JshearDemSteps, dem_steps_impl,
     ffi::Ffi::Bind()
-        .Attr<double>("kn")
-        .Attr<double>("kt")
-        .Attr<double>("gamma_n")
-        .Attr<double>("gamma_t")
-        .Attr<double>("mu")
-        .Attr<bool>("limit_damping")
-        .Attr<double>("dt")
-        .Attr<double>("lx")
-        .Attr<double>("lz")
-        .Attr<double>("max_overlap")
-        .Attr<int64_t>("n_wall")
-        .Attr<bool>("friction")
-        .Attr<int64_t>("width")
+        .Attr<LawAttrs>("law")
         .Attr<int64_t>("n_steps")
         .Attr<int64_t>("n_bins")
         .Attr<bool>("with_profile")

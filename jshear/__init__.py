@@ -17,28 +17,34 @@ The models are found through `jshear.models` and imported when first used
 (`jshear.dem`, `jshear.meso`).
 """
 
-from jshear._version import __version__  # noqa: E402
-from jshear import compilation as _compilation  # noqa: E402
-from jshear.compilation import enable_compilation_cache  # noqa: E402
+from jshear import _moved, models, observables, status
+from jshear._version import __version__
+from jshear._x64 import scope as x64
+from jshear.io import SweepLocked, load, merge
+from jshear.io.commits import WriteError
+from jshear.plan import plan
+from jshear.result import Result
+from jshear.run import compilation as _compilation
+from jshear.run import devices as _devices
+from jshear.run.compilation import enable_compilation_cache
+from jshear.run.devices import use_cpu_devices
+from jshear.run.program import Program
+from jshear.run.stopping import SweepStopped
+from jshear.run.sweeps import sweep
+from jshear.status import SimulationError
 
-# JSHEAR_COMPILATION_CACHE=<folder>: the user's opt-in to jax's persistent cache.
-_compilation.cache_from_env()
-from jshear import devices as _devices  # noqa: E402
+def _read_environment():
+    """The environment's settings, read once at import (none of them creates a jax array
+    or starts a backend, so the device count can still be set):
+    JSHEAR_COMPILATION_CACHE=<folder>|off, the user's opt-in to jax's persistent cache;
+    JSHEAR_CPU_DEVICES=N|auto, one process runs a sweep on N CPU devices
+    (`jshear.run.devices`)."""
+    _compilation.cache_from_env()
+    _devices.from_env()
 
-# JSHEAR_CPU_DEVICES=N|auto: one process runs a sweep on N CPU devices (jshear.devices).
-_devices.from_env()
-from jshear.devices import use_cpu_devices  # noqa: E402
-from jshear import models, observables, status  # noqa: E402
-from jshear.sweeps import sweep  # noqa: E402
-from jshear.io import load, merge  # noqa: E402
-from jshear.plan import plan  # noqa: E402
-from jshear.program import Program  # noqa: E402
-from jshear.result import Result  # noqa: E402
-from jshear.status import SimulationError  # noqa: E402
-from jshear.stopping import SweepStopped  # noqa: E402
-from jshear.commits import WriteError  # noqa: E402
-from jshear.io import SweepLocked  # noqa: E402
-from jshear._x64 import scope as x64  # noqa: E402
+
+_read_environment()
+_moved.install()
 
 __all__ = ["sweep", "plan", "load", "merge", "use_cpu_devices", "enable_compilation_cache",
            "x64", "Result", "Program", "SimulationError", "SweepStopped", "WriteError", "SweepLocked",
@@ -47,7 +53,7 @@ __all__ = ["sweep", "plan", "load", "merge", "use_cpu_devices", "enable_compilat
 
 def __getattr__(name):
     # `jshear.meso`, `jshear.dem`, `jshear.lammps` without importing them up front.
-    if name in ("meso", "dem", "lammps"):
+    if name in ("meso", "dem", "lammps", "run") or f"jshear.{name}" in _moved.MOVED:
         import importlib
         return importlib.import_module(f"jshear.{name}")
     raise AttributeError(f"module 'jshear' has no attribute {name!r}")

@@ -1,7 +1,7 @@
 """Command line: `python -m jshear sweep MODEL [options]` and `python -m jshear plot FILE`.
 
 The sweep options come from the model (`jshear.models`): its sweep axis, the options
-every sweep shares (`jshear.options`) and the fields of its parameters dataclass
+every sweep shares (`jshear.run.options`) and the fields of its parameters dataclass
 (`jshear.params`), spelled with dashes: `--burn-in 2000`, `--delta 0.1 0.3 1.0`.
 """
 
@@ -14,7 +14,7 @@ import sys
 import numpy as np
 
 from jshear import models
-from jshear import options as joptions
+from jshear.run import options as joptions
 from jshear import params as jparams
 
 _TRUE, _FALSE, _NONE = ("true", "yes", "1", "on"), ("false", "no", "0", "off"), ("none", "auto")
@@ -147,7 +147,7 @@ def _start_devices(argv) -> str | None:
     known, _ = pre.parse_known_args(argv[1:])
     if known.workers is not None:
         return None  # the workers make their own
-    from jshear import devices as jdevices
+    from jshear.run import devices as jdevices
     try:
         jdevices.use_cpu_devices(jdevices.count(known.devices, "--devices"))
     except ValueError as err:

@@ -36,9 +36,9 @@ from jshear import params as jparams
 from jshear import random as jrandom
 from jshear._checks import check_choice, check_dtype, check_int
 from jshear.models import ModelSpec, ObservableSpec
-from jshear.options import build as build_program
+from jshear.run.options import build as build_program
 from jshear.params import normalise, param
-from jshear.program import Program, batched_fns
+from jshear.run.program import Program, batched_fns
 
 BOUNDARIES = ("open", "periodic")
 MEASURES = ("mean", "onset", "peak")
@@ -297,7 +297,7 @@ MODEL = ModelSpec(
 def program(**kwargs):
     """The mesoscopic model as a sweep Program, from the keyword arguments of
     `jshear.sweep("meso", ...)`: `delta` (the sweep axis, >= 0), `seeds`, the shared
-    options (`jshear.options`: seed, n_blocks, chunk_blocks, observables among "stress",
+    options (`jshear.run.options`: seed, n_blocks, chunk_blocks, observables among "stress",
     "n_failed", "n_sb", "avalanche_sizes" (which stores the stress series), series) and
     the fields of `MesoParams`."""
     return build_program(MODEL, **kwargs)

@@ -68,7 +68,7 @@ class Model(Protocol):
       figures: {figure kind: file name} of the paper figures it supports (`plots`).
       compare_with: a model whose result the plots put beside this one's, or None.
       check_axis(values) -> `[P]` float array (or a ValueError naming the axis).
-      build(values, params, options) -> `jshear.program.Program`.
+      build(values, params, options) -> `jshear.run.program.Program`.
       default_discard(params) -> transient (time units) left out of plotted averages.
     Optional result extras, called by `Result` (e.g. `Result.profile_z()`):
       profile_z(result), strain(result).

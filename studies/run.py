@@ -105,7 +105,7 @@ def run_part(name: str, deadline: float) -> bool | None:
                                                                   * res.data["stress"].shape[1]),
                       timing={k: round(float(v), 3) for k, v in res.timing.items()
                               if isinstance(v, (int, float))},
-                      devices=len(jshear.devices.resolve("auto")), when=time.strftime("%FT%T"))
+                      devices=len(jshear.run.devices.resolve("auto")), when=time.strftime("%FT%T"))
         with open(layout.COSTS, "a") as f:
             f.write(json.dumps(record) + "\n")
         print(json.dumps(record), flush=True)

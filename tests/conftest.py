@@ -20,7 +20,7 @@ if _SUITE not in os.environ:
 os.environ["JSHEAR_COMPILATION_CACHE"] = os.path.join(
     os.environ[_SUITE], "jax-cache-" + os.environ.get("PYTEST_XDIST_WORKER", "main"))
 # Under xdist (`-n 2`) each worker is one process on one core: XLA's own threads in each
-# would oversubscribe the cores (as jshear's sweep workers, `jshear.workers`).
+# would oversubscribe the cores (as jshear's sweep workers, `jshear.run.workers`).
 if "PYTEST_XDIST_WORKER" in os.environ and "XLA_FLAGS" not in os.environ:
     os.environ["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 os.makedirs(os.environ["JSHEAR_COMPILATION_CACHE"], exist_ok=True)

@@ -5,7 +5,9 @@ refusals a new user meets before anything runs."""
 import ast
 import pathlib
 import shutil
+import subprocess
 import sys
+import textwrap
 
 import h5py
 import numpy as np
@@ -16,8 +18,9 @@ from helpers import assert_same_result, find_cycle, import_graph
 
 import jshear
 import toy_model
-from jshear import cli, models, options
-from jshear.program import Program, SweepOptions
+from jshear import _moved, cli, models
+from jshear.run import options
+from jshear.run.program import Program, SweepOptions
 
 PACKAGE = pathlib.Path(jshear.__file__).parent
 DATA = pathlib.Path(__file__).parent / "data"
@@ -27,15 +30,16 @@ DATA = pathlib.Path(__file__).parent / "data"
 
 def test_no_import_cycles_among_jshear_modules():
     graph = import_graph(PACKAGE.parent, PACKAGE)
-    assert "jshear.dem.step" in graph and "jshear.driver" in graph
-    assert "jshear.program" in graph["jshear.driver"]  # the reader sees real edges
+    assert "jshear.dem.step" in graph and "jshear.run.driver" in graph
+    assert "jshear.run.program" in graph["jshear.run.driver"]  # the reader sees real edges
     assert find_cycle(graph) is None, find_cycle(graph)
 
 
-def test_driver_cli_plan_plots_result_name_no_model():
-    files = [PACKAGE / f"{module}.py" for module in (
-        "driver", "sweeps", "workers", "cli", "plan", "plots", "result", "options", "program")]
-    files += sorted((PACKAGE / "io").glob("*.py"))  # the sweep file's package
+def test_runner_files_and_analysis_name_no_model():
+    """The runner (jshear/run/), the sweep file's package, the command line and the
+    analysis know models only through their protocol: no model's name or module."""
+    files = [PACKAGE / f"{module}.py" for module in ("cli", "plan", "plots", "result")]
+    files += sorted((PACKAGE / "run").glob("*.py")) + sorted((PACKAGE / "io").glob("*.py"))
     for path in files:
         module = path.name
         text = path.read_text()
@@ -305,3 +309,29 @@ def test_options_are_validated_by_name():
         options.build("meso", delta=[0.1], seeds=1, vw=[1.0])
     with pytest.raises(ValueError, match=r"seeds is required"):
         options.build("meso", delta=[0.1])
+
+
+# --- moved modules -------------------------------------------------------------------
+
+def test_moved_module_paths_still_import_with_a_warning():
+    """Each old path of a moved module, in a fresh process (no module cached): `import`
+    gives the new module itself, with a DeprecationWarning that names the new path, and so
+    does `from jshear import` and the attribute."""
+    code = textwrap.dedent("""
+        import importlib, warnings
+        import jshear
+        from jshear._moved import MOVED
+        for old, new in MOVED.items():
+            with warnings.catch_warnings(record=True) as seen:
+                warnings.simplefilter("always", DeprecationWarning)
+                module = importlib.import_module(old)
+            assert module is importlib.import_module(new), old
+            assert any(new in str(w.message) for w in seen), (old, seen)
+            name = old.rsplit(".", 1)[1]
+            assert getattr(jshear, name) is module, old
+            exec(f"from jshear import {name} as again")
+            assert again is module, old
+        print(len(MOVED))
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.stdout.strip() == str(len(_moved.MOVED)), out.stderr[-2000:]

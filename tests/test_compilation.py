@@ -6,7 +6,7 @@ import pytest
 from conftest import DEM_SMALL
 
 import jshear
-from jshear import compilation
+from jshear.run import compilation
 
 MESO = dict(L=12, steps=300, burn_in=30, n_blocks=3, progress=False)
 PHASES = ("init", "burn_in", "run", "prepare", "warmup", "shear", "io", "load")

@@ -15,7 +15,7 @@ from jax_md import dataclasses
 from jshear import _x64, dem
 from jshear import status as jstatus
 from jshear.dem import compiled_rebuild, compiled_steps, kernel
-from jshear.program import member_keys, member_params
+from jshear.run.program import member_keys, member_params
 
 pytestmark = pytest.mark.skipif(not compiled_steps.available(),
                                 reason=f"no compiled steps: {compiled_steps.unavailable_reason()}")

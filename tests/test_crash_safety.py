@@ -17,7 +17,7 @@ import pytest
 from helpers import assert_same_result
 
 import jshear
-from jshear import commits
+from jshear.io import commits
 from jshear import io as jio
 
 KW = dict(delta=[0.05, 0.3, 0.7], seeds=3, L=24, steps=1200, burn_in=150, n_blocks=8,

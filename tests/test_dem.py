@@ -15,7 +15,8 @@ import pytest
 from jshear import _x64
 import jshear
 from conftest import DEM_SMALL, PATHS
-from jshear import contact, dem
+from jshear import dem
+from jshear.dem import contact
 from jshear.dem import kernel
 from jshear.dem.config import PACKED_FRACTION, scene_geometry
 
@@ -590,7 +591,7 @@ def test_wall_spacing_refused_where_grains_fit_through():
 
 def test_files_from_before_wall_spacing_resume_at_the_default():
     import json
-    from jshear import options
+    from jshear.run import options
     small = {k: v for k, v in SMALL.items() if k != "progress"}
     program = options.build("dem", vw=[1.0], seeds=1, **small)
     old = program.identity()

@@ -19,7 +19,7 @@ import jshear
 from conftest import PATHS
 from jshear import dem
 from jshear.dem.step import batched_steps
-from jshear.program import member_keys, member_params
+from jshear.run.program import member_keys, member_params
 
 # Programs and steps called directly, in float64.
 pytestmark = pytest.mark.usefixtures("x64")

@@ -1,4 +1,4 @@
-"""A sweep's members spread over the devices of one process (jshear.devices): with two
+"""A sweep's members spread over the devices of one process (jshear.run.devices): with two
 CPU devices the file is the one-device file bit for bit, resumed on either count, from
 the library (JSHEAR_CPU_DEVICES) and from the command line (--devices); bad counts are
 refused with the parameter named."""
@@ -15,7 +15,7 @@ import pytest
 from conftest import DEM_SMALL
 
 import jshear
-from jshear import devices as jdevices
+from jshear.run import devices as jdevices
 
 PREP3 = dict(DEM_SMALL, vw=[1.0], seeds=3, duration=0.6, n_blocks=2)
 MESO3 = dict(delta=[0.05, 0.4, 1.0], seeds=1, L=16, steps=400, burn_in=40, n_blocks=4,

@@ -15,7 +15,7 @@ import pytest
 from conftest import DEM_SMALL
 
 import jshear
-from jshear import compilation
+from jshear.run import compilation
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -20,7 +20,8 @@ from jax_md import dataclasses
 
 from jshear import _x64
 import jshear
-from jshear import contact, dem
+from jshear import dem
+from jshear.dem import contact
 from jshear.dem import kernel, step
 from jshear.dem.config import SystemConfig
 from jshear.dem.pairs import Lists, pair_capacity, pair_grains, pair_lists, pair_meff
@@ -240,7 +241,7 @@ def test_scene_trajectory_matches_jax(dem_small_file):
     prog = dem.program(vw=[1.0], seeds=[0], n_blocks=1,
                        **dict(DEM_SCENE_SHORT, packings=dem_small_file))
     cfg = dem.DemParams(**dict(DEM_SCENE_SHORT, packings=str(dem_small_file))).system()
-    from jshear.program import member_keys, member_params
+    from jshear.run.program import member_keys, member_params
     carry = prog.init_fn(member_keys(prog), member_params(prog, jnp.float64), {})
     vw = jnp.full((1,), 1.0)
 

@@ -128,7 +128,8 @@ LOAD_SCRIPT = textwrap.dedent(r"""
                jax_works=int(jnp.arange(4).sum()) == 6)
     if sys.argv[1] == "run":
         import numpy as np
-        from jshear import contact, dem
+        from jshear import dem
+        from jshear.dem import contact
         law = contact.ContactLaw(1e4, 2 / 7 * 1e4, 50.0, 25.0, 0.3)
         def trajectory(path):
             run, carry = dem.free_grains([[4.0, 5.0], [5.0, 5.0]], [[0.5, 0.0], [-0.5, 0.0]],

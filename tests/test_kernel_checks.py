@@ -49,10 +49,11 @@ CONTACT_IN = {"x": (NT,), "z": (NT,), "vx": (NT,), "vz": (NT,), "radius": (NT,),
               "pair_meff": (P,), "pair_slot": ((P,), I32), "xi": (2, P)}
 CONTACT_OUT = {"force": (N, 2), "torque": (N,), "xi (result)": (2, P), "wall_force": (2, 2),
                "excess": ((), np.bool_)}
-CONTACT_ATTRS = dict(kn=F64(1e5), kt=F64(3e4), gamma_n=F64(10.0), gamma_t=F64(5.0),
-                     mu=F64(0.5), limit_damping=np.bool_(True), dt=F64(1e-4), lx=F64(4.0),
-                     lz=F64(10.0), max_overlap=F64(0.2), n_wall=np.int64(NW),
-                     friction=np.bool_(True), width=np.int64(W))
+LAW = dict(kn=F64(1e5), kt=F64(3e4), gamma_n=F64(10.0), gamma_t=F64(5.0), mu=F64(0.5),
+           limit_damping=np.bool_(True), dt=F64(1e-4), lx=F64(4.0), lz=F64(10.0),
+           max_overlap=F64(0.2), n_wall=np.int64(NW), friction=np.bool_(True),
+           width=np.int64(W))
+CONTACT_ATTRS = dict(law=LAW)
 
 
 def _arrays(table, changed):

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from conftest import PATHS
-from jshear import contact, dem
+from jshear import dem
+from jshear.dem import contact
 from reference.lammps_ref import law_commands, open_lammps
 
 pytestmark = pytest.mark.lammps

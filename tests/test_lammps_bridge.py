@@ -132,7 +132,7 @@ def test_input_script_writes_jshear_gamma_n(packing_file, tmp_path):
     assert f"gran/hooke/history {pk.params.kn!r} " in script
     assert repr(gamma_n) in script and "limit_damping" in script
     # The textbook value (no limit_damping) is not what jshear writes.
-    textbook, _ = jshear.contact.collision(pk.params.kn, math.pi / 8, 0.5, limit_damping=False)
+    textbook, _ = jshear.dem.contact.collision(pk.params.kn, math.pi / 8, 0.5, limit_damping=False)
     assert textbook < gamma_n and repr(textbook) not in script
 
 

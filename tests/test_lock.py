@@ -16,7 +16,8 @@ import time
 
 import pytest
 import jshear
-from jshear import cli, commits
+from jshear import cli
+from jshear.io import commits
 from jshear.io import lock
 
 KW = dict(delta=[0.1, 0.5], seeds=2, L=16, steps=200, burn_in=20, n_blocks=4, progress=False)

@@ -8,7 +8,7 @@ from conftest import TOL
 from jshear import _x64
 import jshear
 from jshear import meso
-from jshear.program import member_keys
+from jshear.run.program import member_keys
 from reference import meso_numpy
 
 

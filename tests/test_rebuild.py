@@ -21,11 +21,11 @@ from jax_md import dataclasses
 
 from jshear import _x64, dem
 from jshear import status as jstatus
-from jshear.contact import ContactLaw
+from jshear.dem.contact import ContactLaw
 from jshear.dem import kernel, compiled_rebuild, pairs, step
 from jshear.dem.config import SystemConfig
 from jshear.dem.state import DemCarry, DemState
-from jshear.program import member_keys, member_params
+from jshear.run.program import member_keys, member_params
 from test_kernel import DEM_SCENE_SHORT, scene
 
 def _compiled_ready() -> bool:

@@ -13,10 +13,10 @@ import threading
 import pytest
 
 import jshear
-from jshear import stopping
+from jshear.run import stopping
 
 # A small sweep whose first recording chunk is held in flight by the driver's test hook
-# (`jshear.driver._chunk_started`) until the process ends: the chunk lasts as long as
+# (`jshear.run.driver._chunk_started`) until the process ends: the chunk lasts as long as
 # the test needs, whatever the machine's speed. The hook waits in C (a mutex it holds
 # itself, locked again through ctypes), where Python's signal handlers can't run, as
 # they can't inside a compiled chunk; its deadline only ends a sweep that the signals
@@ -28,7 +28,7 @@ WAIT_S = 120.0
 SCRIPT = """
 import ctypes, time
 import jshear
-from jshear import driver
+from jshear.run import driver
 
 libc = ctypes.CDLL(None)
 

@@ -127,7 +127,7 @@ def test_a_killed_driver_resumes_every_part(tmp_path):
     shards = str(out) + ".parts"
     deadline = time.time() + 300
     while time.time() < deadline:  # until both parts have committed chunks
-        done = [jshear.workers._done(os.path.join(shards, f)) for f in
+        done = [jshear.run.workers._done(os.path.join(shards, f)) for f in
                 (os.listdir(shards) if os.path.isdir(shards) else []) if f.endswith(".progress")]
         if len(done) == 2 and min(done) >= 2:
             break
@@ -150,7 +150,7 @@ def test_a_killed_driver_resumes_every_part(tmp_path):
 def _both_parts_started(shards: str, chunks: int = 2, timeout: float = 300):
     deadline = time.time() + timeout
     while time.time() < deadline:  # until both parts have committed chunks
-        done = [jshear.workers._done(os.path.join(shards, f)) for f in
+        done = [jshear.run.workers._done(os.path.join(shards, f)) for f in
                 (os.listdir(shards) if os.path.isdir(shards) else []) if f.endswith(".progress")]
         if len(done) == 2 and min(done) >= chunks:
             return

@@ -19,7 +19,7 @@ from jshear import params as jparams
 from jshear._checks import check_float, check_int
 from jshear.models import ModelSpec, ObservableSpec
 from jshear.params import normalise, param
-from jshear.program import Hooks, Program, batched_fns
+from jshear.run.program import Hooks, Program, batched_fns
 
 
 @dataclasses.dataclass(frozen=True)

@@ -5,7 +5,7 @@ walls made of one row of glued grains of diameter `wall_grain_diameter` at rando
 periodic in x (length `lx`). The bottom wall moves at +v_w in x and is fixed in z; the
 top wall moves at -v_w in x and is one rigid body in z under the grains' force and the
 external load -pressure * lx. Contacts (grain-grain and grain-wall grain) follow
-`jshear.contact` (LAMMPS gran/hooke/history with limit_damping). Velocity Verlet as
+`jshear.dem.contact` (LAMMPS gran/hooke/history with limit_damping). Velocity Verlet as
 LAMMPS's nve/sphere (discs: I = m r^2 / 2).
 
 One module per concept:

@@ -80,12 +80,9 @@ def _call(cfg: SystemConfig, drag: float, n_steps: int, n_bins: int, with_profil
     call = jax.ffi.ffi_call(TARGET, out_types, vmap_method="broadcast_all",
                             input_output_aliases={k: k for k in range(len(updated))})
     f64 = np.float64
-    return call(*inputs, kn=f64(law.kn), kt=f64(law.kt), gamma_n=f64(law.gamma_n),
-                gamma_t=f64(law.gamma_t), mu=f64(law.mu),
-                limit_damping=bool(law.limit_damping), dt=f64(cfg.dt), lx=f64(cfg.lx),
-                lz=f64(cfg.box_z), max_overlap=f64(cfg.max_overlap),
-                n_wall=np.int64(cfg.n_wall), friction=bool(friction),
-                width=np.int64(states.partner.shape[-2]), n_steps=np.int64(n_steps),
+    law_attrs = kernel.law_attributes(law, cfg.dt, (cfg.lx, cfg.box_z), cfg.max_overlap,
+                                      cfg.n_wall, friction, states.partner.shape[-2])
+    return call(*inputs, law=law_attrs, n_steps=np.int64(n_steps),
                 n_bins=np.int64(n_bins), with_profile=bool(with_profile),
                 pressure=f64(cfg.pressure), wall_mass=f64(cfg.wall_mass),
                 z_bottom=f64(cfg.z_bottom), wall_radius=f64(cfg.wall_radius),

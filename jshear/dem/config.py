@@ -14,7 +14,7 @@ from typing import NamedTuple
 import numpy as np
 
 from jshear._checks import check_bool, check_choice, check_dtype, check_float, check_int
-from jshear.contact import ContactLaw, collision
+from jshear.dem.contact import ContactLaw, collision
 from jshear.dem.kernel import CONTACT_KERNELS
 from jshear.params import normalise, param
 
@@ -206,7 +206,7 @@ class DemParams:
       kn: the normal stiffness.
       restitution: e_n of a mean pair (gamma_n is set so that a head-on collision of two
         mean grains has exactly this restitution with limit_damping;
-        `jshear.contact.collision`).
+        `jshear.dem.contact.collision`).
       kt_ratio: k_t / k_n (2/7).
       gamma_t_ratio: gamma_t / gamma_n (LAMMPS's 0.5).
       limit_damping: no attractive normal force (as LAMMPS `limit_damping`).

@@ -8,7 +8,7 @@ import numpy as np
 
 from jshear import _x64
 from jshear._checks import check_dtype, check_int
-from jshear.contact import ContactLaw
+from jshear.dem.contact import ContactLaw
 from jshear.dem import kernel
 from jshear.dem.config import MAX_NEIGHBORS, SKIN, SystemConfig, carries_friction
 from jshear.dem.pairs import attach_list, pair_capacity, slot_history
@@ -32,7 +32,7 @@ def free_grains(pos, vel, radius, *, law: ContactLaw, dt: float, box, omega=None
       pos: `[n, 2]` positions.
       vel: `[n, 2]` velocities.
       radius: `[n]` radii.
-      law: the contact law (`jshear.contact.ContactLaw`).
+      law: the contact law (`jshear.dem.contact.ContactLaw`).
       dt: the time step.
       box: `(lx, lz)` of the periodic box.
       omega: `[n]` spins (default 0).

@@ -2,7 +2,7 @@
 XLA's FFI on the CPU; which path a system takes (`contact_kernel`).
 
 The kernel does what the pure-JAX `jshear.dem.step.contact_step` does: the contact law
-(`jshear.contact.pair_force`) once per pair of the pair list, with the same
+(`jshear.dem.contact.pair_force`) once per pair of the pair list, with the same
 floating-point operations in the same order, the new history, then each bulk grain's
 force and torque summed over its row slots in slot order (partner order: the order that
 makes a trajectory independent of when the list was rebuilt) and the walls' reaction
@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jshear import _checks
-from jshear.contact import ContactLaw
+from jshear.dem.contact import ContactLaw
 
 CONTACT_KERNELS = ("auto", "compiled", "jax")
 TARGET = "jshear_dem_contact"
@@ -214,6 +214,20 @@ class Companion:
         return self.state.get("reason")
 
 
+def law_attributes(law, dt: float, box, max_overlap: float, n_wall: int, friction: bool,
+                   width: int) -> dict:
+    """The attribute "law" of every compiled handler that runs the contact law (its
+    decoding: csrc/dem_contact_core.h, LawAttrs): the law's constants, the time step, the
+    box (lx, lz), the excess-overlap bound, the wall grains per wall, whether the history
+    is carried and the rows' width W."""
+    f64 = np.float64
+    return dict(kn=f64(law.kn), kt=f64(law.kt), gamma_n=f64(law.gamma_n),
+                gamma_t=f64(law.gamma_t), mu=f64(law.mu),
+                limit_damping=np.bool_(law.limit_damping), dt=f64(dt), lx=f64(box[0]),
+                lz=f64(box[1]), max_overlap=f64(max_overlap), n_wall=np.int64(n_wall),
+                friction=np.bool_(friction), width=np.int64(width))
+
+
 def build_info() -> dict | None:
     """The loaded kernel's path and what it was built against: {"path", "ffi_api":
     (major, minor), "jaxlib"} (None where it is unavailable)."""
@@ -321,13 +335,8 @@ def contact_forces(law: ContactLaw, dt: float, box, n: int, n_wall: int,
                  jax.ShapeDtypeStruct((2, 2), dtype),
                  jax.ShapeDtypeStruct((), jnp.bool_))
     call = jax.ffi.ffi_call(TARGET, out_types, vmap_method=vmap_method)
-    f64 = np.float64
     force, torque, xi_new, wall_force, excess = call(
-        *args,
-        kn=f64(law.kn), kt=f64(law.kt), gamma_n=f64(law.gamma_n), gamma_t=f64(law.gamma_t),
-        mu=f64(law.mu), limit_damping=np.bool_(law.limit_damping), dt=f64(dt),
-        lx=f64(box[0]), lz=f64(box[1]), max_overlap=f64(max_overlap),
-        n_wall=np.int64(n_wall), friction=np.bool_(friction), width=np.int64(width))
+        *args, law=law_attributes(law, dt, box, max_overlap, n_wall, friction, width))
     if not friction:
         torque, xi_new = None, None
     return force, torque, xi_new, wall_force, excess

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax_md import dataclasses
 
-from jshear import devices as jdevices
+from jshear.run import devices as jdevices
 from jshear._checks import check_bool, check_float
 from jshear import params as jparams
 from jshear import status as jstatus
@@ -24,8 +24,8 @@ from jshear.dem.records import (DEFAULT_OBSERVABLES, DEFAULT_SERIES, NEEDS, NEED
                                 OBSERVABLES, frame_fn, record_shapes, records_fn)
 from jshear.dem.scene import relax_fn, scene_fn
 from jshear.models import ModelSpec, ObservableSpec
-from jshear.options import build as build_program
-from jshear.program import Hooks, Program, overflowed, until_fits
+from jshear.run.options import build as build_program
+from jshear.run.program import Hooks, Program, overflowed, until_fits
 
 
 def check_vw(vw) -> np.ndarray:
@@ -242,7 +242,7 @@ def program(*, _compiled_rebuild: bool = True, _compiled_steps: bool = True,
     """The DEM shear scene as a sweep Program, from the keyword arguments of
     `jshear.sweep("dem", ...)`: `vw` (the sweep axis: wall speeds >= 0, bottom wall +vw
     and top wall -vw in x), `seeds` (each seed is its own packing, prepared once and
-    sheared at every vw), the shared options (`jshear.options`: seed, n_blocks,
+    sheared at every vw), the shared options (`jshear.run.options`: seed, n_blocks,
     chunk_blocks, member_group, observables, series) and the fields of `DemParams`.
 
     observables: what to compute and store (each as block sums, for means with errors):

@@ -11,7 +11,7 @@ from jax_md import dataclasses
 from jshear import io as jio
 from jshear.dem.config import WALL_SPACING, SystemConfig, carries_friction
 from jshear.dem.pairs import pair_capacity, pair_history
-from jshear.program import tree_from_saved
+from jshear.run.program import tree_from_saved
 
 
 def states_from_saved(cfg: SystemConfig, template, saved):

@@ -33,7 +33,7 @@ from jshear.dem import compiled_rebuild
 from jshear.dem.config import SystemConfig
 from jshear.dem.geometry import box, displacement, min_image, positions
 from jshear.dem.state import DemCarry
-from jshear.program import overflowed, until_fits
+from jshear.run.program import overflowed, until_fits
 
 _PEC = partition.PartitionErrorCode
 _NBR_OVERFLOW_BITS = int(_PEC.NEIGHBOR_LIST_OVERFLOW) | int(_PEC.CELL_LIST_OVERFLOW)

@@ -3,7 +3,7 @@
 
 Velocity Verlet as LAMMPS's nve/sphere (discs: I = m r^2 / 2): `kick_drift` (half kick
 with the last forces, drift, walls moved), then at the new positions `contact_step`
-(the contact forces from the pair list, `jshear.contact`) and `force_kick` (second half
+(the contact forces from the pair list, `jshear.dem.contact`) and `force_kick` (second half
 kick, top wall, status, the step's observables). `contact_step` is the seam where the
 compiled kernel (`jshear.dem.kernel`, XLA FFI, CPU) stands in for the pure-JAX pair pass
 (`jax_contact_step`, the reference), as `cfg.contact_kernel` asks.
@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from jax_md import dataclasses
 
 from jshear import status as jstatus
-from jshear.contact import pair_force
+from jshear.dem.contact import pair_force
 from jshear.dem import kernel
 from jshear.dem.config import SystemConfig, carries_friction
 from jshear.dem.geometry import box, min_image, positions, wall_velocity, wrap

@@ -38,7 +38,7 @@ second writer is refused with `SweepLocked`.
 
 Format versions: 3 writes a running sweep as commits (above), never in place; 2 stored
 the leaves of a saved state (checkpoint, packings) by key path
-(`jshear.program.leaf_names`: "pos", "xi", ...; group attr `leaves`), and 1 by leaf
+(`jshear.run.program.leaf_names`: "pos", "xi", ...; group attr `leaves`), and 1 by leaf
 index ("0", "1", ...; group attr `n_leaves`), both written in place. All three are read,
 and an unfinished file of format 1 or 2 is taken over as commits when it is resumed; a
 file of a newer format is refused with its version.

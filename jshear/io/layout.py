@@ -12,7 +12,7 @@ from typing import Union
 import h5py
 import numpy as np
 
-from jshear import commits
+from jshear.io import commits
 from jshear._version import __version__
 
 FORMAT = "jshear-sweep"
@@ -208,7 +208,7 @@ def write_packings(f: h5py.File, prog, leaves, meta: dict) -> None:
 
 def read_leaves(group):
     """A saved state's leaves: {key path: array} (format 2) or [array, ...] by leaf
-    index (format 1); `jshear.program.tree_from_saved` makes the pytree."""
+    index (format 1); `jshear.run.program.tree_from_saved` makes the pytree."""
     if "leaves" in group.attrs:
         return {str(name): group[str(name)][()] for name in group.attrs["leaves"]}
     if "n_leaves" in group.attrs:

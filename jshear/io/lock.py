@@ -30,7 +30,7 @@ import threading
 import time
 import warnings
 
-from jshear import commits
+from jshear.io import commits
 
 try:
     import fcntl

@@ -11,7 +11,8 @@ from typing import Iterable
 import h5py
 import numpy as np
 
-from jshear import commits, models
+from jshear import models
+from jshear.io import commits
 from jshear.io import lock
 from jshear.io.layout import FilePath, py, read_leaves
 from jshear.io.read import describe_difference, load, open_sweep_file

@@ -11,7 +11,7 @@ import tempfile
 
 import h5py
 
-from jshear import commits
+from jshear.io import commits
 from jshear.io import legacy, lock
 from jshear.io.layout import (AXES, COMMITS_ATTR, COMMITS_SUFFIX, COUNTS, FilePath,
                               check_version, chunk_records, commit_name, datasets,
@@ -42,7 +42,7 @@ def check_out(path: FilePath | None) -> str | None:
 
 class SweepStore:
     """A sweep's file while the sweep runs, committed chunk by chunk so that a kill at
-    any instant loses at most the chunk in flight (`jshear.commits`).
+    any instant loses at most the chunk in flight (`jshear.io.commits`).
 
     The sweep file `out` is written whole and renamed into place, never changed in
     place: at the start, and again after the initialisation (with the frames and

@@ -16,14 +16,14 @@ One module per job:
   (`read_output`, `stack`);
 * `compare`: jshear's side: `start_state` (LAMMPS's start) and `jshear_trajectory`.
 
-Frames as LAMMPS dumps and extended XYZ need no LAMMPS: they are `jshear.formats`
+Frames as LAMMPS dumps and extended XYZ need no LAMMPS: they are `jshear.lammps.formats`
 (`frames_of`, `write_dump`, `write_xyz`, `read_dump`), re-exported here.
 
 Every function here that runs jax code does so in float64 within its own call
 (`jshear._x64`), whatever the caller's jax settings.
 """
 
-from jshear.formats import BOTTOM, BULK, TOP, frames_of, read_dump, write_dump, write_xyz
+from jshear.lammps.formats import BOTTOM, BULK, TOP, frames_of, read_dump, write_dump, write_xyz
 from jshear.lammps.compare import jshear_trajectory, start_state
 from jshear.lammps.packing import Packing, read_packing
 from jshear.lammps.scene import (EXTRA_HINT, FILES, HEAVY_MASS, RECORDS, input_script,

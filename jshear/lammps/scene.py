@@ -9,7 +9,7 @@ normal_stress, ekin, ekin_rot, gap, inertial_number, velocity_profile), so that 
 Axes: jshear's (x, z) plane is LAMMPS's 2D (x, y) plane; jshear's z is LAMMPS's y and
 jshear's omega is LAMMPS's omega_z. Particles keep jshear's order: bulk grains are atoms
 1..n (type 1), then the bottom wall's grains (type 2) and the top wall's (type 3): the
-atom types of `jshear.formats`, whose `read_dump` reads the dumps LAMMPS writes.
+atom types of `jshear.lammps.formats`, whose `read_dump` reads the dumps LAMMPS writes.
 
 The scene in LAMMPS, and why:
 
@@ -84,8 +84,8 @@ from jshear import io as jio
 from jshear import params as jparams
 from jshear.dem.config import scene_geometry
 from jshear.dem.geometry import positions
-from jshear.formats import BOTTOM, BULK, TOP, read_dump
-from jshear.formats import float_text as _num
+from jshear.lammps.formats import BOTTOM, BULK, TOP, read_dump
+from jshear.lammps.formats import float_text as _num
 from jshear.lammps.packing import Packing, read_packing
 from jshear.result import Result
 

@@ -4,7 +4,7 @@ While a sweep runs, `Signals` catches the first SIGTERM or SIGINT and only notes
 driver finishes the chunk in flight, commits it, says on stderr how to resume and
 raises `SweepStopped`. A second signal ends the process at once with one line on stderr
 and the shell's exit code (130 for SIGINT, 143 for SIGTERM): what was committed is kept,
-since only temporary files can be torn (see `jshear.commits`).
+since only temporary files can be torn (see `jshear.io.commits`).
 
 "At once" holds while the main thread is inside a compiled chunk, where Python's own
 handlers would wait for it to return: the signal module writes each signal's number to

@@ -1,8 +1,8 @@
 """Running a sweep's Program in one process: batched, chunked, resumable (`run_program`;
-`jshear.sweep` in `jshear.sweeps` chooses this or workers).
+`jshear.sweep` in `jshear.run.sweeps` chooses this or workers).
 
 The driver knows nothing of the physics, nor any model by name: it runs the
-`jshear.program.Program` a model built (`jshear.options.build`). The driver
+`jshear.run.program.Program` a model built (`jshear.run.options.build`). The driver
 
 * runs the Program's batched `record_fn` (vmapped over members by the model), compiled
   once per chunk shape ahead of time so that compile time is measured apart;
@@ -12,7 +12,7 @@ The driver knows nothing of the physics, nor any model by name: it runs the
 * resumes from the store's checkpoint: a sweep killed at any instant loses at most the
   chunk in flight (`jshear.io.SweepStore`), and a resumed sweep equals an uninterrupted
   one (same keys, same order);
-* stops gracefully on SIGTERM or SIGINT (`jshear.stopping`): the chunk in flight is
+* stops gracefully on SIGTERM or SIGINT (`jshear.run.stopping`): the chunk in flight is
   finished and committed, then `SweepStopped` says how to resume.
 """
 
@@ -26,15 +26,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jshear import compilation
-from jshear import devices as jdevices
+from jshear.run import compilation
+from jshear.run import devices as jdevices
 from jshear import io as jio
-from jshear import commits
+from jshear.io import commits
 from jshear import status as jstatus
 from jshear._checks import check_int
-from jshear.program import (Program, member_keys, member_params, overflowed, saved_leaves,
+from jshear.run.program import (Program, member_keys, member_params, overflowed, saved_leaves,
                             until_fits)
-from jshear.stopping import Signals
+from jshear.run.stopping import Signals
 from jshear.result import Result
 
 # A chunk's records are held in memory at once (on the device and on the host):
@@ -151,7 +151,7 @@ class _Chunks:
     """The compiled chunk functions of a Program: warm-up and recording chunks, each
     `(carry, params, n_active) -> (carry, records)` (records None in the warm-up), compiled
     on first use and again after a capacity growth changes the carry's shapes. The
-    members are split over `devices` (`jshear.devices.across`), then run in groups."""
+    members are split over `devices` (`jshear.run.devices.across`), then run in groups."""
 
     def __init__(self, program: Program, params, timing: dict, devices: list):
         self.program, self.timing, self.devices = program, timing, devices

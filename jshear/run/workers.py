@@ -1,6 +1,6 @@
 """A sweep's members on several worker processes (or machines), merged into one result.
 
-The sweep is split into parts (`part="K/N"`: its seeds in N groups, see `jshear.options`);
+The sweep is split into parts (`part="K/N"`: its seeds in N groups, see `jshear.run.options`);
 each part runs as an ordinary resumable sweep into a shard file of its own, on any
 `concurrent.futures.Executor`: a `ProcessPoolExecutor` (spawn) made here by default,
 Dask's `client.get_executor()`, `mpi4py.futures.MPIPoolExecutor`, ... The driver follows
@@ -30,15 +30,16 @@ import threading
 import time
 import traceback
 
-from jshear import _x64, compilation
-from jshear import devices as jdevices
+from jshear import _x64
+from jshear.run import compilation
+from jshear.run import devices as jdevices
 from jshear import io as jio
 from jshear.io import lock as jlock
-from jshear import options as joptions
+from jshear.run import options as joptions
 from jshear._checks import check_int
-from jshear.driver import run_program
+from jshear.run.driver import run_program
 from jshear.status import SimulationError
-from jshear.stopping import Signals, SweepStopped
+from jshear.run.stopping import Signals, SweepStopped
 
 # One XLA thread per worker process: N workers share N cores without oversubscription.
 WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"

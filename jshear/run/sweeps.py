@@ -1,5 +1,5 @@
 """`jshear.sweep`: run a model over parameter values x seeds, batched, chunked, resumable,
-in this process (`jshear.driver`) or as parts on workers (`jshear.workers`)."""
+in this process (`jshear.run.driver`) or as parts on workers (`jshear.run.workers`)."""
 
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ from typing import Any
 import jax
 
 from jshear import _x64
-from jshear import options as joptions
-from jshear.driver import run_program
+from jshear.run import options as joptions
+from jshear.run.driver import run_program
 from jshear.result import Result
-from jshear.workers import run as workers_run
+from jshear.run.workers import run as workers_run
 
 
 @_x64.scoped
@@ -41,17 +41,17 @@ def sweep(model: str, *, out: str | os.PathLike | None = None, progress: bool = 
       max_chunks: run at most this many chunks in this call, then return the partial
         result (`result.complete` is False); a later call resumes. For time-limited jobs.
       devices: the devices of this process the members are spread over
-        (`jshear.devices`): "auto" (all of the default backend's: every GPU, or every CPU
+        (`jshear.run.devices`): "auto" (all of the default backend's: every GPU, or every CPU
         device made by `jshear.use_cpu_devices` / JSHEAR_CPU_DEVICES), an int n (the
         first n) or a list of jax devices. The records don't depend on it.
       workers: run the sweep as parts (its seeds in groups) on this many worker
         processes, "auto" for the cores available, and merge them into `out`
-        (`jshear.workers`): bit for bit the single-process result. None: one process.
+        (`jshear.run.workers`): bit for bit the single-process result. None: one process.
       executor: a `concurrent.futures.Executor` to run the parts on instead of the
         process pool made here (e.g. dask's `client.get_executor()`,
         `mpi4py.futures.MPIPoolExecutor()`); parts = min(workers, seeds).
       **kwargs: the sweep axis (the model's `axis`: `delta=[...]`, `vw=[...]`), the
-        options every model shares (`jshear.options`: seeds (required), seed = 0 (base
+        options every model shares (`jshear.run.options`: seeds (required), seed = 0 (base
         seed), n_blocks = 20, chunk_blocks = 1, member_group (default the model's),
         observables, series) and the model's own parameters.
 

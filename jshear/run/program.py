@@ -1,6 +1,6 @@
 """`Program`: what a model hands the sweep driver, and the helpers every model shares.
 
-A model builds a Program for one sweep (`Model.build`); the driver (`jshear.driver`) runs
+A model builds a Program for one sweep (`Model.build`); the driver (`jshear.run.driver`) runs
 it chunk by chunk without knowing the physics. The functions of a Program work on the
 whole batch of M members (member m = parameter m // S, seed m % S); a model written for
 one system gets them from `batched_fns`.
@@ -19,12 +19,12 @@ import numpy as np
 
 from jshear import status as jstatus
 from jshear._checks import check_int
-from jshear.compilation import cached, shapes_of
+from jshear.run.compilation import cached, shapes_of
 
 
 @dataclasses.dataclass(frozen=True)
 class SweepOptions:
-    """What every model's sweep shares, resolved by `jshear.options.resolve`.
+    """What every model's sweep shares, resolved by `jshear.run.options.resolve`.
 
     Attributes:
       seeds: the S seed numbers.
@@ -108,7 +108,7 @@ class Program:
       hooks: optional model-specific `Hooks`.
       static_key: hashable, everything `record_fn` depends on besides the shapes of its
         arguments (its static configuration), under which the driver keeps the compiled
-        chunks for the life of the process (`jshear.compilation.cached`); None: compile
+        chunks for the life of the process (`jshear.run.compilation.cached`); None: compile
         for every sweep.
       config_since: config entries added after files were written without them: {key:
         the value those sweeps ran with}. A file that lacks the key is the same sweep

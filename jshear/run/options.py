@@ -14,7 +14,7 @@ import numpy as np
 from jshear import models
 from jshear import params as jparams
 from jshear._checks import check_choice, check_int
-from jshear.program import SweepOptions
+from jshear.run.program import SweepOptions
 
 SHARED = dict(seeds=None, seed=0, n_blocks=20, chunk_blocks=1, member_group=None,
               observables=None, series=None, part=None)
