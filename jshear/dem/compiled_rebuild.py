@@ -5,9 +5,9 @@ effective masses, the history moved to the new pairs).
 
 Why: XLA's CPU code for jax-md's Dense cell-list update (every particle against the 9 x
 cell-capacity slots of its neighbouring cells, 144 here, with a non-vectorised `mod` per
-component and a size-2 reduction per candidate) costs 5.9 ms a rebuild at 800 grains and
-24 ms at 3200, ~90 % of the JAX rebuild; the handler visits only the occupied slots,
-0.27 and 1.12 ms (one quiet core: benchmarks/RESULTS.md, "The neighbour-list rebuild").
+component and a size-2 reduction per candidate) is most of the JAX rebuild's cost; the
+handler visits only the occupied slots (benchmarks/RESULTS.md, "The neighbour-list
+rebuild").
 
 It runs where the contact step takes the compiled kernel (`kernel.uses_compiled`), the
 handler is found and the list's geometry is one it serves (`supports`: a cell list of at

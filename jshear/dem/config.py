@@ -233,8 +233,8 @@ class DemParams:
       frames: save a frame of every member (grain positions, radii, velocities, spins;
         wall grains after the bulk) at the start of shear and after every chunk.
       packing_start: packing fraction of the deposition.
-      prep_drag: viscous drag (1/time) during preparation only (measured for 200 grains:
-        1.0 took 163 time units to prepare, 0.3 57, 0.1 39, 0.03 49).
+      prep_drag: viscous drag (1/time) during preparation only (its default chosen by
+        measurement: docs/performance-work.md).
       relax_ekin: kinetic energy per grain (P d^2) under which a packing counts as
         relaxed.
       relax_time_max: give up relaxing after this time (a warning names the members).

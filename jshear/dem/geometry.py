@@ -26,7 +26,7 @@ def displacement(cfg: SystemConfig):
 
 def min_image(d, side):
     """The minimum image of jax-md's space.periodic, per component; round rather than
-    mod, which XLA's CPU backend does not vectorise (5x slower here)."""
+    mod, which XLA's CPU backend does not vectorise."""
     return d - side * jnp.round(d / side)
 
 

@@ -29,8 +29,7 @@ version; and where jax's CPU backend has not started yet, jax defers the registr
 and XLA's refusal then fails the backend's start, and with it every jax computation of the
 process.)
 Under `jax.vmap` the call gets every input with the batch in front ("broadcast_all")
-and loops over the members in C++ (one call per step for the whole batch: measured
-faster than "sequential", benchmarks/RESULTS.md).
+and loops over the members in C++ (one call per step for the whole batch).
 """
 
 from __future__ import annotations

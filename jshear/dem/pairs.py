@@ -13,8 +13,7 @@ run is the same whether the list is rebuilt every step or rarely, alone or batch
 
 `rebuild` runs `jax_rebuild` (the reference, the GPU and derivative path), or, where the
 contact step takes the compiled kernel, the same rebuild as compiled C++
-(`jshear.dem.compiled_rebuild`): the same carry to the bit, ~23x cheaper on a CPU, where
-XLA's code for jax-md's cell-list update made a rebuild cost 6.4 ms at 800 grains
+(`jshear.dem.compiled_rebuild`): the same carry to the bit, and far cheaper on a CPU
 (benchmarks/RESULTS.md, "The neighbour-list rebuild").
 """
 

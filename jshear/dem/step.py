@@ -112,8 +112,7 @@ def compiled_contact_step(cfg: SystemConfig, state, vw, lists,
                           vmap_method: str = "broadcast_all"):
     """`jax_contact_step` by the compiled kernel (`kernel.contact_forces`): one call per
     step, the members of a vmapped batch looped over in C++ (vmap_method
-    "broadcast_all"; "sequential", one call per member, is as fast for one member and
-    ~25 % slower per member for 8: benchmarks/RESULTS.md)."""
+    "broadcast_all", the default; why: docs/performance-work.md)."""
     friction, side = carries_friction(cfg), box(cfg)
     x, z, vx, vz, omega, radius = partner_tables(cfg, state, vw)
     force, torque, xi, wall_force, excess = kernel.contact_forces(
@@ -161,7 +160,7 @@ def jax_contact_step(cfg: SystemConfig, state, vw, lists):
         cfg, state, lists.pair_i, lists.pair_j, valid, tables, xi_x, xi_z, lists.pair_meff)
 
     # (padded's copy also keeps XLA from fusing the law into the gathers below,
-    # which would run it once per slot, and several times: 3x slower, measured)
+    # which would run it once per slot, and several times)
     def per_slot(a):
         return padded(a)[lists.slot_pair]
     sign = row_sign(cfg, partner)
@@ -208,7 +207,7 @@ def status(cfg: SystemConfig, state, excess_overlap=None, energy=None):
     that of the kinetic energy (`energy`: translational plus rotational, passed where
     it is computed anyway): it is finite where every velocity and spin is (a speed
     beyond ~1e150 counts as a blow-up too), and positions only move by velocities
-    (one reduction instead of scans of pos, vel and omega; ~2 % of a step, measured)."""
+    (one reduction instead of scans of pos, vel and omega)."""
     code = state.status
     if energy is None:
         energy = sum(kinetic_energy(state))
@@ -276,8 +275,7 @@ def batched_steps(cfg: SystemConfig, carry: DemCarry, vw, drag, n_steps: int, re
     """n_steps steps of a batch: kick and drift, a rebuild where needed, forces and
     kick. The steps between two rebuilds run in an inner loop with no branch in it
     and the rebuild between two such loops: a `lax.cond` in every step, though
-    rarely taken, made the step ~25 % slower on a CPU (800 grains, one core: 132
-    against 104 us; its outputs get buffers of their own). The rebuild decision is
+    rarely taken, costs on a CPU (its outputs get buffers of their own). The rebuild decision is
     taken once for the batch given, outside vmap (under vmap jax-md's per-member
     "rebuild if moved" would become "rebuild every step").
 
