@@ -207,14 +207,23 @@ def run_json(cmd, env=None) -> dict:
     return json.loads(run.stdout.strip().splitlines()[-1])
 
 
+def _git(*args) -> str:
+    out = subprocess.run(["git", *args], cwd=HERE, capture_output=True, text=True)
+    return out.stdout.strip() if out.returncode == 0 else ""
+
+
+def uncommitted() -> list:
+    """The tree's changes not committed (git status lines), RESULTS.md itself aside: the
+    sections a run writes before this one are not the code that ran."""
+    return [line for line in _git("status", "--porcelain", "--", "..").splitlines()
+            if not line.endswith("benchmarks/RESULTS.md")]
+
+
 def stamp() -> str:
     """The line that dates a section: today, the commit of the code that ran (and whether
     it had changes not committed) and the machine."""
-    def git(*args):
-        out = subprocess.run(["git", *args], cwd=HERE, capture_output=True, text=True)
-        return out.stdout.strip() if out.returncode == 0 else ""
-    commit = git("rev-parse", "--short", "HEAD") or "unknown"
-    dirty = " with uncommitted changes" if git("status", "--porcelain", "--", "..") else ""
+    commit = _git("rev-parse", "--short", "HEAD") or "unknown"
+    dirty = " with uncommitted changes" if uncommitted() else ""
     return (f"Run {time.strftime('%Y-%m-%d')}, jshear at commit {commit}{dirty}, on "
             f"{machine()}.")
 
@@ -230,11 +239,8 @@ def unpublishable() -> str | None:
     not committed (RESULTS.md itself aside), so no commit names the code that ran; or the
     package's compiled kernel was built from other sources than csrc/ holds (it is then
     refused, and the run measured the pure-JAX fallback)."""
-    out = subprocess.run(["git", "status", "--porcelain", "--", ".."], cwd=HERE,
-                         capture_output=True, text=True)
-    dirty = [line for line in out.stdout.splitlines()
-             if not line.endswith("benchmarks/RESULTS.md")]
-    if out.returncode == 0 and dirty:
+    dirty = uncommitted()
+    if dirty:
         return f"uncommitted changes ({dirty[0].strip()}, ...): commit first"
     from jshear.dem import kernel
     reason = kernel.unavailable_reason()

@@ -105,11 +105,12 @@ ffi::Error run(const Law<T>& law, int64_t n_wall, int64_t W, ffi::AnyBuffer x,
   return ffi::Error::Success();
 }
 
-ffi::Error dem_contact_impl(const LawAttrs& attrs, ffi::AnyBuffer x, ffi::AnyBuffer z, ffi::AnyBuffer vx,
-                            ffi::AnyBuffer vz, ffi::AnyBuffer radius, ffi::AnyBuffer omega,
-                            ffi::AnyBuffer pair_i, ffi::AnyBuffer pair_j,
-                            ffi::AnyBuffer pair_meff, ffi::AnyBuffer pair_slot,
-                            ffi::AnyBuffer xi, ffi::Result<ffi::AnyBuffer> force,
+ffi::Error dem_contact_impl(const LawAttrs& attrs, ffi::AnyBuffer x, ffi::AnyBuffer z,
+                            ffi::AnyBuffer vx, ffi::AnyBuffer vz, ffi::AnyBuffer radius,
+                            ffi::AnyBuffer omega, ffi::AnyBuffer pair_i,
+                            ffi::AnyBuffer pair_j, ffi::AnyBuffer pair_meff,
+                            ffi::AnyBuffer pair_slot, ffi::AnyBuffer xi,
+                            ffi::Result<ffi::AnyBuffer> force,
                             ffi::Result<ffi::AnyBuffer> torque,
                             ffi::Result<ffi::AnyBuffer> xi_out,
                             ffi::Result<ffi::AnyBuffer> wall,

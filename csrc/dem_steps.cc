@@ -2,8 +2,9 @@
 // (jshear.dem.compiled_steps): what jshear.dem.step.batched_steps does between two
 // rebuilds, and the per-step values the sweep's records are made of, for a batch whose
 // members are looped over here ("broadcast_all"). Each member goes on from its own step
-// t until its list must be rebuilt (a particle moved more than skin / 2 since the list
-// was made) or the chunk's n_steps are done; the caller rebuilds and calls again. Every
+// t until its list must be rebuilt (a pair may have come to touch that the list doesn't
+// hold: `Flow`'s bound) or the chunk's n_steps are done; the caller rebuilds and calls
+// again. Every
 // step, as jshear.dem.step (velocity Verlet, LAMMPS's nve/sphere):
 //   finish:  the contact step at the drifted positions (dem_contact_core.h), drag,
 //            second half kick, time, the top wall's half kick, energies, status, and the
@@ -20,11 +21,11 @@
 // does not depend on when the list is rebuilt.
 //
 // The contact step runs on a near list (attribute margin > 0; dem_near.h's near_refresh
-// and near_step): the listed pairs within r_i + r_j + margin, made anew at
-// each call's first step and whenever the steps' travel bound (dt times the largest speed
-// of a grain or wall, summed over the steps since) reaches margin / 2. It gives the bits
-// of member_step, which tests every listed pair each step (margin = 0). Built with
-// -DJSHEAR_PROFILE it prints, at exit, the refreshes and the time of each part of a step.
+// and near_step): the listed pairs within r_i + r_j + margin, made anew at each call's
+// first step and whenever `Flow`'s bound for it reaches the margin. It gives the bits of
+// member_step, which tests every listed pair each step (margin = 0). Built with
+// -DJSHEAR_PROFILE it prints, at exit, the refreshes, the flows' speeds and the time of
+// each part of a step; with -DJSHEAR_AUDIT, the touching pairs the near list missed.
 //
 // Buffers (a leading batch of M members on every one; updated in place, each output
 // aliasing its input):
@@ -39,8 +40,8 @@
 // Every buffer's type and shape, and t, are checked before any is read (`check`): a
 // mismatch is an invalid-argument error naming the buffer and both shapes.
 
-#include <cmath>
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <string>
 #include <vector>
@@ -129,7 +130,7 @@ struct Tables {
   std::vector<int32_t> ibuf;
   T *x, *z, *vx, *vz, *radius, *omega, *mass2, *side2, *sq, *sq_rot, *flow2, *part;
   int32_t* bin;
-  std::vector<T> knot_z, knot_u;  // the reference flow's knots (Flow)
+  std::vector<T> flow_sums, flow_u;  // make_flow's bins: v_x sums and counts; u
   void size(int64_t nt, int64_t n) {
     const int64_t s = staggered(nt, sizeof(T)), s2 = staggered(2 * n, sizeof(T));
     const size_t need = size_t(7 * s + 4 * s2 + kPart * nt + 64 / sizeof(T));
@@ -137,7 +138,8 @@ struct Tables {
     if (ibuf.size() < size_t(n)) ibuf.resize(n);
     x = buf.data(); z = x + s; vx = z + s; vz = vx + s; radius = vz + s; omega = radius + s;
     sq_rot = omega + s; mass2 = sq_rot + s; side2 = mass2 + s2; sq = side2 + s2;
-    flow2 = sq + s2; part = flow2 + s2;  // on a 64-byte boundary: a particle's 8 entries, one cache line
+    flow2 = sq + s2;
+    part = flow2 + s2;  // on a 64-byte boundary: a particle's 8 entries, one cache line
     part += ((64 - reinterpret_cast<uintptr_t>(part) % 64) % 64) / sizeof(T);
     bin = ibuf.data();
   }
@@ -338,7 +340,8 @@ inline T top_accel(const Scene<T>& sc, const State<T>& s) {
   return f / sc.wall_mass;
 }
 
-// The lists' clocks in the flow's frame (docs/design.md, "Lists in the flow's frame").
+// The lists' clocks in the flow's frame (docs/design.md, "The compiled steps' lists in the
+// flow's frame").
 // From a rebuild on, each particle q has a reference velocity c_q along x: a bulk grain
 // the reference flow u(z) at its height then (piecewise linear through the mean v_x of
 // bins of about kFlowBin d, constant beyond the outer bins' centres), a wall grain its
@@ -350,9 +353,10 @@ inline T top_accel(const Scene<T>& sc, const State<T>& s) {
 // within r_list of that wall), and their relative move since the rebuild is at most
 // reach tau + |delta_i| + |delta_j|. The list holds every touching pair while
 // 2 D_bulk + reach_bulk tau <= skin and D_bulk + D_wall + reach_wall tau <= skin
-// (D: the largest |delta| of the grains, of the wall grains); the near list while the
-// same holds with margin, the steps' bounds on |delta| since its refresh (travel) and the
-// time since it. `on` false (a call's first interval, whose rebuild came before the call;
+// (D: the largest |delta| of the grains, of the wall grains). The near list keeps every
+// listed grain-wall pair, so it holds every touching pair while the bulk's half holds
+// with its margin, the steps' bound on a grain's |delta| since its refresh (travel) and
+// the time since it. `on` false (a call's first interval, whose rebuild came before the call;
 // no walls; a non-finite flow): c = 0, reach = 0 and the absolute clocks.
 constexpr double kFlowBin = 1.0;
 constexpr int64_t kFlowBinsMax = 4096;
@@ -363,12 +367,18 @@ struct Flow {
   T reach_bulk = T(0), reach_wall = T(0), tau = T(0), tau_near = T(0);
 };
 
-// Whether a list is still safe by the bound above: D_bulk, D_wall and the time since the
-// list was made, against its budget (the skin, or the near list's margin).
+// The bound above for two bulk grains: their largest |delta| (or its bound) d and the
+// time since the list was made, against its budget (the skin, or the near list's margin).
 template <typename T>
-inline bool within(const Flow<T>& fl, T d_bulk, T d_wall, T tau, T budget) {
-  return T(2) * d_bulk + fl.reach_bulk * tau < budget &&
-         d_bulk + d_wall + fl.reach_wall * tau < budget;
+inline bool bulk_within(const Flow<T>& fl, T d, T tau, T budget) {
+  return T(2) * d + fl.reach_bulk * tau < budget;
+}
+
+// The absolute clocks: no flow (c = 0, reaches 0).
+template <typename T>
+void no_flow(int64_t n, Tables<T>& tb, Flow<T>& fl) {
+  fl = Flow<T>();
+  for (int64_t k = 0; k < 2 * n; ++k) tb.flow2[k] = T(0);
 }
 
 // The flow of a member whose list was just rebuilt at its positions (tb.flow2: c at the x
@@ -376,8 +386,7 @@ inline bool within(const Flow<T>& fl, T d_bulk, T d_wall, T tau, T budget) {
 template <typename T>
 void make_flow(const Scene<T>& sc, const State<T>& s, Tables<T>& tb, Flow<T>& fl) {
   const int64_t n = sc.n;
-  fl = Flow<T>();
-  for (int64_t k = 0; k < 2 * n; ++k) tb.flow2[k] = T(0);
+  no_flow(n, tb, fl);
   const T z0 = sc.z_bottom, z1 = *s.top_z, vw = *s.vw, height = z1 - z0;
   if (!sc.n_wall || n == 0 || !(height > T(0)) || !std::isfinite(height) ||
       !std::isfinite(vw))
@@ -385,8 +394,8 @@ void make_flow(const Scene<T>& sc, const State<T>& s, Tables<T>& tb, Flow<T>& fl
   const int64_t nb = std::max<int64_t>(
       1, std::min<int64_t>(kFlowBinsMax, int64_t(double(height) / kFlowBin)));
   const T w = height / T(nb);
-  std::vector<T>& sum = tb.knot_z;
-  std::vector<T>& u = tb.knot_u;  // u at the bins' centres z0 + (b + 1/2) w
+  std::vector<T>& sum = tb.flow_sums;
+  std::vector<T>& u = tb.flow_u;  // u at the bins' centres z0 + (b + 1/2) w
   sum.assign(2 * nb, T(0));
   T* count = sum.data() + nb;
   for (int64_t i = 0; i < n; ++i) {
@@ -438,10 +447,7 @@ void make_flow(const Scene<T>& sc, const State<T>& s, Tables<T>& tb, Flow<T>& fl
     if (z - z0 <= r_list) reach_wall = std::max(reach_wall, std::fabs(vw - c));
     if (z1 - z <= r_list) reach_wall = std::max(reach_wall, std::fabs(-vw - c));
   }
-  if (!std::isfinite(reach) || !std::isfinite(reach_wall)) {  // the absolute clocks
-    for (int64_t k = 0; k < 2 * n; ++k) tb.flow2[k] = T(0);
-    return;
-  }
+  if (!std::isfinite(reach) || !std::isfinite(reach_wall)) return no_flow(n, tb, fl);
   fl.on = true;
   fl.reach_bulk = reach;
   fl.reach_wall = reach_wall;
@@ -463,7 +469,7 @@ void make_flow(const Scene<T>& sc, const State<T>& s, Tables<T>& tb, Flow<T>& fl
 
 // jshear.dem.step.kick_drift, then drift's rebuild test (Flow: a particle, walls
 // included, moved more than skin / 2 from the list's positions, at the minimum image,
-// with the absolute clocks; the bound `within` in the flow's frame). `travel` grows by
+// with the absolute clocks; the bound's two halves in the flow's frame). `travel` grows by
 // the drift's bound on a grain's move relative to its flow: dt times the largest such
 // speed (with the absolute clocks, the walls' speed too).
 template <typename T>
@@ -506,9 +512,12 @@ bool drift(const Scene<T>& sc, const State<T>& s, bool friction, Tables<T>& tb, 
       d2_wall = std::max(d2_wall, dx * dx + dz * dz);
     }
   }
-  // (a NaN displacement fails every test below: a rebuild, whose status says why)
-  if (!fl.on) return !(d2_bulk <= sc.half_skin_sq && d2_wall <= sc.half_skin_sq);
-  return !within(fl, std::sqrt(d2_bulk), std::sqrt(d2_wall), fl.tau, sc.skin * T(0.999));
+  // (a NaN displacement is passed over by the maxima, as by the absolute test's
+  // comparisons before them; the step's status flags it)
+  if (!fl.on) return d2_bulk > sc.half_skin_sq || d2_wall > sc.half_skin_sq;
+  const T budget = sc.skin * T(0.999), d_bulk = std::sqrt(d2_bulk);
+  return !(bulk_within(fl, d_bulk, fl.tau, budget) &&
+           d_bulk + std::sqrt(d2_wall) + fl.reach_wall * fl.tau < budget);
 }
 
 // jshear.dem.step.force_kick at step t (after the contact step), its record row and
@@ -610,7 +619,7 @@ void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Ta
   if (*s.need) {  // the list was just rebuilt here: its clocks in the flow's frame
     make_flow(sc, s, tb, fl);
   } else {  // after a whole step, a list made before this call: the absolute clocks
-    for (int64_t k = 0; k < 2 * sc.n; ++k) tb.flow2[k] = T(0);
+    no_flow(sc.n, tb, fl);
     if (drift(sc, s, friction, tb, fl, travel)) {  // drift first
       *s.need = true;
       return;
@@ -639,7 +648,7 @@ void member_steps(const Scene<T>& sc, const State<T>& s, Scratch<T>& scratch, Ta
     } else {
       // (with the flow's clocks every listed wall pair is in the near list: the bulk's
       // bound alone; with the absolute ones, the walls' speed is in the travel)
-      if (!fresh || !(T(2) * travel + fl.reach_bulk * fl.tau_near < refresh_at)) {
+      if (!fresh || !bulk_within(fl, travel, fl.tau_near, refresh_at)) {
         near_refresh<T>(sc.law, sc.n, sc.n_total, sc.P, sc.W, sc.margin, m, scratch, near,
                         !fresh, fl.on);
         NEAR_PROF_REFRESH();

@@ -229,7 +229,8 @@ def law_attributes(law, dt: float, box, max_overlap: float, n_wall: int, frictio
 
 def build_info() -> dict | None:
     """The loaded kernel's path and what it was built against: {"path", "ffi_api":
-    (major, minor), "jaxlib"} (None where it is unavailable)."""
+    (major, minor), "jaxlib", "sources" (the hash of its C++ sources)} (None where it is
+    unavailable)."""
     if not _load():
         return None
     return {"path": _state["path"], **_state["build"]}

@@ -26,16 +26,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jshear.run import compilation
-from jshear.run import devices as jdevices
 from jshear import io as jio
-from jshear.io import commits
 from jshear import status as jstatus
 from jshear._checks import check_int
-from jshear.run.program import (Program, member_keys, member_params, overflowed, saved_leaves,
-                            until_fits)
-from jshear.run.stopping import Signals
+from jshear.io import commits
 from jshear.result import Result
+from jshear.run import compilation
+from jshear.run import devices as jdevices
+from jshear.run.program import (Program, member_keys, member_params, overflowed,
+                                saved_leaves, until_fits)
+from jshear.run.stopping import Signals
 
 # A chunk's records are held in memory at once (on the device and on the host):
 # refuse a sweep whose chunk would need more than this share of the available memory.
