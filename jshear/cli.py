@@ -66,8 +66,9 @@ def _add_shared(parser, model):
                         help=f"{h['seeds']} (default {model.cli_seeds})")
     parser.add_argument("--seed", type=int, default=joptions.SHARED["seed"],
                         help=f"{h['seed']} (default 0)")
-    parser.add_argument("--n-blocks", type=int, default=joptions.SHARED["n_blocks"],
-                        help=f"{h['n_blocks']} (default {joptions.SHARED['n_blocks']})")
+    parser.add_argument("--n-blocks", type=int, default=None,
+                        help=f"{h['n_blocks']} (default {joptions.SHARED['n_blocks']}; with "
+                             f"--extend, the file's block length)")
     parser.add_argument("--chunk-blocks", type=int, default=joptions.SHARED["chunk_blocks"],
                         help=f"{h['chunk_blocks']} (default 1)")
     parser.add_argument("--member-group", default=None,
@@ -109,6 +110,10 @@ def build_parser(model: str | None = None) -> argparse.ArgumentParser:
                         help="replace an --out file written by a different sweep")
         mp.add_argument("--max-chunks", type=int, default=None,
                         help="stop after this many chunks (resume by running again)")
+        mp.add_argument("--extend", action="store_true",
+                        help="go on from the finished sweep in --out to a longer run "
+                             f"(a longer --{spec.length_param.replace('_', '-')}, every "
+                             "other parameter the file's)")
         mp.add_argument("--devices", default="auto",
                         help="devices this process spreads the members over: 'auto' (on a "
                              "CPU one device per core, else every GPU) or a count")
@@ -183,7 +188,8 @@ def main(argv=None) -> int:
             res = jshear.sweep(args.model, out=args.out, progress=not args.no_progress,
                                overwrite=args.overwrite, max_chunks=args.max_chunks,
                                devices=args.devices if args.workers is None else "auto",
-                               workers=args.workers, **_sweep_kwargs(args, model))
+                               workers=args.workers, extend=args.extend,
+                               **_sweep_kwargs(args, model))
         except (ValueError, RuntimeError, jshear.SimulationError) as err:
             print(f"error: {err}", file=sys.stderr)
             return 2

@@ -42,6 +42,10 @@ class Result:
         arrays "pos" (bulk then wall grains), "radius", "vel", "omega" (bulk grains).
       warmup_time: model time run before the records (a burn-in), not recorded.
       phases: names of the (init, warm-up, run) phases of `timing`.
+      extensions: the extensions of a finished sweep this one went on from
+        (`sweep(..., extend=True)`), oldest first: dicts with length_param,
+        extended_from, extended_to, from_records, to_records, from_blocks, to_blocks,
+        when and jshear_version; () for a sweep run to its length in one go.
     """
 
     model: str
@@ -61,13 +65,14 @@ class Result:
     frames: dict[str, np.ndarray]
     warmup_time: float
     phases: tuple[str, ...]
+    extensions: tuple[dict, ...]
 
     def __init__(self, *, model: str, param_name: str, param_values: Any, seeds: Any,
                  params: dict[str, Any], data: dict[str, Any], blocks: dict[str, np.ndarray],
                  block_count: Any, block_start: Any, timing: dict[str, Any], complete: bool,
                  chunks_done: int, time_per_record: float, n_recorded: int,
                  frames: dict[str, np.ndarray] | None = None, warmup_time: float = 0.0,
-                 phases: Sequence[str] | None = None):
+                 phases: Sequence[str] | None = None, extensions: Sequence[dict] = ()):
         self.model = model
         self.param_name = param_name
         self.param_values = np.asarray(param_values)
@@ -85,6 +90,7 @@ class Result:
         self.frames = frames or {}
         self.warmup_time = float(warmup_time)
         self.phases = tuple(phases or _model_phases(model))
+        self.extensions = tuple(dict(e) for e in extensions)
         if "avalanche_sizes" in params.get("observables", ()) and "stress" in data:
             # Pooled over seeds, below each member's mean (`avalanche_sizes` for others).
             data["avalanche_sizes"] = self.avalanche_sizes()

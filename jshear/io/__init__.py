@@ -2,8 +2,9 @@
 
 Everything that reads or writes the layout is in this package: `jshear.io.layout` (the
 names and shapes), `jshear.io.store` (a running sweep's file), `jshear.io.read`
-(`load`), `jshear.io.merging` (parts into one file), `jshear.io.legacy` (formats 1 and
-2) and `jshear.io.lock` (one writer per file). The package exports `load`, `merge` and
+(`load`), `jshear.io.merging` (parts into one file), `jshear.io.extension` (a finished
+sweep gone on to a longer run), `jshear.io.legacy` (formats 1 and 2) and
+`jshear.io.lock` (one writer per file). The package exports `load`, `merge` and
 `SweepLocked` (also `jshear.load`, `jshear.merge`, `jshear.SweepLocked`), `is_sweep_file`,
 `FilePath` (a path, as `open` takes it), and `FORMAT_VERSION` (the format written) and
 `READABLE_VERSIONS` (the formats read); the rest is in the submodules.
@@ -12,8 +13,10 @@ Layout of a sweep file (arrays indexed [parameter, seed, ...])::
 
     /                      attrs: format, format_version, jshear_version, model,
                            param_name, identity (JSON of everything that defines the
-                           results), complete, chunks_done, warmup_chunks_done, and
-                           every model parameter as its own attribute
+                           results), complete, chunks_done, warmup_chunks_done,
+                           every model parameter as its own attribute, and, for a
+                           sweep extended from a finished one, extensions (JSON list,
+                           one entry per extension, oldest first)
     /<param_name>          [P]   the sweep axis (e.g. /delta, /vw)
     /seeds                 [S]
     /time                  [T]   model time at the end of each record interval

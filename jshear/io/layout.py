@@ -33,6 +33,7 @@ FilePath = Union[str, "os.PathLike[str]"]
 COMMITS_SUFFIX = ".commits"
 COMMITS_ATTR = "commits"  # a running sweep file's attribute: its commit folder's name
 COUNTS = ("warmup_chunks_done", "chunks_done")
+EXTENSIONS_ATTR = "extensions"  # JSON list: the extensions of a finished sweep (oldest first)
 AXES = ("seeds", "time", "blocks/count", "blocks/start_time")
 
 _COMMIT_NAME = re.compile(r"(state|commit)-(\d{6,})\.h5")
@@ -137,6 +138,11 @@ def frame_records(prog, index: int, frame: dict) -> dict:
            for name, v in frame.items()}
     out["frames/time"] = np.asarray([(prog.n_warmup_records + records) * prog.time_per_record])
     return out
+
+
+def extensions_of(f: h5py.File) -> list:
+    """The extensions a sweep file records, oldest first (none: [])."""
+    return json.loads(str(f.attrs[EXTENSIONS_ATTR])) if EXTENSIONS_ATTR in f.attrs else []
 
 
 def frame_specs(f: h5py.File) -> dict | None:

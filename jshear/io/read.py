@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 
 from jshear.io.layout import (COMMITS_ATTR, COUNTS, FORMAT, FilePath, check_version,
-                              last_state, listing, py, read_leaves)
+                              extensions_of, last_state, listing, py, read_leaves)
 from jshear.io.legacy import committed_counts
 from jshear.result import Result
 
@@ -138,7 +138,8 @@ def read_result(f: h5py.File) -> Result:
                   time_per_record=float(attrs["time_per_record"]), n_recorded=n_recorded,
                   frames=frames,
                   warmup_time=int(attrs.get("n_warmup_records", 0)) * float(attrs["time_per_record"]),
-                  phases=[str(p) for p in attrs["phases"]] if "phases" in attrs else None)
+                  phases=[str(p) for p in attrs["phases"]] if "phases" in attrs else None,
+                  extensions=extensions_of(f))
 
 
 def load(path: FilePath) -> Result:

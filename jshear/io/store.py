@@ -12,9 +12,9 @@ import tempfile
 import h5py
 
 from jshear.io import commits
-from jshear.io import legacy, lock
-from jshear.io.layout import (AXES, COMMITS_ATTR, COMMITS_SUFFIX, COUNTS, FilePath,
-                              check_version, chunk_records, commit_name, datasets,
+from jshear.io import extension, legacy, lock
+from jshear.io.layout import (AXES, COMMITS_ATTR, COMMITS_SUFFIX, COUNTS, EXTENSIONS_ATTR,
+                              FilePath, check_version, chunk_records, commit_name, datasets,
                               frame_records, frame_specs, last_state, listing, py,
                               read_leaves, state_name, write_attrs, write_axes,
                               write_leaves, write_packings)
@@ -67,14 +67,20 @@ class SweepStore:
 
     # -- opening ---------------------------------------------------------------------
     @classmethod
-    def open(cls, path, program, *, resume=True, overwrite=False):
+    def open(cls, path, program, *, resume=True, overwrite=False, extend=False):
         """The store of `path` (None: a temporary one), under the file's lock: resumed
-        where it holds this sweep unfinished (its leftovers tidied), else started.
+        where it holds this sweep unfinished (its leftovers tidied), else started; with
+        `extend`, a finished shorter sweep in `path` goes on as this longer one
+        (`jshear.io.extension`).
 
         Raises:
           SweepLocked: another process writes `path` (nothing was touched).
-          ValueError: `path` holds something else and not overwrite (or resume=False).
+          ValueError: `path` holds something else and not overwrite (or resume=False);
+            with extend, `path` holds no sweep this one can go on from.
         """
+        if extend and (path is None or not os.path.exists(path)):
+            raise ValueError(f"extend=True goes on from a finished sweep's file, and out="
+                             f"{path!r} {'is not given' if path is None else 'does not exist'}")
         if path is None:
             temp = tempfile.mkdtemp(prefix="jshear-sweep-")
             store = cls(os.path.join(temp, "sweep.h5"), program, durable=False, temp=temp)
@@ -84,13 +90,13 @@ class SweepStore:
         store = cls(path, program)
         store._lock = lock.acquire(path)  # before anything is written or removed
         try:
-            store._open(resume, overwrite)
+            store._open(resume, overwrite, extend)
         except BaseException:
             store.close()
             raise
         return store
 
-    def _open(self, resume: bool, overwrite: bool):
+    def _open(self, resume: bool, overwrite: bool, extend: bool):
         path, program = self.path, self.program
         if os.path.exists(path):
             existing, version = read_identity(path)
@@ -98,6 +104,10 @@ class SweepStore:
             if same and resume:
                 check_version(path, version)
                 self._reopen()
+                return
+            if extend and existing is not None:
+                check_version(path, version)
+                self._extend()
                 return
             if not overwrite:
                 identity = json.dumps(program.identity(), sort_keys=True)
@@ -190,6 +200,22 @@ class SweepStore:
         self._write_state(old.counts, old.state)
         self._write_header(frames=old.frames, packings=old.packings, attrs=old.attrs)
 
+    def _extend(self):
+        """Go on from the finished shorter sweep in the file as this longer one: its
+        chunks become this sweep's first commits and its last state the state to resume
+        from; the header, renamed over the finished file last, records the extension.
+        A process stopped before that leaves the finished file as it was."""
+        finished = extension.read_finished(self.path)
+        extension.check(self.path, finished, self.program)
+        self._fresh_folder()
+        old = legacy.read_in_place(self.path, self.program)
+        self.timing = old.timing
+        for c, records in old.commits.items():
+            self._write_commit(c, records)
+        self._write_state(old.counts, old.state)
+        self._write_header(frames=old.frames, packings=old.packings,
+                           extensions=extension.record(finished, self.program))
+
     # -- state -----------------------------------------------------------------------
     @property
     def chunks_done(self) -> int:
@@ -215,10 +241,12 @@ class SweepStore:
         return os.path.join(self.folder, commit_name(c))
 
     # -- commits ---------------------------------------------------------------------
-    def _write_header(self, frames: dict | None = None, packings=None, attrs=None):
+    def _write_header(self, frames: dict | None = None, packings=None, attrs=None,
+                      extensions: list | None = None):
         """`out` as a running sweep: attributes (the program's, or `attrs`), axes, and
         the records as virtual datasets over the commit files; `frames` {name: (shape,
-        dtype)} of one member's frame, `packings` ({leaf: array}, meta)."""
+        dtype)} of one member's frame, `packings` ({leaf: array}, meta), `extensions`
+        the record of the extensions of a finished sweep this one goes on from."""
         prog = self.program
 
         def fill(f):
@@ -226,6 +254,8 @@ class SweepStore:
                 write_attrs(f, prog)
             else:
                 f.attrs.update(attrs)
+            if extensions:
+                f.attrs[EXTENSIONS_ATTR] = json.dumps(extensions, sort_keys=True)
             f.attrs[COMMITS_ATTR] = os.path.basename(self.folder)
             write_axes(f, prog)
             for name, (shape, dtype, fill_value, maps) in datasets(prog, frames).items():

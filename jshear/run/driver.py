@@ -105,7 +105,7 @@ def check_sizes(program: Program, out):
 
 def run_program(program: Program, *, out=None, progress: bool = True, resume: bool = True,
                 overwrite: bool = False, max_chunks: int | None = None,
-                on_chunk=None, devices=None) -> Result:
+                on_chunk=None, devices=None, extend: bool = False) -> Result:
     """Run a Program; see `sweep` for the arguments. `on_chunk(chunks done)` is called
     after each chunk is committed (a worker's progress report)."""
     if max_chunks is not None:
@@ -114,7 +114,8 @@ def run_program(program: Program, *, out=None, progress: bool = True, resume: bo
     jio.check_out(out)
     check_sizes(program, out)
     dtype = jnp.dtype(program.config.get("dtype", "float32"))  # of the sweep axis values
-    with jio.SweepStore.open(out, program, resume=resume, overwrite=overwrite) as store:
+    with jio.SweepStore.open(out, program, resume=resume, overwrite=overwrite,
+                             extend=extend) as store:
         if not store.complete:
             with Signals() as signals:
                 try:

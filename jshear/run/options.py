@@ -8,6 +8,8 @@ asks the model for its Program.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 
@@ -183,4 +185,7 @@ def build(model, **kwargs):
     options = resolve(model, **shared)
     if params is None:
         params = model.params_type(**own)
-    return model.build(values, params, options)
+    program = model.build(values, params, options)
+    if program.length_param is None:
+        program = dataclasses.replace(program, length_param=model.length_param)
+    return program

@@ -113,6 +113,9 @@ class Program:
       config_since: config entries added after files were written without them: {key:
         the value those sweeps ran with}. A file that lacks the key is the same sweep
         as one with that value (it resumes, loads, merges).
+      length_param: the config entry that sets the run's length (the model's
+        `length_param`), which an extension of a finished sweep changes; None: such a
+        sweep can't be extended.
     """
 
     model: str
@@ -137,6 +140,7 @@ class Program:
     hooks: Hooks = NO_HOOKS
     static_key: Any = None
     config_since: dict = dataclasses.field(default_factory=dict)
+    length_param: str | None = None
 
     def __post_init__(self):
         check_int("n_records", self.n_records, minimum=1)

@@ -11,6 +11,7 @@ from typing import Any
 import jax
 
 from jshear import _x64
+from jshear.io import extension as jextension
 from jshear.run import options as joptions
 from jshear.run.driver import run_program
 from jshear.result import Result
@@ -22,7 +23,7 @@ def sweep(model: str, *, out: str | os.PathLike | None = None, progress: bool = 
           resume: bool = True, overwrite: bool = False, max_chunks: int | None = None,
           devices: str | int | Sequence[jax.Device] = "auto",
           workers: int | str | None = None, executor: Executor | None = None,
-          **kwargs: Any) -> Result:
+          extend: bool = False, **kwargs: Any) -> Result:
     """Run a model over a grid of parameter values x seeds.
 
     Examples:
@@ -50,6 +51,12 @@ def sweep(model: str, *, out: str | os.PathLike | None = None, progress: bool = 
       executor: a `concurrent.futures.Executor` to run the parts on instead of the
         process pool made here (e.g. dask's `client.get_executor()`,
         `mpi4py.futures.MPIPoolExecutor()`); parts = min(workers, seeds).
+      extend: go on from the finished sweep in `out` to a longer run (the model's
+        length, `duration` or `steps`, longer; every other parameter the file's): each
+        member continues from its last stored state, and the file becomes the one a
+        single sweep of the longer length would write, bit for bit, with the extension
+        recorded (`Result.extensions`). `n_blocks` left out keeps the file's block
+        length. Refused, saying what differs, where another parameter changes.
       **kwargs: the sweep axis (the model's `axis`: `delta=[...]`, `vw=[...]`), the
         options every model shares (`jshear.run.options`: seeds (required), seed = 0 (base
         seed), n_blocks = 20, chunk_blocks = 1, member_group (default the model's),
@@ -59,6 +66,9 @@ def sweep(model: str, *, out: str | os.PathLike | None = None, progress: bool = 
       Result: `.data`, `.mean(name)`, `.sem(name)`, `.params`, `.timing`.
     """
     if workers is not None or executor is not None:
+        if extend:
+            raise ValueError("extend applies to one process: extend the sweep without "
+                             "workers (or extend each part's file, then merge them)")
         if devices != "auto":
             raise ValueError("devices applies to one process; with workers, each worker "
                              "uses its own (set JSHEAR_CPU_DEVICES in a worker's environment)")
@@ -68,5 +78,18 @@ def sweep(model: str, *, out: str | os.PathLike | None = None, progress: bool = 
         return workers_run(model, kwargs, out=out, workers=workers, executor=executor,
                             progress=progress, overwrite=overwrite)
     program = joptions.build(model, **kwargs)
+    if extend and "n_blocks" not in kwargs and out is not None and os.path.exists(out):
+        program = _keeping_blocks(program, model, kwargs, out)
     return run_program(program, out=out, progress=progress, resume=resume,
-                       overwrite=overwrite, max_chunks=max_chunks, devices=devices)
+                       overwrite=overwrite, max_chunks=max_chunks, devices=devices,
+                       extend=extend)
+
+
+def _keeping_blocks(program, model, kwargs: dict, out):
+    """The longer sweep with the block length of the sweep in `out`, where that divides
+    its records (else `program`, which the extension's check refuses, saying why)."""
+    finished = jextension.read_finished(out)
+    n_blocks = jextension.blocks_to_keep(finished, program.n_records)
+    if n_blocks is None or n_blocks == program.n_blocks:
+        return program
+    return joptions.build(model, **kwargs, n_blocks=n_blocks)
