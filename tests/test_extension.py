@@ -25,11 +25,32 @@ def _checkpoint(path) -> dict:
         return {name: f["checkpoint"][name][()] for name in f["checkpoint"]}
 
 
+# The DEM's neighbour list (its rows, and the history held per listed pair) is made
+# afresh from a stored state, so its layout may differ from the uninterrupted run's; its
+# contents may not: the same histories, as each member's set of (xi_x, xi_z) pairs.
+LISTED = ("partner", "xi")
+
+
+def _histories(xi) -> list:
+    """Per member, the nonzero pair histories `[2, P]` as sorted rows."""
+    out = []
+    for member in xi:
+        rows = member.T[np.any(member.T != 0, axis=1)]
+        out.append(rows[np.lexsort(rows.T[::-1])])
+    return out
+
+
 def _assert_same_file(a, b):
     """Two sweep files hold the same finished sweep, last state included."""
     assert_same_result(jshear.load(a), jshear.load(b))
-    for name, (x, y) in {k: (v, _checkpoint(b)[k]) for k, v in _checkpoint(a).items()}.items():
-        np.testing.assert_array_equal(x, y, err_msg=f"checkpoint {name}")
+    first, second = _checkpoint(a), _checkpoint(b)
+    assert sorted(first) == sorted(second)
+    for name in first:
+        if name not in LISTED:
+            np.testing.assert_array_equal(first[name], second[name], err_msg=f"checkpoint {name}")
+    if "xi" in first:
+        for x, y in zip(_histories(first["xi"]), _histories(second["xi"])):
+            np.testing.assert_array_equal(x, y, err_msg="checkpoint xi, by pair")
 
 
 @pytest.fixture(scope="module")
