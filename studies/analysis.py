@@ -434,3 +434,24 @@ def settling(entry: dict, name: str, rel_tol: float = 0.05, n_sem: float = 3.0):
         out_t.append(ends[last] if last >= 0 else 0.0)
         out_g.append(strain[p, last] if last >= 0 else 0.0)
     return np.array(out_t), np.array(out_g)
+
+
+def agreement(summary: dict, part: str, reference: str,
+              names=("stress", "ekin", "n_sb", "gap")) -> list:
+    """Per v_w both parts ran and record: (v_w, name, part's mean, its sem, the
+    reference's mean, its sem, the difference in combined errors), each part with its
+    own transient (its summary's discards): does a shorter run agree with a longer one?"""
+    a, b = summary.get(part), summary.get(reference)
+    if not (a and b and "means" in a and "means" in b):
+        return []
+    rows = []
+    for p, vw in enumerate(a["vw"]):
+        q = next((k for k, v in enumerate(b["vw"]) if abs(v - vw) < 1e-9), None)
+        if q is None:
+            continue
+        for name in names:
+            m1, s1 = (x[p] for x in mean_sem(a, name))
+            m2, s2 = (x[q] for x in mean_sem(b, name))
+            z = (m1 - m2) / np.hypot(s1, s2) if np.hypot(s1, s2) > 0 else np.nan
+            rows.append((vw, name, m1, s1, m2, s2, z))
+    return rows

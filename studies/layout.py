@@ -22,7 +22,8 @@ VW = [0.03, 0.1, 0.2, 0.3, 0.5, 1.0, 3.0, 10.0]
 DISCARD = 200.0
 # Parts whose transient is at least DISCARD and longer where a v_w is still settling
 # (summarise.settling); the wall-roughness parts keep the LAMMPS reference's fixed 100.
-ADAPTIVE_DISCARD = ("dem40", "dem20", "long20", "long40", "h20", "h80", "h160")
+ADAPTIVE_DISCARD = ("dem40", "dem20", "long20", "long40", "h20", "h40", "h80", "h160",
+                    "h160long", "timed40")
 # skin 0.6: fewer rebuilds at large v_w. Chosen when rebuilds were costly (800 grains,
 # v_w = 3 and 10, 2 devices: 0.3 -> 9.1e6, 0.6 -> 1.33e7 particle-steps/s) and kept by
 # the compiled steps' measure of 2026-12-24 (one core, the near list, 3200 grains x 2:
@@ -38,10 +39,14 @@ DEM = dict(seeds=4, mu=0.3, sample_every=0.1, skin=0.6, max_neighbors=12)
 # summaries in git (units.json) and summarise.py joins the finished ones into the part's
 # entry. Every unit shears the part's packings ("<part>/packings", kept in git), so the
 # joined entry is that of the one sweep from those packings (tests/test_study.py).
-SPLIT = ("dem40", "long20", "long40", "h20", "h80", "h160")
+SPLIT = ("dem40", "long20", "long40", "h20", "h40", "h80", "h160", "h160long", "timed40")
 # A split part that shears another's packings (the same scene and seeds): its units
 # start from those, and it prepares none of its own.
-PACKINGS_OF = {"long40": "dem40"}
+PACKINGS_OF = {"long40": "dem40", "timed40": "dem40", "h160long": "h160"}
+# A split part whose units go on from another's finished units of the same v_w, where
+# their files are at hand (`jshear.sweep(..., extend=True)`): the same records as a
+# unit run to the longer length from the start, which it runs where they are not.
+EXTENDS = {"h160long": "h160"}
 
 # The open questions (`open_questions.ipynb`): the default skin and neighbour
 # slots, as a user runs the faster DEM.
@@ -59,10 +64,21 @@ LONG_RECORDS = dict(
 # least the lx = 40 study's kept strain at every v_w (1300 t.u. at H ~ 79, so 1300 H / 79),
 # after a transient of 200 H / 79 (>= 100) t.u.; H ~ 20 keeps 1000 t.u., since it is cheap.
 VW_SIZE = [0.1, 0.2, 0.3, 0.5, 1.0, 3.0]
+# Around the n_sb maximum (v_w = 1 at H ~ 40-160), the v_w that locate it by data.
+VW_PEAK = [0.7, 1.4, 2.0]
 # (h20 at v_w = 10, I ~ 0.9, blew up within 25 t.u.: a grain escaped the walls.)
-SIZES = {"h20": dict(n_grains=400, vw=VW_SIZE, duration=1100.0, n_blocks=44, discard=100.0),
-         "h80": dict(n_grains=1600, vw=VW_SIZE, duration=1500.0, n_blocks=60, discard=200.0),
-         "h160": dict(n_grains=3200, vw=VW_SIZE, duration=3000.0, n_blocks=60, discard=400.0)}
+# h40 is dem20's scene and length with these parts' list settings, the v_w of VW_PEAK
+# added.
+SIZES = {"h20": dict(n_grains=400, vw=sorted(VW_SIZE + VW_PEAK), duration=1100.0, n_blocks=44,
+                     discard=100.0),
+         "h40": dict(n_grains=800, vw=sorted(VW_SIZE + VW_PEAK), duration=1200.0, n_blocks=48,
+                     discard=200.0),
+         "h80": dict(n_grains=1600, vw=sorted(VW_SIZE + VW_PEAK), duration=1500.0, n_blocks=60,
+                     discard=200.0),
+         "h160": dict(n_grains=3200, vw=sorted(VW_SIZE + VW_PEAK), duration=3000.0, n_blocks=60,
+                      discard=400.0)}
+# h160 at v_w = 3 (not settled by MSER at 3000 t.u.) run on to 6000.
+LONGER = {"h160long": dict(SIZES["h160"], vw=[3.0], duration=6000.0, n_blocks=120)}
 # The model at L = 20-640 (40 and 78 are the paper study's meso40 / meso78).
 MESO_L = (20, 80, 160, 320, 640)
 
@@ -76,6 +92,10 @@ def parts() -> dict:
                               n_blocks=60), DISCARD),
         "dem20": ("dem", dict(DEM, vw=VW, n_grains=800, lx=20.0, duration=DISCARD + 1000,
                               n_blocks=48), DISCARD),
+        # The lx = 40 study at 1000 time units on the final code, timed end to end from
+        # dem40's packings (its numbers against dem40's 1500).
+        "timed40": ("dem", dict(DEM, vw=VW, n_grains=3200, lx=40.0, duration=DISCARD + 800,
+                                n_blocks=40), DISCARD),
     }
     # Wall roughness: the LAMMPS reference's size, 2 seeds x 300 t.u. (100 discarded).
     for spacing in (1.05, 1.25, 1.45):
@@ -101,10 +121,10 @@ def open_parts() -> dict:
         # E_kin / v_w^2 at large v_w over 10^4 t.u. (lx = 20) and 5000 (lx = 40, 2 seeds).
         "long20": ("dem", dict(OPEN, vw=[1.0, 3.0, 10.0], n_grains=800, lx=20.0,
                                duration=10000.0, n_blocks=100, **LONG_RECORDS), DISCARD),
-        "long40": ("dem", dict(OPEN, seeds=2, vw=[10.0], n_grains=3200, lx=40.0,
+        "long40": ("dem", dict(OPEN, seeds=2, vw=[1.0, 3.0, 10.0], n_grains=3200, lx=40.0,
                                duration=5000.0, n_blocks=50, **LONG_RECORDS), DISCARD),
     }
-    for name, size in SIZES.items():
+    for name, size in {**SIZES, **LONGER}.items():
         kw = {k: v for k, v in size.items() if k != "discard"}
         runs[name] = ("dem", dict(OPEN, lx=20.0, **kw), size["discard"])
     return runs

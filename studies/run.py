@@ -96,9 +96,11 @@ def run_part(name: str, deadline: float) -> bool | None:
             return True
     elif not fits(name, path, kwargs["n_blocks"], deadline):
         return None
+    extend = start_from_base(name, path)
     while time.time() < deadline:
         start = time.time()
-        res = jshear.sweep(model, out=path, max_chunks=1, progress=False, **kwargs)
+        res = jshear.sweep(model, out=path, max_chunks=1, progress=False, extend=extend,
+                           **kwargs)
         wall = time.time() - start
         record = dict(part=name, wall_s=round(wall, 2), complete=bool(res.complete),
                       n_recorded=int(res.n_recorded), members=int(res.data["stress"].shape[0]
@@ -119,6 +121,21 @@ def run_part(name: str, deadline: float) -> bool | None:
         if not fits(name, path, kwargs["n_blocks"], deadline):
             return None   # its file stays, for a longer call on this machine
     return False
+
+
+def start_from_base(name: str, path: str) -> bool:
+    """Whether a unit goes on from a finished shorter unit (`layout.EXTENDS`): its file,
+    where it has none yet, a copy of the base part's finished unit of the same v_w, when
+    that is at hand; the first chunk then extends it (else the unit runs from its start,
+    to the same records)."""
+    part = layout.part_of(name)
+    if part not in layout.EXTENDS:
+        return False
+    base = layout.path_of(name.replace(part, layout.EXTENDS[part], 1))
+    if not os.path.exists(path) and finished(base):
+        shutil.copy2(base, path)
+        print(f"{name}: goes on from {os.path.basename(base)}", flush=True)
+    return os.path.exists(path)
 
 
 def fits(name: str, path: str, n_blocks: int, deadline: float) -> bool:

@@ -331,7 +331,130 @@ def dem_summary(res, discard, adaptive: bool = True, path: str | None = None):
     if "profile_count" in res.data and "velocity_profile" in res.data:
         mass = grain_mass(res, path)
         out["ekin_split"] = per_value(lambda d: ekin_split(res, d, mass))
+    out.update(noise_entries(res, per_value))
     return out
+
+
+# -- n_sb's noise floor, its settling and the records' correlation times --------------
+
+NULL_DRAWS = 4000   # band-free profiles per v_w for n_sb's noise floor
+
+
+def band_noise(res, discard, draws: int = NULL_DRAWS, seed: int = 0) -> dict:
+    """n_sb's noise floor per v_w: what the paper's rule (`observables.shear_band_count`,
+    the part's bins, span and cap) counts on profiles that have no band: a straight
+    profile through the ends of the kept mean profile, plus independent normal noise in
+    each bin of the measured amplitude sigma, the rms of the record windows' profiles
+    about their member's kept mean profile (bands that move add to it: the floor is an
+    upper bound, and n_sb above it a lower one).
+
+    Returns:
+      {sigma [P] (in v_w), floor [P] (bands per null profile), floor_sem [P], raw [P]
+      (n_sb over the windows with a plastic event, as the record's mean)}.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    import jshear
+    from jshear import observables
+    t = res.data["time"][:res.n_recorded]
+    keep = np.flatnonzero(t > discard)
+    span = int(res.params["span_bins"])
+    cap = float(res.params.get("band_cap", 3.0))
+    rng = np.random.default_rng(seed)
+    count = jax.jit(jax.vmap(lambda v: observables.shear_band_count(v, span, cap)))
+    sigma, floor, floor_sem = [], [], []
+    for p, vw in enumerate(res.param_values):
+        v = np.asarray(res.data["velocity_profile"][p][:, keep], dtype=float) / vw  # [S, K, B]
+        mean = v.mean(axis=1, keepdims=True)
+        sig = float(np.sqrt(np.mean((v - mean) ** 2)))
+        ends = v.mean(axis=(0, 1))[[0, -1]]
+        line = np.linspace(ends[0], ends[1], v.shape[-1])
+        null = line + rng.normal(0.0, sig, size=(draws, v.shape[-1]))
+        with jshear.x64():
+            bands = np.asarray(count(jnp.asarray(null)), dtype=float)
+        sigma.append(sig)
+        floor.append(bands.mean())
+        floor_sem.append(bands.std(ddof=1) / np.sqrt(draws))
+    raw = res.stats("n_sb", discard)["mean"]
+    return dict(sigma=_list(sigma), floor=_list(floor), floor_sem=_list(floor_sem),
+                raw=_list(raw))
+
+
+def n_sb_settling(res, discard) -> dict:
+    """MSER (`mser`) on n_sb: the seed-mean count over the windows with a plastic event,
+    in batches of SETTLE_BLOCK time units, per v_w: its truncation point (time units),
+    whether it lies inside the first half (settled), and whether the discard used holds
+    it (within)."""
+    n = res.n_recorded
+    t = res.data["time"][:n]
+    starts = np.arange(0.0, t[-1] - SETTLE_BLOCK / 2, SETTLE_BLOCK)
+    point, settled = [], []
+    for p in range(len(res.param_values)):
+        bands = np.asarray(res.data["n_sb"][p, :, :n], dtype=float).sum(axis=0)
+        events = np.asarray(res.data["plastic_events"][p, :, :n], dtype=float).sum(axis=0)
+        batches = []
+        for a in starts:
+            sel = (t > a) & (t <= a + SETTLE_BLOCK)
+            batches.append(bands[sel].sum() / max(events[sel].sum(), 1.0))
+        d = mser(batches)
+        point.append(d * SETTLE_BLOCK)
+        settled.append(bool(d < len(batches) // 2 - 1))
+    return dict(point=_list(point), settled=settled,
+                within=[bool(x <= discard + 1e-9) for x in point])
+
+
+def integrated_time(x, c: float = 5.0) -> float:
+    """The integrated autocorrelation time of a series in samples, 1 + 2 sum of its
+    normalised autocorrelation, summed up to Sokal's automatic window (the first M with
+    M >= c tau(M))."""
+    x = np.asarray(x, dtype=float) - np.mean(x)
+    n = x.size
+    if n < 4 or not np.any(x):
+        return float("nan")
+    f = np.fft.rfft(x, 2 * n)
+    acf = np.fft.irfft(f * np.conj(f))[:n]
+    acf /= acf[0]
+    tau = 2 * np.cumsum(acf) - 1
+    window = np.arange(n) >= c * tau
+    m = int(np.argmax(window)) if window.any() else n - 1
+    return float(tau[m])
+
+
+def correlation_times(res, discard, names=("stress", "ekin", "n_sb")) -> dict:
+    """Per record and v_w: the integrated autocorrelation time (time units) of each
+    member's kept series, mean over the members; the error of the mean it gives
+    (std sqrt(2 tau / T) per member, over seeds as 1 / sqrt(S)); and the records'
+    block length (time units) in the kept window: blocks shorter than a few tau give
+    errors too small."""
+    t = res.data["time"][:res.n_recorded]
+    keep = np.flatnonzero(t > discard)
+    T = keep.size * res.time_per_record
+    out = {}
+    for name in names:
+        taus, sems = [], []
+        for p in range(len(res.param_values)):
+            x = np.asarray(res.data[name][p][:, keep], dtype=float)    # [S, K]
+            tau = np.array([integrated_time(m) for m in x]) * res.time_per_record
+            taus.append(float(np.nanmean(tau)))
+            var = x.var(axis=1, ddof=1)
+            sems.append(float(np.sqrt(np.mean(var * 2 * tau / T) / x.shape[0])))
+        out[name] = dict(tau=_list(taus), sem_tau=_list(sems))
+    starts = np.asarray(res.block_start)
+    length = float(np.median(np.diff(starts))) if starts.size > 1 else res.n_recorded * res.time_per_record
+    out["block_length"] = _list(np.full(len(res.param_values), length))
+    return out
+
+
+def noise_entries(res, per_value) -> dict:
+    """The noise floor, n_sb's settling and the correlation times of a finished DEM
+    run whose series hold the profile and n_sb (none otherwise)."""
+    if not res.complete or not all(k in res.data for k in ("velocity_profile", "n_sb",
+                                                             "plastic_events")):
+        return {}
+    return dict(noise=per_value(lambda d: band_noise(res, d)),
+                n_sb_settling=per_value(lambda d: n_sb_settling(res, d)),
+                correlation=per_value(lambda d: correlation_times(res, d)))
 
 
 # The errors the size series aims at (studies/open_questions.ipynb): the n_sb maximum's
@@ -396,7 +519,8 @@ def summarise_part(name: str, res=None) -> dict:
 
 # Entries' keys whose leaves all have the v_w axis first; transients' ekin and stress too.
 ROW_KEYS = ("vw", "discards", "settled", "kept", "strain_kept", "means", "drift",
-            "avalanches", "profile", "localisation", "wall_slip", "ekin_split", "plan")
+            "avalanches", "profile", "localisation", "wall_slip", "ekin_split", "plan",
+            "noise", "n_sb_settling", "correlation")
 
 
 def _concat(rows: list):
@@ -404,6 +528,13 @@ def _concat(rows: list):
     if isinstance(rows[0], dict):
         return {k: _concat([r[k] for r in rows]) for k in rows[0]}
     return [x for r in rows for x in r]
+
+
+def _blank(row):
+    """A unit's row (nested dicts of one-element lists) with None for every value."""
+    if isinstance(row, dict):
+        return {k: _blank(v) for k, v in row.items()}
+    return [None] * len(row)
 
 
 def join(part: str, units: dict) -> dict | None:
@@ -415,7 +546,10 @@ def join(part: str, units: dict) -> dict | None:
     if not done:
         return None
     entry = {k: v for k, v in done[0].items() if k not in ROW_KEYS}
-    entry.update({k: _concat([u[k] for u in done]) for k in ROW_KEYS if k in done[0]})
+    for key in ROW_KEYS:
+        have = [u[key] for u in done if key in u]
+        if have:  # units summarised before a key existed: None in their rows
+            entry[key] = _concat([u.get(key, _blank(have[0])) for u in done])
     tr = done[0]["transients"]
     entry["transients"] = dict(tr, **{k: _concat([u["transients"][k] for u in done])
                                       for k in ("ekin", "stress")})

@@ -16,6 +16,7 @@ sys.path.insert(0, STUDIES)
 
 import analysis  # noqa: E402
 import layout  # noqa: E402
+import peaks  # noqa: E402
 import run  # noqa: E402
 import summarise  # noqa: E402
 
@@ -462,3 +463,39 @@ def test_the_size_verdict_names_the_nearer_scaling(slope, said):
     rows = [dict(H=H, complete=True, n_sb_max_vw=at(H**slope), n_sb_max_I=at(0.1 * H**(slope - 1)))
             for H in (20.0, 40.0, 80.0, 160.0)]
     assert open_analysis.size_verdict(rows).startswith(said)
+
+
+# -- the verdicts' statistics (studies/peaks.py) ---------------------------------------
+
+def test_t_factor_and_chi2_tail_match_their_tables():
+    # Student's t at 84.13 %: 1.8373 (1 dof), 1.3213 (2), 1.1966 (3), 1.0345 (15).
+    for dof, table in ((1, 1.8373), (2, 1.3213), (3, 1.1966), (15, 1.0345)):
+        assert abs(peaks.t_factor(dof) - table) < 2e-3, dof
+    assert abs(peaks.chi2_sf(3.841, 1) - 0.05) < 1e-3
+    assert abs(peaks.chi2_sf(5.991, 2) - 0.05) < 1e-3
+    assert abs(peaks.chi2_sf(9.488, 4) - 0.05) < 1e-3
+
+
+def test_extremum_finds_a_known_vertex_and_its_method_error():
+    """A parabola in ln v with its top at v = 1.1, sampled on the study's grid: every
+    interpolant finds it within the statistical error; a curve that is a parabola in v
+    instead is found off by the ln-v parabola, and the systematic error covers that."""
+    x = np.array([0.1, 0.2, 0.3, 0.5, 0.7, 1.0, 1.4, 2.0, 3.0])
+    sem = np.full(x.size, 0.02)
+    p = peaks.extremum(x, 3 - 0.5 * np.log(x / 1.1) ** 2, sem, dof=3)
+    assert p["lo"] < 1.1 < p["hi"] and p["edge"] == 0 and p["raw_at"] == 1.0
+    assert abs(p["value"] - 3.0) < 0.01 < p["value_sem"] < 0.05
+    skew = peaks.extremum(x, 3 - 0.8 * (x - 1.6) ** 2, sem, dof=3)
+    assert abs(skew["by"]["parabola in v"] - 1.6) < 0.05
+    assert abs(skew["at"] - 1.6) <= skew["sys"] + 0.5 * (skew["hi"] - skew["lo"])
+    low = peaks.extremum(x, 1 + 0.5 * np.log(x / 0.5) ** 2, sem, dof=3, kind="min")
+    assert low["lo"] < 0.5 < low["hi"]
+
+
+def test_power_law_fits_one_and_refuses_a_bent_curve():
+    H = np.array([20.0, 40.0, 80.0, 160.0])
+    exact = peaks.power_law(H, 2 * H ** 0.5, 0.01 * 2 * H ** 0.5)
+    assert abs(exact["b"] - 0.5) < 1e-9 and exact["chi2"] < 1e-9 and exact["p"] > 0.99
+    bent = peaks.power_law(H, [1.8, 2.3, 2.9, 4.7], [0.03, 0.04, 0.1, 0.04])
+    assert bent["p"] < 1e-3
+    assert [round(s, 2) for s, _ in bent["local"]] == [0.35, 0.33, 0.70]
