@@ -342,15 +342,27 @@ NULL_DRAWS = 4000   # band-free profiles per v_w for n_sb's noise floor
 
 def band_noise(res, discard, draws: int = NULL_DRAWS, seed: int = 0) -> dict:
     """n_sb's noise floor per v_w: what the paper's rule (`observables.shear_band_count`,
-    the part's bins, span and cap) counts on profiles that have no band: a straight
-    profile through the ends of the kept mean profile, plus independent normal noise in
-    each bin of the measured amplitude sigma, the rms of the record windows' profiles
-    about their member's kept mean profile (bands that move add to it: the floor is an
-    upper bound, and n_sb above it a lower one).
+    the part's bins, span and cap) counts on profiles that have no band, a straight
+    profile through the ends of the kept mean profile plus noise of the measured size.
+    The noise is each record window's deviation from its member's kept mean profile,
+    whose rms over the bins is sigma; two nulls:
+
+    - "white": independent normal noise of rms sigma in each bin. Neighbouring bins'
+      noise is correlated in the runs (a grain spans bins), so this counts more noise
+      crossings than the runs' noise would make: an upper bound.
+    - "surrogate": measured deviations (windows drawn at random from every member) with
+      their Fourier phases randomised: the same spatial spectrum, so the same
+      correlation between bins, and no band left in place. Bands that move add to the
+      deviations' power, so this floor is an upper bound too, and n_sb above it a lower
+      one.
+
+    Windows with and without a plastic event are both drawn (the rule's count only
+    counts the first).
 
     Returns:
-      {sigma [P] (in v_w), floor [P] (bands per null profile), floor_sem [P], raw [P]
-      (n_sb over the windows with a plastic event, as the record's mean)}.
+      {sigma [P] (in v_w), white, white_sem, surrogate, surrogate_sem [P] (bands per
+      null profile), raw [P] (n_sb as the record's mean: over the windows with an
+      event)}.
     """
     import jax
     import jax.numpy as jnp
@@ -363,22 +375,32 @@ def band_noise(res, discard, draws: int = NULL_DRAWS, seed: int = 0) -> dict:
     cap = float(res.params.get("band_cap", 3.0))
     rng = np.random.default_rng(seed)
     count = jax.jit(jax.vmap(lambda v: observables.shear_band_count(v, span, cap)))
-    sigma, floor, floor_sem = [], [], []
-    for p, vw in enumerate(res.param_values):
-        v = np.asarray(res.data["velocity_profile"][p][:, keep], dtype=float) / vw  # [S, K, B]
-        mean = v.mean(axis=1, keepdims=True)
-        sig = float(np.sqrt(np.mean((v - mean) ** 2)))
-        ends = v.mean(axis=(0, 1))[[0, -1]]
-        line = np.linspace(ends[0], ends[1], v.shape[-1])
-        null = line + rng.normal(0.0, sig, size=(draws, v.shape[-1]))
+
+    def floor(null):
         with jshear.x64():
             bands = np.asarray(count(jnp.asarray(null)), dtype=float)
-        sigma.append(sig)
-        floor.append(bands.mean())
-        floor_sem.append(bands.std(ddof=1) / np.sqrt(draws))
-    raw = res.stats("n_sb", discard)["mean"]
-    return dict(sigma=_list(sigma), floor=_list(floor), floor_sem=_list(floor_sem),
-                raw=_list(raw))
+        return bands.mean(), bands.std(ddof=1) / np.sqrt(bands.size)
+    out = {k: [] for k in ("sigma", "white", "white_sem", "surrogate", "surrogate_sem")}
+    for p, vw in enumerate(res.param_values):
+        v = np.asarray(res.data["velocity_profile"][p][:, keep], dtype=float) / vw  # [S, K, B]
+        dev = (v - v.mean(axis=1, keepdims=True)).reshape(-1, v.shape[-1])
+        B = v.shape[-1]
+        ends = v.mean(axis=(0, 1))[[0, -1]]
+        line = np.linspace(ends[0], ends[1], B)
+        sig = float(np.sqrt(np.mean(dev ** 2)))
+        white = floor(line + rng.normal(0.0, sig, size=(draws, B)))
+        spectrum = np.fft.rfft(dev[rng.integers(0, dev.shape[0], draws)], axis=1)
+        phase = np.exp(2j * np.pi * rng.random(spectrum.shape))
+        phase[:, 0] = 1.0
+        if B % 2 == 0:
+            phase[:, -1] = np.sign(np.cos(2 * np.pi * rng.random(draws)))
+        surrogate = floor(line + np.fft.irfft(spectrum * phase, n=B, axis=1))
+        for key, value in (("sigma", sig), ("white", white[0]), ("white_sem", white[1]),
+                           ("surrogate", surrogate[0]), ("surrogate_sem", surrogate[1])):
+            out[key].append(value)
+    out = {k: _list(v) for k, v in out.items()}
+    out["raw"] = _list(res.stats("n_sb", discard)["mean"])
+    return out
 
 
 def n_sb_settling(res, discard) -> dict:

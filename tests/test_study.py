@@ -17,6 +17,7 @@ sys.path.insert(0, STUDIES)
 import analysis  # noqa: E402
 import layout  # noqa: E402
 import peaks  # noqa: E402
+import verdicts  # noqa: E402
 import run  # noqa: E402
 import summarise  # noqa: E402
 
@@ -499,3 +500,31 @@ def test_power_law_fits_one_and_refuses_a_bent_curve():
     bent = peaks.power_law(H, [1.8, 2.3, 2.9, 4.7], [0.03, 0.04, 0.1, 0.04])
     assert bent["p"] < 1e-3
     assert [round(s, 2) for s, _ in bent["local"]] == [0.35, 0.33, 0.70]
+
+
+def test_v_eff_definitions_agree_on_a_straight_profile_and_part_on_slip():
+    """A straight profile: both definitions give its half-range; a profile with a jump
+    at each wall (slip) keeps the ends' value at the bins and the bulk's below it."""
+    z = np.linspace(1.0, 39.0, 39)
+    straight = 1 - 2 * (z - z[0]) / (z[-1] - z[0])     # v / v_w from 1 to -1
+    entry = dict(vw=[2.0], profile=dict(z=[z.tolist()], v=[straight.tolist()],
+                                        sem=[np.full(39, 0.01).tolist()]),
+                 means=dict(ekin=dict(mean=[8.0], sem=[0.1])))
+    v = verdicts.v_eff(entry, 0)
+    assert abs(v["ends"][0] - 1) < 1e-12 and abs(v["bulk"][0] - 1) < 1e-9
+    e = verdicts.ekin_over(entry, 0)
+    assert abs(e["v_w"][0] - 2.0) < 1e-12 and abs(e["bulk"][0] - 2.0) < 1e-9
+    slip = 0.6 * straight
+    slip[[0, -1]] = [0.9, -0.9]
+    entry["profile"]["v"] = [slip.tolist()]
+    v = verdicts.v_eff(entry, 0)
+    assert abs(v["ends"][0] - 0.9) < 1e-12 and abs(v["bulk"][0] - 0.6) < 1e-9
+
+
+def test_a_longer_part_replaces_its_v_w_rows():
+    base = dict(vw=[1.0, 3.0], means=dict(n_sb=dict(mean=[2.0, 3.0], sem=[0.1, 0.2])),
+                settled=[True, False])
+    longer = dict(vw=[3.0], means=dict(n_sb=dict(mean=[3.5], sem=[0.05])), settled=[True])
+    e = verdicts.with_longer({"h160": base, "h160long": longer}, "h160")
+    assert e["means"]["n_sb"]["mean"] == [2.0, 3.5] and e["settled"] == [True, True]
+    assert e["replaced"] == [3.0] and base["means"]["n_sb"]["mean"] == [2.0, 3.0]
