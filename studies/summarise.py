@@ -373,7 +373,6 @@ def band_noise(res, discard, draws: int = NULL_DRAWS, seed: int = 0) -> dict:
     keep = np.flatnonzero(t > discard)
     span = int(res.params["span_bins"])
     cap = float(res.params.get("band_cap", 3.0))
-    rng = np.random.default_rng(seed)
     count = jax.jit(jax.vmap(lambda v: observables.shear_band_count(v, span, cap)))
 
     def floor(null):
@@ -382,6 +381,8 @@ def band_noise(res, discard, draws: int = NULL_DRAWS, seed: int = 0) -> dict:
         return bands.mean(), bands.std(ddof=1) / np.sqrt(bands.size)
     out = {k: [] for k in ("sigma", "white", "white_sem", "surrogate", "surrogate_sem")}
     for p, vw in enumerate(res.param_values):
+        # Draws seeded by v_w: a v_w's floor is the same in a unit and in the whole part.
+        rng = np.random.default_rng([seed, int(round(float(vw) * 1e6))])
         v = np.asarray(res.data["velocity_profile"][p][:, keep], dtype=float) / vw  # [S, K, B]
         dev = (v - v.mean(axis=1, keepdims=True)).reshape(-1, v.shape[-1])
         B = v.shape[-1]

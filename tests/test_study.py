@@ -78,6 +78,32 @@ def test_parts_resume_restore_and_summarise(tiny_study):
 
 
 @pytest.mark.heavy
+def test_a_unit_goes_on_from_a_finished_shorter_one(tiny_study, monkeypatch, capsys):
+    """A part of EXTENDS starts from the base part's finished unit of the same v_w where
+    its file is at hand (the runner's first chunk extends it), and runs from the start
+    where not: the same records either way, as one longer sweep's."""
+    parts = dict(_tiny_parts())
+    parts["dem_tlong"] = ("dem", dict(parts["dem_t"][1], vw=[1.0], duration=6.0,
+                                      n_blocks=6), 1.0)
+    monkeypatch.setattr(layout, "SPLIT", ("dem_t", "dem_tlong"))
+    monkeypatch.setattr(layout, "PACKINGS_OF", {"dem_tlong": "dem_t"})
+    monkeypatch.setattr(layout, "EXTENDS", {"dem_tlong": "dem_t"})
+    monkeypatch.setattr(layout, "parts", lambda: layout.with_units(parts))
+    for name in ("dem_t/packings", "dem_t/vw1", "dem_tlong/vw1"):
+        assert run.run_part(name, time.time() + 600)
+    assert "dem_tlong/vw1: goes on from dem_t_vw1.h5" in capsys.readouterr().out
+    extended = jshear.load(layout.path_of("dem_tlong/vw1"))
+    assert [(e["extended_from"], e["extended_to"]) for e in extended.extensions] == [(3.0, 6.0)]
+    os.remove(layout.path_of("dem_t/vw1"))
+    os.rename(layout.path_of("dem_tlong/vw1"), str(tiny_study / "extended.h5"))
+    assert run.run_part("dem_tlong/vw1", time.time() + 600)
+    direct = jshear.load(layout.path_of("dem_tlong/vw1"))
+    assert direct.extensions == ()
+    for name in ("stress", "ekin", "n_sb", "velocity_profile"):
+        np.testing.assert_array_equal(extended.data[name], direct.data[name], err_msg=name)
+
+
+@pytest.mark.heavy
 def test_a_split_part_joins_into_the_whole_sweeps_summary(tiny_study, monkeypatch):
     # dem_t run as its packings and one sweep per v_w, joined: the summary of the one
     # sweep of both v_w from those packings, row for row, and costs from its units.
