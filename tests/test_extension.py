@@ -135,6 +135,12 @@ def test_extension_refusals_name_what_to_do(tmp_path):
     with pytest.raises(ValueError, match="whole chunks"):
         jshear.sweep("meso", steps=1100, out=halves, extend=True,
                      **dict(MESO, chunk_blocks=2))
+    # A file without its last state (as merged from parts).
+    merged = _short(tmp_path, name="merged.h5")
+    with h5py.File(merged, "a") as f:
+        del f["checkpoint"]
+    with pytest.raises(ValueError, match="keeps no last state.*extend each part's file"):
+        jshear.sweep("meso", steps=1100, out=merged, extend=True, **MESO)
     # Uneven blocks (333 or 334 records): no n_blocks keeps them.
     uneven = _short(tmp_path, steps=1101, n_blocks=3, name="uneven.h5")
     with pytest.raises(ValueError, match="blocks hold 333-334 records each.*uneven"):

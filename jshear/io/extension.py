@@ -27,7 +27,8 @@ CHANGEABLE = ("n_blocks",)      # besides the model's length parameter
 class Finished(NamedTuple):
     """What an extension needs of a sweep file: identity (its stored dict), complete,
     block_count `[B]` records per block, n_warmup_records, time_per_record, the
-    warm-up chunks it ran, and its earlier extensions (a list of dicts)."""
+    chunks it ran, its earlier extensions (a list of dicts) and whether it keeps its last
+    state (a file merged from parts keeps none)."""
 
     identity: dict
     complete: bool
@@ -37,6 +38,7 @@ class Finished(NamedTuple):
     warmup_chunks_done: int
     chunks_done: int
     extensions: list
+    has_state: bool
 
     @property
     def n_records(self) -> int:
@@ -58,7 +60,7 @@ def read_finished(path: FilePath) -> Finished:
                         time_per_record=float(attrs["time_per_record"]),
                         warmup_chunks_done=int(attrs.get("warmup_chunks_done", 0)),
                         chunks_done=int(attrs.get("chunks_done", 0)),
-                        extensions=extensions_of(f))
+                        extensions=extensions_of(f), has_state="checkpoint" in f)
 
 
 def uniform_block(finished: Finished) -> int | None:
@@ -94,6 +96,9 @@ def check(path: str, finished: Finished, program) -> None:
         raise ValueError(f"{what} holds an unfinished sweep ({finished.chunks_done} chunks "
                          f"done): finish it first (run it again with its own parameters, "
                          f"without extend), then extend it")
+    if not finished.has_state:
+        raise ValueError(f"{what} keeps no last state to go on from (a file merged from "
+                         f"parts keeps none): extend each part's file, then merge them")
     old, new = finished.identity, program.identity()
     loose = (length,) + CHANGEABLE
     fixed = lambda ident: dict(ident, config={k: v for k, v in ident["config"].items()
