@@ -230,3 +230,89 @@ def log_slopes(entry: dict, key: str) -> list:
         out.append((float(vw[i]), float(vw[i + 1]), math.log(b / a) / d,
                     math.hypot(ae / a, be / b) / d))
     return out
+
+
+# -- the verdict table -----------------------------------------------------------------
+
+def _within(x: float, target: float, err: float, n: float = 2.0) -> bool:
+    return bool(np.isfinite(x) and np.isfinite(err) and abs(x - target) <= n * err)
+
+
+def position_verdict(fit: dict) -> str:
+    """Fixed v_w (a = 0), fixed I (a = 1: I ~ v_w / H at a fixed pressure), both
+    (can't decide) or neither, from a over the resolved heights with its statistical
+    and systematic errors added."""
+    a, err, sys = fit["a"], fit["err"], fit["sys"]
+    if not np.isfinite(a):
+        return (f"can't decide: fewer than two heights locate it (resolved: "
+                f"{fit['used'] or 'none'}; left out: {fit['left_out']})")
+    total = math.hypot(err, sys)
+    said = (f"a = {a:.2f} ± {err:.2f} stat ± {sys:.2f} sys over H = "
+            f"{', '.join(map(str, fit['used']))} (left out, not located: "
+            f"{', '.join(map(str, fit['left_out'])) or 'none'})")
+    fixed_vw, fixed_i = _within(a, 0.0, total), _within(a, 1.0, total)
+    if fixed_vw and fixed_i:
+        return f"can't decide between a fixed v_w and a fixed I: {said}"
+    if fixed_vw:
+        return f"a fixed v_w, within 2 errors; not a fixed I: {said}"
+    if fixed_i:
+        return f"a fixed I, within 2 errors; not a fixed v_w: {said}"
+    return f"neither a fixed v_w nor a fixed I (more than 2 errors from both): {said}"
+
+
+def growth_verdict(g: dict) -> str:
+    """A power law where its chi^2 is acceptable (p >= 0.05), else the local slopes."""
+    if not g or g.get("fit") is None:
+        return "can't decide: " + ("fewer than two heights" if not g else
+                                   "the floor reaches the maximum at some height")
+    fit = g["fit"]
+    local = ", ".join(f"{s:.2f} ± {e:.2f}" for s, e in fit["local"])
+    heights = ", ".join(f"{h:.0f}" for h in g["H"])
+    if fit["dof"] > 0 and fit["p"] >= 0.05:
+        return (f"H^({fit['b']:.2f} ± {fit['b_err']:.2f}), chi² = {fit['chi2']:.1f} on "
+                f"{fit['dof']} dof (p = {fit['p']:.2f}); local slopes {local} (H = {heights})")
+    why = (f"no power law (chi² = {fit['chi2']:.1f} on {fit['dof']} dof, p = {fit['p']:.1g})"
+           if fit["dof"] > 0 else "two heights: no test of a power law")
+    return f"{why}; local slopes {local} between H = {heights}"
+
+
+def table(summary: dict, draws: int = 4000) -> list:
+    """(claim, what the data say) rows: each with its statistical and systematic error,
+    and "can't decide" where the data can't."""
+    rows = []
+    sizes = size_rows(summary, draws)
+    for key, what in (("n_sb_max_vw", "n_sb maximum, in v_w"), ("n_sb_max_I", "n_sb maximum, in I"),
+                      ("stress_min_vw", "stress minimum, in v_w"), ("stress_min_I", "stress minimum, in I")):
+        rows.append((f"{what}, per H (lx = 20; stat from Student-t draws, sys over "
+                     f"{len(peaks.INTERPOLANTS)} interpolants)",
+                     "; ".join(f"H = {r['H']:.0f}: {peaks.fmt_extremum(r[key])}"
+                               + ("" if resolved(r, key) else " (not located)") for r in sizes)))
+        rows.append((f"{what}: a fixed v_w or a fixed I?", position_verdict(position_scaling(sizes, key))))
+    rows.append(("n_sb maximum's height, per H (vertex through the means; the largest mean)",
+                 "; ".join(f"H = {r['H']:.0f}: {r['n_sb_max_vw']['value']:.2f} ± "
+                           f"{r['n_sb_max_vw']['value_sem']:.2f} stat ± "
+                           f"{r['n_sb_max_vw']['value_sys']:.2f} sys; "
+                           f"{A.fmt(r['n_sb_max_vw']['top_mean'], r['n_sb_max_vw']['top_sem'])}"
+                           for r in sizes)))
+    for null in ("surrogate", "white"):
+        cells = []
+        for r in sizes:
+            f, fe, have = r["floor"][null]
+            k = int(np.argmin(np.abs(r["vw"] - r["n_sb_max_vw"]["raw_at"])))
+            cells.append(f"H = {r['H']:.0f}: {A.fmt(f[k], fe[k]) if have[k] else f'{f[k]:.2f} (interpolated)' if np.isfinite(f[k]) else 'n/a'}")
+        rows.append((f"n_sb's noise floor at the maximum ({null} null)", "; ".join(cells)))
+    rows.append(("How the n_sb maximum's height grows with H", growth_verdict(growth(sizes))))
+    rows.append(("... less its noise floor (surrogate null)",
+                 growth_verdict(growth(sizes, "surrogate"))))
+    for part in ("long20", "long40"):
+        e = summary.get(part)
+        if not e or "means" not in e or len(e["vw"]) < 2:
+            rows.append((f"Fig. 6 at {part}: E_kin / v² flat?", "can't decide: fewer than two v_w run"))
+            continue
+        cells = []
+        for key, what in (("v_w", "v_w"), ("ends", "v_eff (end bins)"), ("bulk", "v_eff (bulk gradient)")):
+            slopes = ", ".join(f"{a:g}-{b:g}: {A.fmt(s, err)}" + (" flat" if _within(s, 0, err) else "")
+                               for a, b, s, err in log_slopes(e, key))
+            cells.append(f"E_kin / {what}²: {slopes}")
+        rows.append((f"Fig. 6 at {part} (log slopes; flat within 2 errors)", "; ".join(cells)))
+    return rows
