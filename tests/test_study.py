@@ -554,3 +554,16 @@ def test_a_longer_part_replaces_its_v_w_rows():
     e = verdicts.with_longer({"h160": base, "h160long": longer}, "h160")
     assert e["means"]["n_sb"]["mean"] == [2.0, 3.5] and e["settled"] == [True, True]
     assert e["replaced"] == [3.0] and base["means"]["n_sb"]["mean"] == [2.0, 3.0]
+
+
+def test_verdict_table_on_the_committed_summary_says_what_it_cant_decide():
+    rows = dict(verdicts.table(analysis.load(), draws=200))
+    assert "can't decide" in rows["Fig. 6 at long40: E_kin / v² flat?"]
+    assert rows["n_sb maximum, in v_w: a fixed v_w or a fixed I?"].startswith(
+        ("can't decide", "a fixed", "neither"))
+    heights = rows["n_sb maximum, in v_w, per H (lx = 20; stat from Student-t draws, sys over "
+                   "4 interpolants)"]
+    assert heights.count("H = ") == len(verdicts.height_entries(analysis.load()))
+    assert "stat" in heights and "sys" in heights
+    # long20 ran v_w = 1, 3 and 10: two log slopes for each of the three scales.
+    assert rows["Fig. 6 at long20 (log slopes; flat within 2 errors)"].count("-10:") == 3
