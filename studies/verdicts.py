@@ -111,7 +111,7 @@ def size_rows(summary: dict, draws: int = 4000) -> list:
         vw = vw_all[sel]
         inertial = A.arr(e["means"]["inertial_number"]["mean"])[sel]
         dof = int(e["seeds"]) - 1
-        row = dict(part=name, H=height(e), vw=vw, I=inertial, dof=dof,
+        row = dict(part=name, H=height(e), vw=vw, I=inertial, dof=dof, n_vw=len(vw),
                    complete=bool(e.get("complete", True)), replaced=e.get("replaced", []))
         for obs, kind in (("n_sb", "max"), ("stress", "min")):
             m, s = (a[sel] for a in A.mean_sem(e, obs))

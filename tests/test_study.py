@@ -328,20 +328,6 @@ def test_open_questions_notebook_runs_on_the_committed_summary():
     assert at[-1] == 1.0 and abs(top[-1] - 4.68) < 0.01 and abs(err[-1] - 0.04) < 0.01
 
 
-def test_peak_finds_a_parabolas_vertex_and_its_error():
-    import open_analysis
-    x = np.geomspace(0.1, 3.0, 6)
-    y = 2.0 - (np.log(x) - np.log(0.5)) ** 2
-    p = open_analysis.peak(x, y, np.full(6, 1e-6), "max")
-    assert p["at"] == pytest.approx(0.5, rel=1e-3) and p["edge"] == 0
-    assert p["value"] == pytest.approx(y.max(), abs=1e-5)
-    wide = open_analysis.peak(x, y, np.full(6, 0.3), "max")
-    assert wide["lo"] < 0.5 < wide["hi"] and wide["hi"] / wide["lo"] > 1.2
-    # A minimum at the range's end is flagged.
-    edge = open_analysis.peak(x, -np.log(x), np.full(6, 1e-3), "min")
-    assert edge["edge"] == 1.0 and edge["at"] == pytest.approx(3.0)
-
-
 def test_summary_is_small():
     assert os.path.getsize(os.path.join(STUDIES, "summary.json")) < 5e6
 
@@ -478,18 +464,23 @@ def test_a_units_first_chunk_does_not_stand_for_its_rate(tiny_study, monkeypatch
     assert run.remaining_s("dem_t/vw0.3", absent, 5) == pytest.approx(65.0)
 
 
-@pytest.mark.parametrize("slope, said", [(0.0, "at a fixed v_w ("), (1.0, "at a fixed I ("),
-                                         (0.3, "at neither a fixed v_w nor a fixed I; nearer a fixed v_w"),
-                                         (0.7, "at neither a fixed v_w nor a fixed I; nearer a fixed I")])
-def test_the_size_verdict_names_the_nearer_scaling(slope, said):
-    # I ~ v_w / H at fixed pressure: a maximum at v_w ~ H^slope sits at I ~ H^(slope - 1).
-    import open_analysis
+@pytest.mark.parametrize("slope, said", [(0.0, "a fixed v_w, within 2 errors"),
+                                         (1.0, "a fixed I, within 2 errors"),
+                                         (0.5, "neither a fixed v_w nor a fixed I"),
+                                         (None, "can't decide between")])
+def test_the_position_verdict_names_what_the_exponent_allows(slope, said):
+    """I ~ v_w / H at fixed pressure: a maximum at v_w ~ H^slope is a fixed v_w at 0 and
+    a fixed I at 1; positions known to 2 % decide, to 60 % (None: slope 0.5) don't."""
+    spread = 0.6 if slope is None else 0.02
+    slope = 0.5 if slope is None else slope
 
     def at(x):
-        return dict(at=x, lo=0.98 * x, hi=1.02 * x, edge=0.0)
-    rows = [dict(H=H, complete=True, n_sb_max_vw=at(H**slope), n_sb_max_I=at(0.1 * H**(slope - 1)))
-            for H in (20.0, 40.0, 80.0, 160.0)]
-    assert open_analysis.size_verdict(rows).startswith(said)
+        return dict(at=x, lo=x / (1 + spread), hi=x * (1 + spread), edge=0.0, sys=0.0,
+                    by={how: x for how in peaks.INTERPOLANTS})
+    rows = [dict(H=H, complete=True, n_sb_max_vw=at(H ** slope)) for H in (20.0, 40.0, 80.0, 160.0)]
+    fit = verdicts.position_scaling(rows, "n_sb_max_vw")
+    assert abs(fit["a"] - slope) < 1e-9 and fit["used"] == [20, 40, 80, 160]
+    assert verdicts.position_verdict(fit).startswith(said)
 
 
 # -- the verdicts' statistics (studies/peaks.py) ---------------------------------------
