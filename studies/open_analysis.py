@@ -257,18 +257,19 @@ def verdicts(summary: dict) -> list:
 
 def plan_table(summary: dict) -> list:
     """(H, v_w, duration run, then per target of summarise.PLAN_TARGETS: the error
-    reached, the target and the duration `jshear.plan` says it needs at 4 seeds) rows of
-    the size series' finished units."""
+    reached, the target and the duration it needs at the part's seeds) rows of the size
+    series, each v_w with the transient the figures use (its MSER discard): `jshear.plan`'s
+    rule, error ~ 1 / sqrt(recorded time after the transient), on the figures' own
+    error (`verdicts.plan_duration`)."""
+    import summarise
     rows = []
-    for name in HEIGHTS:
-        e = summary.get(name)
-        if not e or "plan" not in e:
-            continue
+    for name, e in V.height_entries(summary):
         for p, vw in enumerate(e["vw"]):
             cells = []
             for obs in ("n_sb", "stress"):
-                r = e["plan"][obs][p]
-                cells.append((obs, r["sem"], r["target"], r["duration"]))
+                target = summarise.PLAN_TARGETS[obs]
+                sem, need = V.plan_duration(e, p, obs, target)
+                cells.append((obs, sem, target, need))
             rows.append((height(e), vw, e["params"]["duration"], cells))
     return rows
 

@@ -524,8 +524,9 @@ def summarise_part(name: str, res=None) -> dict:
     else:
         entry = meso_summary(res)
     entry["cost"] = cost(name)
-    if model == "dem" and res.complete and part in study.SIZES:
-        entry["plan"] = plan_rows(res, discard)
+    if model == "dem" and res.complete and part in study.SIZES and "discards" in entry:
+        # At the unit's own transient (MSER's), the one its figures use.
+        entry["plan"] = plan_rows(res, max(entry["discards"]))
     if part is not None:
         units = load(study.UNITS)
         units[name] = entry

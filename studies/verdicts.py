@@ -179,6 +179,16 @@ def growth(rows: list, floor: str | None = None) -> dict:
                 fit=peaks.power_law(H, top, err))
 
 
+def plan_duration(entry: dict, p: int, name: str, target: float) -> tuple:
+    """(the error of row p's mean, the duration its target needs): `jshear.plan`'s
+    rule (error ~ 1 / sqrt(seeds x recorded time after the transient)) at the part's
+    seeds, with the transient the figures use (the row's MSER discard), so the tables,
+    the figures and the plan read one error."""
+    sem = float(A.mean_sem(entry, name)[1][p])
+    discard, kept = float(entry["discards"][p]), float(entry["kept"][p])
+    return sem, discard + kept * (sem / target) ** 2
+
+
 # -- Fig. 6: two definitions of v_eff ---------------------------------------------------
 
 def v_eff(entry: dict, p: int) -> dict:
