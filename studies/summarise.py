@@ -355,14 +355,23 @@ def band_noise(res, discard, draws: int = NULL_DRAWS, seed: int = 0) -> dict:
       correlation between bins, and no band left in place. Bands that move add to the
       deviations' power, so this floor is an upper bound too, and n_sb above it a lower
       one.
+    - "difference": the same, of successive windows' differences over sqrt 2 (the
+      spectrum of what changes from one window to the next).
+
+    On a straight profile the rule's count hardly depends on the noise's size, since
+    its threshold is set by the noise itself: white noise of rms 1e-4 to 0.3 v_w gives
+    2.4-2.5 bands at 20 bins, 4.0-4.5 at 39, 7.5-7.8 at 78 and 13-15 at 157 (4000
+    draws). The floors differ by the noise's spatial spectrum and grow with the number
+    of bins; where the runs count fewer bands than a floor, their bands, which set a
+    higher threshold, are what the rule counts.
 
     Windows with and without a plastic event are both drawn (the rule's count only
     counts the first).
 
     Returns:
-      {sigma [P] (in v_w), white, white_sem, surrogate, surrogate_sem [P] (bands per
-      null profile), raw [P] (n_sb as the record's mean: over the windows with an
-      event)}.
+      {sigma, sigma_difference [P] (rms, in v_w), white, surrogate, difference and
+      their *_sem [P] (bands per null profile), raw [P] (n_sb as the record's mean:
+      over the windows with an event)}.
     """
     import jax
     import jax.numpy as jnp
@@ -373,31 +382,38 @@ def band_noise(res, discard, draws: int = NULL_DRAWS, seed: int = 0) -> dict:
     keep = np.flatnonzero(t > discard)
     span = int(res.params["span_bins"])
     cap = float(res.params.get("band_cap", 3.0))
+    B = int(res.params["n_profile_bins"])
     count = jax.jit(jax.vmap(lambda v: observables.shear_band_count(v, span, cap)))
 
     def floor(null):
         with jshear.x64():
             bands = np.asarray(count(jnp.asarray(null)), dtype=float)
         return bands.mean(), bands.std(ddof=1) / np.sqrt(bands.size)
-    out = {k: [] for k in ("sigma", "white", "white_sem", "surrogate", "surrogate_sem")}
+    def randomised(deviations, rng):
+        spectrum = np.fft.rfft(deviations[rng.integers(0, deviations.shape[0], draws)], axis=1)
+        phase = np.exp(2j * np.pi * rng.random(spectrum.shape))
+        phase[:, 0] = 1.0
+        if B % 2 == 0:
+            phase[:, -1] = np.sign(np.cos(2 * np.pi * rng.random(draws)))
+        return np.fft.irfft(spectrum * phase, n=B, axis=1)
+    out = {k: [] for k in ("sigma", "sigma_difference", "white", "white_sem", "surrogate",
+                           "surrogate_sem", "difference", "difference_sem")}
     for p, vw in enumerate(res.param_values):
         # Draws seeded by v_w: a v_w's floor is the same in a unit and in the whole part.
         rng = np.random.default_rng([seed, int(round(float(vw) * 1e6))])
         v = np.asarray(res.data["velocity_profile"][p][:, keep], dtype=float) / vw  # [S, K, B]
         dev = (v - v.mean(axis=1, keepdims=True)).reshape(-1, v.shape[-1])
-        B = v.shape[-1]
+        diff = (np.diff(v, axis=1) / np.sqrt(2)).reshape(-1, v.shape[-1])
         ends = v.mean(axis=(0, 1))[[0, -1]]
         line = np.linspace(ends[0], ends[1], B)
         sig = float(np.sqrt(np.mean(dev ** 2)))
         white = floor(line + rng.normal(0.0, sig, size=(draws, B)))
-        spectrum = np.fft.rfft(dev[rng.integers(0, dev.shape[0], draws)], axis=1)
-        phase = np.exp(2j * np.pi * rng.random(spectrum.shape))
-        phase[:, 0] = 1.0
-        if B % 2 == 0:
-            phase[:, -1] = np.sign(np.cos(2 * np.pi * rng.random(draws)))
-        surrogate = floor(line + np.fft.irfft(spectrum * phase, n=B, axis=1))
-        for key, value in (("sigma", sig), ("white", white[0]), ("white_sem", white[1]),
-                           ("surrogate", surrogate[0]), ("surrogate_sem", surrogate[1])):
+        surrogate = floor(line + randomised(dev, rng))
+        difference = floor(line + randomised(diff, rng))
+        for key, value in (("sigma", sig), ("sigma_difference", float(np.sqrt(np.mean(diff ** 2)))),
+                           ("white", white[0]), ("white_sem", white[1]),
+                           ("surrogate", surrogate[0]), ("surrogate_sem", surrogate[1]),
+                           ("difference", difference[0]), ("difference_sem", difference[1])):
             out[key].append(value)
     out = {k: _list(v) for k, v in out.items()}
     out["raw"] = _list(res.stats("n_sb", discard)["mean"])
@@ -548,9 +564,12 @@ ROW_KEYS = ("vw", "discards", "settled", "kept", "strain_kept", "means", "drift"
 
 
 def _concat(rows: list):
-    """Nested dicts of lists joined along their first axis."""
+    """Nested dicts of lists joined along their first axis; a key some rows lack (a
+    unit summarised before it existed) is None in theirs."""
     if isinstance(rows[0], dict):
-        return {k: _concat([r[k] for r in rows]) for k in rows[0]}
+        keys = list(dict.fromkeys(k for r in rows for k in r))
+        return {k: _concat([r[k] if k in r else _blank(next(x[k] for x in rows if k in x))
+                            for r in rows]) for k in keys}
     return [x for r in rows for x in r]
 
 

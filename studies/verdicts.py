@@ -21,6 +21,7 @@ HEIGHT_PARTS = ("h20", ("h40", "dem20"), "h80", "h160")
 # Parts whose v_w rows, run longer, replace the same v_w of another part.
 LONGER_OF = {"h160": "h160long"}
 VW_RANGE = (0.1, 3.0)
+NULLS = ("white", "surrogate", "difference")  # summarise.band_noise's band-free profiles
 
 
 def _pick_row(value, p: int):
@@ -118,7 +119,7 @@ def size_rows(summary: dict, draws: int = 4000) -> list:
             row[obs] = (m, s)
             row[f"{obs}_{kind}_vw"] = peaks.extremum(vw, m, s, dof, kind, draws)
             row[f"{obs}_{kind}_I"] = peaks.extremum(inertial, m, s, dof, kind, draws)
-        row["floor"] = {null: noise_floor(e, sel, null) for null in ("surrogate", "white")}
+        row["floor"] = {null: noise_floor(e, sel, null) for null in NULLS}
         rows.append(row)
     return sorted(rows, key=lambda r: r["H"])
 
@@ -304,16 +305,24 @@ def table(summary: dict, draws: int = 4000) -> list:
                            f"{r['n_sb_max_vw']['value_sys']:.2f} sys; "
                            f"{A.fmt(r['n_sb_max_vw']['top_mean'], r['n_sb_max_vw']['top_sem'])}"
                            for r in sizes)))
-    for null in ("surrogate", "white"):
+    for null in NULLS:
         cells = []
         for r in sizes:
             f, fe, have = r["floor"][null]
             k = int(np.argmin(np.abs(r["vw"] - r["n_sb_max_vw"]["raw_at"])))
             cells.append(f"H = {r['H']:.0f}: {A.fmt(f[k], fe[k]) if have[k] else f'{f[k]:.2f} (interpolated)' if np.isfinite(f[k]) else 'n/a'}")
-        rows.append((f"n_sb's noise floor at the maximum ({null} null)", "; ".join(cells)))
+        rows.append((f"n_sb's rule on band-free profiles at the maximum's v_w ({null} null)",
+                     "; ".join(cells)))
     rows.append(("How the n_sb maximum's height grows with H", growth_verdict(growth(sizes))))
-    rows.append(("... less its noise floor (surrogate null)",
-                 growth_verdict(growth(sizes, "surrogate"))))
+    ratio = []
+    for r in sizes:
+        f, _, _ = r["floor"]["white"]
+        k = int(np.argmin(np.abs(r["vw"] - r["n_sb_max_vw"]["raw_at"])))
+        if np.isfinite(f[k]):
+            ratio.append(f"H = {r['H']:.0f}: {r['n_sb_max_vw']['top_mean'] / f[k]:.2f}")
+    rows.append(("n_sb at the maximum over the white null's count (below 1: fewer bands "
+                 "than noise alone would cross the rule's threshold)",
+                 "; ".join(ratio) or "can't decide: no height has its noise measured yet"))
     for part in ("long20", "long40"):
         e = summary.get(part)
         if not e or "means" not in e or len(e["vw"]) < 2:
