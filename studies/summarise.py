@@ -646,9 +646,31 @@ def save(path, data: dict) -> None:
     os.replace(tmp, path)
 
 
-def main():
+def rejoin(parts=None) -> list:
+    """Rebuild summary.json's entries of split parts (all, or `parts`) from their
+    finished units in units.json, without their files (which don't outlive a sitting).
+    Returns the parts rejoined."""
+    units = load(study.UNITS)
+    summary = load()
+    done = []
+    for part in parts or study.SPLIT:
+        entry = join(part, units)
+        if entry is not None:
+            summary[part] = entry
+            done.append(part)
+    save(study.SUMMARY, summary)
+    return done
+
+
+def main(argv=None):
     """Summarise every part found in the data folder; a file held open by a running
-    study (HDF5 locks it) is read from the copy taken after its last chunk."""
+    study (HDF5 locks it) is read from the copy taken after its last chunk. With
+    `--rejoin [part ...]`, rebuild the split parts' entries from units.json alone."""
+    import sys
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["--rejoin"]:
+        print("rejoined:", ", ".join(rejoin(argv[1:] or None)))
+        return
     import jshear
     for name in study.parts():
         if name.endswith("/packings"):

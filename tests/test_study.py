@@ -215,6 +215,24 @@ def _units_of(entry: dict, part: str) -> dict:
     return units
 
 
+def test_rejoin_rebuilds_a_split_part_from_units_json_alone(tmp_path, monkeypatch):
+    whole = analysis.load()["dem20"]
+    monkeypatch.setattr(layout, "SPLIT", ("dem20",))
+    monkeypatch.setattr(layout, "UNITS", str(tmp_path / "units.json"))
+    monkeypatch.setattr(layout, "SUMMARY", str(tmp_path / "summary.json"))
+    monkeypatch.setattr(layout, "COSTS", str(tmp_path / "costs.jsonl"))
+    units = _units_of(whole, "dem20")
+    summarise.save(layout.UNITS, dict(list(units.items())[:3]))
+    summarise.save(layout.SUMMARY, {"other": {"kept": 1}})
+    summarise.main(["--rejoin"])
+    summary = summarise.load()
+    assert summary["other"] == {"kept": 1}
+    assert summary["dem20"]["units_done"] == 3 and summary["dem20"]["vw"] == whole["vw"][:3]
+    summarise.save(layout.UNITS, units)
+    assert summarise.rejoin(["dem20"]) == ["dem20"]
+    assert summarise.load()["dem20"]["means"] == whole["means"]
+
+
 @pytest.mark.heavy
 def test_join_restores_the_entry_it_was_cut_from_and_the_notebook_runs_on_a_part(
         tmp_path, monkeypatch):
