@@ -95,6 +95,41 @@ def _locate(x, y, sem, k: int, how: str) -> tuple:
     return vertex(x, y, k, how.removeprefix("parabola in "))
 
 
+def _locate_all(x, sample, sem, idx, how: str) -> tuple:
+    """`_locate` for every draw (rows of `sample`, extremum indices `idx`): the draws
+    that share an index are fitted together (np.polyfit takes them as columns)."""
+    pos, val = np.empty(len(idx)), np.empty(len(idx))
+    for k in np.unique(idx):
+        rows = np.flatnonzero(idx == k)
+        y = sample[rows].T                                  # [points, draws]
+        if how.startswith("weighted"):
+            lo, hi = max(0, k - 2), min(len(x), k + 3)
+            if hi - lo < 3:
+                how_k = INTERPOLANTS[0]
+            else:
+                u = np.log(x[lo:hi])
+                w = 1 / np.maximum(np.nan_to_num(np.asarray(sem, float)[lo:hi]), 1e-12)
+                a, b, c = np.polyfit(u, y[lo:hi], 2, w=w)
+                top = lo + np.argmax(y[lo:hi], axis=0)
+                v = np.clip(-b / (2 * np.where(a < 0, a, -1.0)), u[0], u[-1])
+                fit = a < 0  # else no maximum in the window: its largest point
+                pos[rows] = np.where(fit, np.exp(v), x[top])
+                val[rows] = np.where(fit, a * v ** 2 + b * v + c, sample[rows, top])
+                continue
+        else:
+            how_k = how
+        if k == 0 or k == len(x) - 1:
+            pos[rows], val[rows] = x[k], sample[rows, k]
+            continue
+        to, back = COORDINATES[how_k.removeprefix("parabola in ")]
+        u = to(x[k - 1:k + 2])
+        a, b, c = np.polyfit(u, y[k - 1:k + 2], 2)
+        v = np.where(a != 0, -b / (2 * np.where(a != 0, a, 1.0)), u[1])
+        v = np.clip(v, u[0], u[2])
+        pos[rows], val[rows] = back(v), a * v ** 2 + b * v + c
+    return pos, val
+
+
 def extremum(x, mean, sem, dof: int, kind: str = "max", draws: int = 4000,
              seed: int = 0) -> dict:
     """Where a curve of few-seed means has its maximum (or minimum), by every
@@ -114,20 +149,18 @@ def extremum(x, mean, sem, dof: int, kind: str = "max", draws: int = 4000,
     x, mean, sem = (np.asarray(a, float) for a in (x, mean, sem))
     sign = 1.0 if kind == "max" else -1.0
     rng = np.random.default_rng(seed)
-    sample = draws_t(mean, sem, dof, draws, rng)
-    idx = np.argmax(sign * sample, axis=1)
+    sample = sign * draws_t(mean, sem, dof, draws, rng)
+    idx = np.argmax(sample, axis=1)
+    k0 = int(np.argmax(sign * mean))
     by, values = {}, {}
     for how in INTERPOLANTS:
-        pos = np.array([_locate(x, sign * s, sem, k, how)[0] for s, k in zip(sample, idx)])
+        pos, val = _locate_all(x, sample, sem, idx, how)
         by[how] = float(np.exp(np.median(np.log(pos))))
         if how == INTERPOLANTS[0]:
             lo, hi = np.exp(np.percentile(np.log(pos), [16, 84]))
-            height = np.array([sign * _locate(x, sign * s, sem, k, how)[1]
-                               for s, k in zip(sample, idx)])
-        k0 = int(np.argmax(sign * mean))
+            height = sign * val
         values[how] = sign * _locate(x, sign * mean, sem, k0, how)[1]
     at = by[INTERPOLANTS[0]]
-    k0 = int(np.argmax(sign * mean))
     return dict(at=at, lo=float(lo), hi=float(hi),
                 sys=float(max(abs(v - at) for v in by.values())), by=by,
                 edge=float(np.mean((idx == 0) | (idx == len(x) - 1))),
