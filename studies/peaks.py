@@ -52,81 +52,49 @@ COORDINATES = {"ln v": (np.log, np.exp), "sqrt v": (np.sqrt, np.square),
                "v": (lambda x: x, lambda u: u)}
 
 
-def vertex(x, y, k: int, coordinate: str = "ln v") -> tuple:
-    """The vertex (position, value) of the parabola through points k-1, k, k+1 in the
-    coordinate (`COORDINATES`: ln x, sqrt x or x), kept within those points; at an end,
-    the end point."""
-    x, y = np.asarray(x, float), np.asarray(y, float)
-    if k == 0 or k == len(x) - 1:
-        return float(x[k]), float(y[k])
-    to, back = COORDINATES[coordinate]
-    u = to(x[k - 1:k + 2])
-    a, b, c = np.polyfit(u, y[k - 1:k + 2], 2)
-    v = -b / (2 * a) if a != 0 else u[1]
-    v = min(max(v, u[0]), u[2])
-    return float(back(v)), float(np.polyval([a, b, c], v))
-
-
-def fitted_vertex(x, y, sem, k: int, half: int = 2) -> tuple:
-    """The vertex (position, value) of a weighted least-squares parabola in ln x over
-    the up to 2 half + 1 points around k (a smoothing interpolant: every point counts
-    by its error), kept within them."""
-    x, y = np.asarray(x, float), np.asarray(y, float)
-    lo, hi = max(0, k - half), min(len(x), k + half + 1)
-    if hi - lo < 3:
-        return vertex(x, y, k)
-    u = np.log(x[lo:hi])
-    w = 1 / np.maximum(np.nan_to_num(np.asarray(sem, float)[lo:hi]), 1e-12)
-    a, b, c = np.polyfit(u, y[lo:hi], 2, w=w)
-    if a >= 0:  # no maximum in the window: its largest point
-        j = lo + int(np.argmax(y[lo:hi]))
-        return float(x[j]), float(y[j])
-    v = min(max(-b / (2 * a), u[0]), u[-1])
-    return float(math.exp(v)), float(np.polyval([a, b, c], v))
-
-
 INTERPOLANTS = ("parabola in ln v", "parabola in sqrt v", "parabola in v",
                 "weighted 5-point parabola in ln v")
+HALF = 2  # the weighted parabola's points on each side of the extremum
 
 
-def _locate(x, y, sem, k: int, how: str) -> tuple:
-    if how.startswith("weighted"):
-        return fitted_vertex(x, y, sem, k)
-    return vertex(x, y, k, how.removeprefix("parabola in "))
+def _parabola(u, y, w=None):
+    """The vertex (u*, value) of the least-squares parabola through the points (u,
+    columns of y), kept within u's range, with `ok` false where it has no maximum."""
+    a, b, c = np.polyfit(u, y, 2, w=w)
+    v = np.clip(-b / (2 * np.where(a != 0, a, 1.0)), u[0], u[-1])
+    v = np.where(a != 0, v, u[len(u) // 2])
+    return v, a * v ** 2 + b * v + c, a < 0
 
 
-def _locate_all(x, sample, sem, idx, how: str) -> tuple:
-    """`_locate` for every draw (rows of `sample`, extremum indices `idx`): the draws
-    that share an index are fitted together (np.polyfit takes them as columns)."""
+def locate(x, sample, sem, idx, how: str) -> tuple:
+    """The maximum (position, value) of each row of `sample` `[draws, n]` (a curve on
+    the grid x), by the interpolant `how` (INTERPOLANTS) around its grid maximum
+    idx `[draws]`: a parabola through that point and its neighbours in ln x, sqrt x or
+    x, or a least-squares parabola in ln x weighted by the points' errors over the
+    2 HALF + 1 points around it (where it has no maximum there, the largest of those
+    points). Kept within the points used; at the grid's end, the end point. Rows that
+    share an index are fitted together (np.polyfit takes them as columns)."""
+    x = np.asarray(x, float)
     pos, val = np.empty(len(idx)), np.empty(len(idx))
     for k in np.unique(idx):
         rows = np.flatnonzero(idx == k)
-        y = sample[rows].T                                  # [points, draws]
-        if how.startswith("weighted"):
-            lo, hi = max(0, k - 2), min(len(x), k + 3)
-            if hi - lo < 3:
-                how_k = INTERPOLANTS[0]
-            else:
-                u = np.log(x[lo:hi])
-                w = 1 / np.maximum(np.nan_to_num(np.asarray(sem, float)[lo:hi]), 1e-12)
-                a, b, c = np.polyfit(u, y[lo:hi], 2, w=w)
-                top = lo + np.argmax(y[lo:hi], axis=0)
-                v = np.clip(-b / (2 * np.where(a < 0, a, -1.0)), u[0], u[-1])
-                fit = a < 0  # else no maximum in the window: its largest point
-                pos[rows] = np.where(fit, np.exp(v), x[top])
-                val[rows] = np.where(fit, a * v ** 2 + b * v + c, sample[rows, top])
-                continue
-        else:
-            how_k = how
-        if k == 0 or k == len(x) - 1:
+        y = sample[rows].T                                   # [points, rows]
+        lo, hi = max(0, k - HALF), min(len(x), k + HALF + 1)
+        if how.startswith("weighted") and hi - lo >= 3:
+            u = np.log(x[lo:hi])
+            w = 1 / np.maximum(np.nan_to_num(np.asarray(sem, float)[lo:hi]), 1e-12)
+            v, value, ok = _parabola(u, y[lo:hi], w)
+            top = lo + np.argmax(y[lo:hi], axis=0)
+            pos[rows] = np.where(ok, np.exp(v), x[top])
+            val[rows] = np.where(ok, value, sample[rows, top])
+        elif k == 0 or k == len(x) - 1:
             pos[rows], val[rows] = x[k], sample[rows, k]
-            continue
-        to, back = COORDINATES[how_k.removeprefix("parabola in ")]
-        u = to(x[k - 1:k + 2])
-        a, b, c = np.polyfit(u, y[k - 1:k + 2], 2)
-        v = np.where(a != 0, -b / (2 * np.where(a != 0, a, 1.0)), u[1])
-        v = np.clip(v, u[0], u[2])
-        pos[rows], val[rows] = back(v), a * v ** 2 + b * v + c
+        else:
+            # (the weighted parabola with fewer than 3 points: the one through 3 in ln x)
+            to, back = COORDINATES["ln v" if how.startswith("weighted")
+                                   else how.removeprefix("parabola in ")]
+            v, value, _ = _parabola(to(x[k - 1:k + 2]), y[k - 1:k + 2])
+            pos[rows], val[rows] = back(v), value
     return pos, val
 
 
@@ -154,12 +122,12 @@ def extremum(x, mean, sem, dof: int, kind: str = "max", draws: int = 4000,
     k0 = int(np.argmax(sign * mean))
     by, values = {}, {}
     for how in INTERPOLANTS:
-        pos, val = _locate_all(x, sample, sem, idx, how)
+        pos, val = locate(x, sample, sem, idx, how)
         by[how] = float(np.exp(np.median(np.log(pos))))
         if how == INTERPOLANTS[0]:
             lo, hi = np.exp(np.percentile(np.log(pos), [16, 84]))
             height = sign * val
-        values[how] = sign * _locate(x, sign * mean, sem, k0, how)[1]
+        values[how] = sign * float(locate(x, sign * mean[None], sem, [k0], how)[1][0])
     at = by[INTERPOLANTS[0]]
     return dict(at=at, lo=float(lo), hi=float(hi),
                 sys=float(max(abs(v - at) for v in by.values())), by=by,

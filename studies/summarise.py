@@ -360,8 +360,8 @@ def band_noise(res, discard, draws: int = NULL_DRAWS, seed: int = 0) -> dict:
 
     On a straight profile the rule's count hardly depends on the noise's size, since
     its threshold is set by the noise itself: white noise of rms 1e-4 to 0.3 v_w gives
-    2.4-2.5 bands at 20 bins, 4.0-4.5 at 39, 7.5-7.8 at 78 and 13-15 at 157 (4000
-    draws). The floors differ by the noise's spatial spectrum and grow with the number
+    2.4-2.5 bands at 20 bins, 4.0-4.5 at 39, 7.5-7.8 at 78 and 13-15 at 157 (2000
+    draws each, span 5 bins). The floors differ by the noise's spatial spectrum and grow with the number
     of bins; where the runs count fewer bands than a floor, their bands, which set a
     higher threshold, are what the rule counts.
 

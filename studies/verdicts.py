@@ -13,13 +13,16 @@ import math
 import numpy as np
 
 import analysis as A
+import layout
 import peaks
+import summarise
 
 # lx = 20 at four heights, lowest first: h40 is dem20's scene run with the size
 # series' settings (dem20 stands in where h40 is not there).
 HEIGHT_PARTS = ("h20", ("h40", "dem20"), "h80", "h160")
-# Parts whose v_w rows, run longer, replace the same v_w of another part.
-LONGER_OF = {"h160": "h160long"}
+# A part's longer part (layout.EXTENDS read the other way): its v_w rows replace the
+# part's own.
+LONGER_OF = {base: longer for longer, base in layout.EXTENDS.items()}
 VW_RANGE = (0.1, 3.0)
 NULLS = ("white", "surrogate", "difference")  # summarise.band_noise's band-free profiles
 
@@ -39,10 +42,6 @@ def _put_row(value, p: int, row):
     value[p] = row
 
 
-ROWS = ("discards", "settled", "kept", "strain_kept", "means", "drift", "profile",
-        "localisation", "wall_slip", "noise", "n_sb_settling", "correlation")
-
-
 def with_longer(summary: dict, name: str) -> dict | None:
     """A part's entry, each v_w row that its longer part (`LONGER_OF`) has finished
     taken from that one (a deep copy; "replaced" lists the v_w)."""
@@ -58,7 +57,7 @@ def with_longer(summary: dict, name: str) -> dict | None:
             p = next((k for k, v in enumerate(e["vw"]) if math.isclose(v, vw)), None)
             if p is None:
                 continue
-            for key in ROWS:
+            for key in (k for k in summarise.ROW_KEYS if k != "vw"):
                 if key in e and key in longer:
                     _put_row(e[key], p, _pick_row(longer[key], q))
             e["replaced"].append(vw)
@@ -299,11 +298,12 @@ def table(summary: dict, draws: int = 4000) -> list:
                      "; ".join(f"H = {r['H']:.0f}: {peaks.fmt_extremum(r[key])}"
                                + ("" if resolved(r, key) else " (not located)") for r in sizes)))
         rows.append((f"{what}: a fixed v_w or a fixed I?", position_verdict(position_scaling(sizes, key))))
-    rows.append(("n_sb maximum's height, per H (vertex through the means; the largest mean)",
+    rows.append(("n_sb maximum's height, per H (vertex through the means; the largest mean, "
+                 "with its 68 % Student-t interval over the seeds)",
                  "; ".join(f"H = {r['H']:.0f}: {r['n_sb_max_vw']['value']:.2f} ± "
                            f"{r['n_sb_max_vw']['value_sem']:.2f} stat ± "
                            f"{r['n_sb_max_vw']['value_sys']:.2f} sys; "
-                           f"{A.fmt(r['n_sb_max_vw']['top_mean'], r['n_sb_max_vw']['top_sem'])}"
+                           f"{A.fmt(r['n_sb_max_vw']['top_mean'], r['n_sb_max_vw']['top_sem'] * peaks.t_factor(r['dof']))}"
                            for r in sizes)))
     for null in NULLS:
         cells = []

@@ -124,6 +124,8 @@ def test_extension_refusals_name_what_to_do(tmp_path):
         jshear.sweep("meso", steps=1100, out=tmp_path / "none.h5", extend=True, **MESO)
     with pytest.raises(ValueError, match="is not given"):
         jshear.sweep("meso", steps=1100, extend=True, **MESO)
+    with pytest.raises(ValueError, match="extend"):
+        jshear.sweep("meso", steps=1100, out=tmp_path / "x.h5", extend="yes", **MESO)
     with pytest.raises(ValueError, match="one process"):
         jshear.sweep("meso", steps=1100, out=tmp_path / "x.h5", extend=True, workers=2, **MESO)
     unfinished = tmp_path / "unfinished.h5"

@@ -100,13 +100,15 @@ def check(path: str, finished: Finished, program) -> None:
         raise ValueError(f"{what} keeps no last state to go on from (a file merged from "
                          f"parts keeps none): extend each part's file, then merge them")
     old, new = finished.identity, program.identity()
+    # The file's sweep with the changeable entries set to this one's: the same sweep by
+    # the program's own rule (`Program.is_identity`, entries added since included).
     loose = (length,) + CHANGEABLE
-    fixed = lambda ident: dict(ident, config={k: v for k, v in ident["config"].items()
-                                              if k not in loose})
-    if json.dumps(fixed(old), sort_keys=True) != json.dumps(fixed(new), sort_keys=True):
+    moved = dict(old, config=dict(old.get("config", {}),
+                                  **{k: new["config"][k] for k in loose if k in new["config"]}))
+    if not program.is_identity(json.dumps(moved, sort_keys=True)):
         raise ValueError(f"{what} holds a sweep with other parameters ("
-                         f"{describe_difference(fixed(old), fixed(new))}); an extension may "
-                         f"change only {length} (and n_blocks)")
+                         f"{describe_difference(moved, new)}); an extension may change only "
+                         f"{length} (and n_blocks)")
     if program.n_records <= finished.n_records:
         raise ValueError(f"{what}: {length} = {new['config'].get(length)!r} must be longer than "
                          f"the finished sweep's {old['config'].get(length)!r}")

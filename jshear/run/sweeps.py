@@ -11,6 +11,7 @@ from typing import Any
 import jax
 
 from jshear import _x64
+from jshear._checks import check_bool
 from jshear.io import extension as jextension
 from jshear.run import options as joptions
 from jshear.run.driver import run_program
@@ -65,6 +66,7 @@ def sweep(model: str, *, out: str | os.PathLike | None = None, progress: bool = 
     Returns:
       Result: `.data`, `.mean(name)`, `.sem(name)`, `.params`, `.timing`.
     """
+    extend = check_bool("extend", extend)
     if workers is not None or executor is not None:
         if extend:
             raise ValueError("extend applies to one process: extend the sweep without "
